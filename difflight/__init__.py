@@ -1,0 +1,31 @@
+"""difflight: fit Direct3D 9 style lights to images with a differentiable JAX renderer."""
+
+from ._blending import blend as blend
+from ._camera import Camera as Camera
+from ._lighting import MODELS as MODELS
+from ._lighting import attenuation_factor as attenuation_factor
+from ._lighting import shade_vertices as shade_vertices
+from ._lighting import spot_factor as spot_factor
+from ._lights import DirectionalLight as DirectionalLight
+from ._lights import Material as Material
+from ._lights import PointLight as PointLight
+from ._lights import SpotLight as SpotLight
+from ._meshes import Mesh as Mesh
+from ._meshes import box as box
+from ._meshes import load_mesh as load_mesh
+from ._meshes import merge_meshes as merge_meshes
+from ._meshes import quad as quad
+from ._rasterizer import Fragments as Fragments
+from ._rasterizer import RasterOverflowWarning as RasterOverflowWarning
+from ._rasterizer import RasterSettings as RasterSettings
+from ._rasterizer import plan_raster as plan_raster
+from ._rasterizer import rasterize as rasterize
+from ._renderer import plan_scene as plan_scene
+from ._renderer import rasterize_scene as rasterize_scene
+from ._renderer import render as render
+from ._scene import Scene as Scene
+from ._scene import load_scene as load_scene
+from ._shading import interpolate as interpolate
+from ._shading import shade_fragments as shade_fragments
+
+__version__ = "0.1.0"

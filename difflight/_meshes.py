@@ -1,0 +1,176 @@
+"""Triangle meshes: built-in ``quad`` and ``box`` and OBJ/PLY files through trimesh.
+
+A :class:`Mesh` holds world-space vertex positions (V, 3), per-vertex unit normals (V, 3),
+triangles (F, 3) as vertex indices with counter-clockwise winding seen from the side the
+normals point to, and a per-vertex :class:`~difflight.Material` (colours (V, 3)). Meshes that
+make up a scene are merged into one with :func:`merge_meshes`; since meshes share no vertices,
+every face keeps its own material.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float, Int
+
+from ._lights import Material
+
+__all__ = ["Mesh", "quad", "box", "load_mesh", "merge_meshes"]
+
+
+class Mesh(eqx.Module):
+    """A triangle mesh with per-vertex normals and materials (see the module docstring)."""
+
+    vertices: Float[Array, "V 3"]
+    normals: Float[Array, "V 3"]
+    faces: Int[Array, "F 3"]
+    material: Material
+
+    def __check_init__(self):
+        v, f = self.vertices, self.faces
+        if v.ndim != 2 or v.shape[1] != 3:
+            raise ValueError(f"mesh vertices must have shape (V, 3), got {v.shape}")
+        if self.normals.shape != v.shape:
+            raise ValueError(f"mesh normals must have shape {v.shape}, got {self.normals.shape}")
+        if f.ndim != 2 or f.shape[1] != 3 or f.shape[0] == 0:
+            raise ValueError(f"mesh faces must have shape (F, 3) with F >= 1, got {f.shape}")
+
+    @property
+    def num_vertices(self) -> int:
+        return self.vertices.shape[0]
+
+    @property
+    def num_faces(self) -> int:
+        return self.faces.shape[0]
+
+
+def _per_vertex_material(material: Material, n: int) -> Material:
+    def bc(x, shape):
+        return jnp.broadcast_to(jnp.asarray(x), shape)
+
+    return Material(diffuse=bc(material.diffuse, (n, 3)), ambient=bc(material.ambient, (n, 3)),
+                    emissive=bc(material.emissive, (n, 3)),
+                    specular=bc(material.specular, (n, 3)), power=bc(material.power, (n,)))
+
+
+def _make(vertices: np.ndarray, normals: np.ndarray, faces: np.ndarray,
+          material: Material | None) -> Mesh:
+    material = Material() if material is None else material
+    dtype = jnp.result_type(float)
+    return Mesh(vertices=jnp.asarray(vertices, dtype), normals=jnp.asarray(normals, dtype),
+                faces=jnp.asarray(faces, jnp.int32),
+                material=_per_vertex_material(material, len(vertices)))
+
+
+def _unit(v, name: str) -> np.ndarray:
+    a = np.asarray(v, dtype=np.float64)
+    if a.shape != (3,) or not np.all(np.isfinite(a)):
+        raise ValueError(f"{name} must be 3 finite numbers, got {np.asarray(v).tolist()}")
+    n = np.linalg.norm(a)
+    if n < 1e-12:
+        raise ValueError(f"{name} has zero length")
+    return a / n
+
+
+def _grid(center, u_axis, v_axis, size_u, size_v, subdivisions):
+    """(s+1)^2 vertices and 2 s^2 faces of a planar grid; CCW seen from u x v."""
+    s = int(subdivisions)
+    t = np.linspace(-0.5, 0.5, s + 1)
+    uu, vv = np.meshgrid(t * size_u, t * size_v, indexing="xy")
+    verts = center + uu.reshape(-1, 1) * u_axis + vv.reshape(-1, 1) * v_axis
+    idx = np.arange((s + 1) * (s + 1)).reshape(s + 1, s + 1)  # [row (v), col (u)]
+    a, b = idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel()
+    c, d = idx[1:, :-1].ravel(), idx[1:, 1:].ravel()
+    faces = np.concatenate([np.stack([a, b, d], 1), np.stack([a, d, c], 1)])
+    return verts, faces
+
+
+def quad(center=(0.0, 0.0, 0.0), normal=(0.0, 0.0, 1.0), up=(0.0, 1.0, 0.0),
+         size=(1.0, 1.0), subdivisions: int = 1, material: Material | None = None) -> Mesh:
+    """A flat rectangle: ``size`` = (width along ``normal x up`` ... i.e. right, height along
+    ``up``), split into ``subdivisions`` x ``subdivisions`` cells of two triangles each."""
+    n = _unit(normal, "quad normal")
+    up_v = np.asarray(up, dtype=np.float64)
+    up_v = up_v - np.dot(up_v, n) * n
+    if np.linalg.norm(up_v) < 1e-9:
+        raise ValueError("quad up vector is parallel to its normal (or zero)")
+    up_v /= np.linalg.norm(up_v)
+    right = np.cross(up_v, n)
+    size = np.asarray(size, dtype=np.float64)
+    if size.shape != (2,) or not np.all(size > 0) or not np.all(np.isfinite(size)):
+        raise ValueError(f"quad size must be two positive numbers, got {size.tolist()}")
+    if int(subdivisions) != subdivisions or subdivisions < 1:
+        raise ValueError(f"quad subdivisions must be a positive integer, got {subdivisions}")
+    verts, faces = _grid(np.asarray(center, np.float64), right, up_v, size[0], size[1],
+                         subdivisions)
+    return _make(verts, np.broadcast_to(n, verts.shape), faces, material)
+
+
+def box(center=(0.0, 0.0, 0.0), size=(1.0, 1.0, 1.0), subdivisions: int = 1,
+        material: Material | None = None, inward: bool = False) -> Mesh:
+    """An axis-aligned box with flat faces (4 vertices per cell corner per side, so normals
+    are per side). ``inward=True`` flips normals and winding (a room seen from inside)."""
+    size = np.asarray(size, dtype=np.float64)
+    if size.shape != (3,) or not np.all(size > 0) or not np.all(np.isfinite(size)):
+        raise ValueError(f"box size must be three positive numbers, got {size.tolist()}")
+    center = np.asarray(center, dtype=np.float64)
+    sides = []
+    axes = np.eye(3)
+    for k in range(3):
+        for sign in (1.0, -1.0):
+            n = sign * axes[k]
+            u_axis = axes[(k + 1) % 3] * sign
+            v_axis = axes[(k + 2) % 3]
+            su, sv = size[(k + 1) % 3], size[(k + 2) % 3]
+            verts, faces = _grid(center + n * size[k] / 2, u_axis, v_axis, su, sv, subdivisions)
+            nrm = np.broadcast_to(n, verts.shape)
+            if np.dot(np.cross(u_axis, v_axis), n) < 0:
+                faces = faces[:, ::-1]
+            if inward:
+                nrm, faces = -nrm, faces[:, ::-1]
+            sides.append((verts, nrm, faces))
+    return merge_meshes([_make(v, nn, f, material) for v, nn, f in sides])
+
+
+def load_mesh(path: str | os.PathLike, material: Material | None = None) -> Mesh:
+    """Load an OBJ/PLY/STL/... file with trimesh (all geometry merged into one mesh)."""
+    import trimesh
+
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise ValueError(f"{path}: mesh file not found")
+    try:
+        loaded = trimesh.load(path, force="mesh", process=False)
+    except Exception as e:  # trimesh raises many types on bad files
+        raise ValueError(f"{path}: cannot read mesh ({type(e).__name__}: {e})") from None
+    faces = np.asarray(getattr(loaded, "faces", np.zeros((0, 3))))
+    if faces.ndim != 2 or len(faces) == 0:
+        raise ValueError(f"{path}: mesh has no faces")
+    verts = np.asarray(loaded.vertices, dtype=np.float64)
+    if not np.all(np.isfinite(verts)):
+        raise ValueError(f"{path}: mesh has non-finite vertex coordinates")
+    normals = np.asarray(loaded.vertex_normals, dtype=np.float64)
+    return _make(verts, normals, faces.astype(np.int64), material)
+
+
+def merge_meshes(meshes: Sequence[Mesh]) -> Mesh:
+    """Concatenate meshes (vertex indices of later meshes are offset)."""
+    meshes = list(meshes)
+    if not meshes:
+        raise ValueError("a scene needs at least one mesh")
+    if len(meshes) == 1:
+        return meshes[0]
+    offsets = np.cumsum([0] + [m.num_vertices for m in meshes[:-1]])
+    faces = jnp.concatenate([m.faces + int(o) for m, o in zip(meshes, offsets)])
+    cat = lambda get: jnp.concatenate([get(m) for m in meshes])  # noqa: E731
+    material = Material(diffuse=cat(lambda m: m.material.diffuse),
+                        ambient=cat(lambda m: m.material.ambient),
+                        emissive=cat(lambda m: m.material.emissive),
+                        specular=cat(lambda m: m.material.specular),
+                        power=cat(lambda m: m.material.power))
+    return Mesh(vertices=cat(lambda m: m.vertices), normals=cat(lambda m: m.normals),
+                faces=faces, material=material)

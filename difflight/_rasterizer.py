@@ -1,0 +1,399 @@
+"""Tiled soft rasterizer (SoftRas coverage, PyTorch3D-style binning) producing ``Fragments``.
+
+Pipeline (all ``jit``-compiled, static shapes):
+
+1. Project the vertices with the camera (differentiable).
+2. Bin faces into ``tile_size`` x ``tile_size`` pixel tiles: every face lists the tiles its
+   screen bounding box, grown by the SoftRas cut-off radius, touches; the (tile, face) pairs are
+   sorted by tile and, within a tile, by nearest depth, and each tile keeps at most
+   ``max_faces_per_tile`` of them. Pairs that do not fit are *counted* in
+   ``Fragments.overflow`` (never dropped silently). Cost: O(F + pairs log pairs).
+3. For every pixel, among its tile's candidates keep the ``faces_per_pixel`` nearest (in depth)
+   faces whose coverage is not negligible. Cost: O(pixels x max_faces_per_tile).
+4. For the kept faces recompute, differentiably in the vertex positions: perspective-correct
+   barycentrics, signed squared distance to the triangle in NDC units and depth; then the
+   SoftRas aggregation weights (reference section 5; Liu et al. 2019):
+   ``D_j = sigmoid(delta_j d_j^2 / sigma)``,
+   ``w_j = D_j exp(z_j / gamma) / (sum_k D_k exp(z_k / gamma) + exp(eps / gamma))`` with
+   ``z = (far - depth) / (far - near)``, and the background weight from ``eps``.
+
+Steps 2 and 3 only choose *which* faces a pixel sees; they are discrete and carry no gradient.
+Step 4 is what carries gradients to vertex positions. With fixed geometry and camera the
+:class:`Fragments` are computed once and reused (see :mod:`difflight._renderer`).
+
+Units: pixel coordinates as in :mod:`difflight._camera`; distances for SoftRas in NDC units
+where the *shorter* image side spans 2 (PyTorch3D's convention), so ``sigma`` is in squared
+NDC units. Faces with a vertex nearer than ``camera.near`` or entirely beyond ``camera.far`` are
+culled. Both sides of a triangle are rasterized (no back-face culling).
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float, Int
+
+from ._camera import Camera
+
+__all__ = ["RasterSettings", "Fragments", "rasterize", "plan_raster", "RasterOverflowWarning"]
+
+# D_j below this is treated as zero coverage: d^2 > ln(1/1e-4 - 1) sigma (reference section 5).
+_COVERAGE_EPS = 1e-4
+_CUTOFF = math.log(1.0 / _COVERAGE_EPS - 1.0)
+
+
+class RasterOverflowWarning(UserWarning):
+    """Some (tile, face) pairs did not fit the bin capacity and were not rasterized."""
+
+
+class RasterSettings(eqx.Module):
+    """Static rasterizer settings (changing one recompiles).
+
+    ``sigma``: SoftRas edge blur in squared NDC units. ``gamma``: depth-aggregation temperature.
+    ``eps``: background's normalised inverse depth. ``hard``: plain z-buffered rasterization
+    (one face per pixel, no blur; gradients flow to colours but not to vertex positions).
+    ``faces_per_pixel``: K. ``tile_size``: bin size in pixels. ``max_faces_per_tile`` and
+    ``max_tile_pairs``: bin capacities; ``None`` lets :func:`plan_raster` size them from the
+    actual geometry (needs concrete, not traced, vertex positions).
+    """
+
+    sigma: float = eqx.field(static=True, default=1e-5)
+    gamma: float = eqx.field(static=True, default=1e-4)
+    eps: float = eqx.field(static=True, default=1e-3)
+    hard: bool = eqx.field(static=True, default=False)
+    faces_per_pixel: int = eqx.field(static=True, default=8)
+    tile_size: int = eqx.field(static=True, default=8)
+    max_faces_per_tile: int | None = eqx.field(static=True, default=None)
+    max_tile_pairs: int | None = eqx.field(static=True, default=None)
+
+    def __check_init__(self):
+        if not self.hard and not (self.sigma > 0 and self.gamma > 0):
+            raise ValueError("RasterSettings needs sigma > 0 and gamma > 0 in soft mode")
+        if self.faces_per_pixel < 1 or self.tile_size < 1:
+            raise ValueError("RasterSettings needs faces_per_pixel >= 1 and tile_size >= 1")
+
+    @property
+    def radius_ndc(self) -> float:
+        """Distance beyond which a face's coverage is negligible (0 in hard mode)."""
+        return 0.0 if self.hard else math.sqrt(_CUTOFF * self.sigma)
+
+
+class Fragments(eqx.Module):
+    """What each pixel sees: for each of K slots, a face and where on it.
+
+    ``pix_to_face`` (H, W, K) int32 face index, -1 for an empty slot; ``bary`` (H, W, K, 3)
+    perspective-correct barycentrics (clipped to the triangle for pixels outside it);
+    ``weights`` (H, W, K) SoftRas aggregation weights (0 for empty slots); ``background``
+    (H, W) the background's weight (``weights.sum(-1) + background == 1``); ``zbuf`` (H, W, K)
+    view depth; ``dists`` (H, W, K) signed squared distance to the face in NDC units (> 0
+    inside); ``overflow`` () number of (tile, face) pairs dropped by the bin capacity.
+    """
+
+    pix_to_face: Int[Array, "H W K"]
+    bary: Float[Array, "H W K 3"]
+    weights: Float[Array, "H W K"]
+    background: Float[Array, "H W"]
+    zbuf: Float[Array, "H W K"]
+    dists: Float[Array, "H W K"]
+    overflow: Int[Array, ""]
+
+    def compact(self, threshold: float = 0.0) -> Fragments:
+        """Drop slots whose weight is <= ``threshold`` everywhere beyond the busiest pixel.
+
+        Slots are reordered by weight and K is cut to the largest number of slots above the
+        threshold at any pixel; the dropped weight (at most ``K * threshold`` per pixel) is
+        moved to nothing, so ``threshold=0`` is exact. Eager only (K depends on the data).
+        """
+        order = jnp.argsort(-self.weights, axis=-1)
+        take = lambda x: jnp.take_along_axis(x, order, axis=-1)  # noqa: E731
+        keep = int(jnp.max(jnp.sum(self.weights > threshold, axis=-1)))
+        keep = max(keep, 1)
+        bary = jnp.take_along_axis(self.bary, order[..., None], axis=-2)
+        return Fragments(pix_to_face=take(self.pix_to_face)[..., :keep],
+                         bary=bary[..., :keep, :], weights=take(self.weights)[..., :keep],
+                         background=self.background, zbuf=take(self.zbuf)[..., :keep],
+                         dists=take(self.dists)[..., :keep], overflow=self.overflow)
+
+
+# ----------------------------------------------------------------------------------------
+# Geometry of one pixel against one face (shared by candidate selection and final pass).
+# ----------------------------------------------------------------------------------------
+
+def _cross2(a: Array, b: Array) -> Array:
+    return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+
+
+def _segment_dist2(p: Array, a: Array, b: Array) -> Array:
+    ab = b - a
+    t = jnp.sum((p - a) * ab, -1) / jnp.maximum(jnp.sum(ab * ab, -1), 1e-30)
+    t = jnp.clip(t, 0.0, 1.0)
+    d = p - (a + t[..., None] * ab)
+    return jnp.sum(d * d, -1)
+
+
+def pixel_face_geometry(p: Array, tri: Array, tri_depth: Array, ndc_scale: float):
+    """Pixel ``p`` (..., 2) against screen triangles ``tri`` (..., 3, 2) with vertex depths
+    (..., 3). Returns (perspective-correct barycentrics (..., 3), signed squared distance in
+    NDC units (...), depth at the pixel (...), inside (...) bool)."""
+    v0, v1, v2 = tri[..., 0, :], tri[..., 1, :], tri[..., 2, :]
+    area = _cross2(v1 - v0, v2 - v0)
+    safe_area = jnp.where(jnp.abs(area) > 1e-12, area, 1.0)
+    b0 = _cross2(v1 - p, v2 - p) / safe_area
+    b1 = _cross2(v2 - p, v0 - p) / safe_area
+    b2 = _cross2(v0 - p, v1 - p) / safe_area
+    bary = jnp.stack([b0, b1, b2], -1)
+    inside = jnp.all(bary >= 0, -1) & (jnp.abs(area) > 1e-12)
+    # Clip to the triangle for pixels outside it (PyTorch3D's clip_barycentric_coords), then
+    # correct for perspective: b_i / z_i normalised.
+    clipped = jnp.clip(bary, 0.0, 1.0)
+    clipped = clipped / jnp.maximum(jnp.sum(clipped, -1, keepdims=True), 1e-12)
+    bw = clipped / tri_depth
+    inv_depth = jnp.sum(bw, -1)
+    persp = bw / inv_depth[..., None]
+    depth = 1.0 / inv_depth
+    d2 = jnp.minimum(jnp.minimum(_segment_dist2(p, v0, v1), _segment_dist2(p, v1, v2)),
+                     _segment_dist2(p, v2, v0)) * ndc_scale**2
+    dist = jnp.where(inside, d2, -d2)
+    return persp, dist, depth, inside
+
+
+# ----------------------------------------------------------------------------------------
+# Binning
+# ----------------------------------------------------------------------------------------
+
+def _face_screen(verts: Array, faces: Array, camera: Camera):
+    uv, depth = camera.project(verts)
+    tri = uv[faces]  # (F, 3, 2)
+    tri_depth = depth[faces]  # (F, 3)
+    area = _cross2(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    alive = (jnp.all(tri_depth > camera.near, -1) & jnp.any(tri_depth < camera.far, -1)
+             & (jnp.abs(area) > 1e-12))
+    return tri, tri_depth, alive
+
+
+def _tile_ranges(tri, alive, camera: Camera, settings: RasterSettings):
+    """Per face: inclusive tile ranges (tx0, tx1, ty0, ty1) and the number of tiles touched."""
+    T = settings.tile_size
+    ndc_scale = 2.0 / min(camera.width, camera.height)
+    r = settings.radius_ndc / ndc_scale + 1e-3  # pixels
+    lo = jnp.min(tri, axis=1) - r
+    hi = jnp.max(tri, axis=1) + r
+    # Pixel columns j whose centre j + 0.5 lies in [lo, hi].
+    j0 = jnp.maximum(jnp.ceil(lo[:, 0] - 0.5), 0).astype(jnp.int32)
+    j1 = jnp.minimum(jnp.floor(hi[:, 0] - 0.5), camera.width - 1).astype(jnp.int32)
+    i0 = jnp.maximum(jnp.ceil(lo[:, 1] - 0.5), 0).astype(jnp.int32)
+    i1 = jnp.minimum(jnp.floor(hi[:, 1] - 0.5), camera.height - 1).astype(jnp.int32)
+    visible = alive & (j0 <= j1) & (i0 <= i1)
+    tx0, tx1, ty0, ty1 = j0 // T, j1 // T, i0 // T, i1 // T
+    count = jnp.where(visible, (tx1 - tx0 + 1) * (ty1 - ty0 + 1), 0)
+    return tx0, tx1, ty0, count
+
+
+def _grid_tiles(camera: Camera, settings: RasterSettings) -> tuple[int, int]:
+    T = settings.tile_size
+    return -(-camera.width // T), -(-camera.height // T)
+
+
+def _pairs(tri, tri_depth, alive, camera, settings, max_pairs: int):
+    """(tile, face) pairs sorted by tile then depth, padded to ``max_pairs``."""
+    nx, ny = _grid_tiles(camera, settings)
+    n_tiles = nx * ny
+    tx0, tx1, ty0, count = _tile_ranges(tri, alive, camera, settings)
+    ends = jnp.cumsum(count)
+    total = ends[-1]
+    starts = ends - count
+    k = jnp.arange(max_pairs, dtype=jnp.int32)
+    face = jnp.clip(jnp.searchsorted(ends, k, side="right"), 0, tri.shape[0] - 1).astype(
+        jnp.int32)
+    off = k - starts[face]
+    width = tx1[face] - tx0[face] + 1
+    tile = (ty0[face] + off // width) * nx + tx0[face] + off % width
+    valid = k < total
+    tile = jnp.where(valid, tile, n_tiles)
+    near = jnp.min(tri_depth, -1)[face]
+    tile_s, _, face_s = jax.lax.sort((tile, near, face), num_keys=2)
+    return tile_s, face_s, total, n_tiles
+
+
+@eqx.filter_jit
+def _bin_stats(verts, faces, camera, settings, max_pairs: int):
+    tri, tri_depth, alive = _face_screen(verts, faces, camera)
+    _, _, _, count = _tile_ranges(tri, alive, camera, settings)
+    total = jnp.sum(count)
+    tile_s, _, _, n_tiles = _pairs(tri, tri_depth, alive, camera, settings, max_pairs)
+    per_tile = jnp.bincount(tile_s, length=n_tiles + 1)[:n_tiles]
+    return total, jnp.max(per_tile)
+
+
+def _round_up(n: int, m: int) -> int:
+    return max(m, -(-int(n) // m) * m)
+
+
+def plan_raster(verts, faces, camera: Camera, settings: RasterSettings | None = None
+                ) -> RasterSettings:
+    """Fill in ``max_tile_pairs`` and ``max_faces_per_tile`` from the geometry (eager).
+
+    Sizes are rounded up (pairs to a power of two, per-tile capacity to a multiple of 8) so that
+    small geometry changes reuse the compiled code.
+    """
+    settings = RasterSettings() if settings is None else settings
+    if settings.max_faces_per_tile is not None and settings.max_tile_pairs is not None:
+        return settings
+    if isinstance(verts, jax.core.Tracer):
+        raise ValueError(
+            "rasterize: inside jit the bin capacities must be static; call plan_raster(...) "
+            "outside jit and pass its RasterSettings (max_faces_per_tile, max_tile_pairs)")
+    verts = jnp.asarray(verts)
+    faces = jnp.asarray(faces, jnp.int32)
+    tri, _, alive = eqx.filter_jit(_face_screen)(verts, faces, camera)
+    _, _, _, count = _tile_ranges(tri, alive, camera, settings)
+    total = int(jnp.sum(count))
+    max_pairs = settings.max_tile_pairs or 1 << max(int(total - 1).bit_length(), 4)
+    _, per_tile = _bin_stats(verts, faces, camera, settings, max_pairs)
+    per_tile = settings.max_faces_per_tile or _round_up(int(per_tile), 8)
+    return RasterSettings(sigma=settings.sigma, gamma=settings.gamma, eps=settings.eps,
+                          hard=settings.hard, faces_per_pixel=settings.faces_per_pixel,
+                          tile_size=settings.tile_size, max_faces_per_tile=per_tile,
+                          max_tile_pairs=max_pairs)
+
+
+# ----------------------------------------------------------------------------------------
+# Rasterization
+# ----------------------------------------------------------------------------------------
+
+def _pixel_centres(camera: Camera, settings: RasterSettings, dtype) -> Array:
+    """(ny, nx, T, T, 2) pixel centres grouped by tile (image padded to whole tiles)."""
+    T = settings.tile_size
+    nx, ny = _grid_tiles(camera, settings)
+    j = jnp.arange(nx * T, dtype=dtype) + 0.5
+    i = jnp.arange(ny * T, dtype=dtype) + 0.5
+    jj, ii = jnp.meshgrid(j, i, indexing="xy")
+    p = jnp.stack([jj, ii], -1).reshape(ny, T, nx, T, 2).transpose(0, 2, 1, 3, 4)
+    return p
+
+
+def _aggregate(dist, depth, valid, camera: Camera, settings: RasterSettings):
+    """SoftRas weights (..., K) and background weight (...) -- reference section 5."""
+    if settings.hard:
+        # Slot 0 holds the nearest covering face (candidates are depth-sorted).
+        first = jnp.arange(valid.shape[-1]) == 0
+        w = jnp.where(first & valid, 1.0, 0.0).astype(depth.dtype)
+        bg = 1.0 - jnp.sum(w, -1)
+        return w, bg
+    z = (camera.far - depth) / (camera.far - camera.near)
+    z = jnp.where(valid, z, -jnp.inf)
+    z_max = jax.lax.stop_gradient(jnp.maximum(jnp.max(z, -1), settings.eps))
+    cov = jax.nn.sigmoid(dist / settings.sigma)
+    e = jnp.where(valid, cov * jnp.exp((jnp.where(valid, z, 0.0) - z_max[..., None])
+                                       / settings.gamma), 0.0)
+    e_bg = jnp.exp((settings.eps - z_max) / settings.gamma)
+    denom = jnp.sum(e, -1) + e_bg
+    return e / denom[..., None], e_bg / denom
+
+
+@eqx.filter_jit
+def _rasterize(verts, faces, camera: Camera, settings: RasterSettings) -> Fragments:
+    T, K, C = settings.tile_size, settings.faces_per_pixel, settings.max_faces_per_tile
+    nx, ny = _grid_tiles(camera, settings)
+    ndc_scale = 2.0 / min(camera.width, camera.height)
+    dtype = verts.dtype
+    tri, tri_depth, alive = _face_screen(verts, faces, camera)
+
+    # --- steps 2-3: discrete choice of candidate faces (no gradient) ---
+    tri_ng, depth_ng = jax.lax.stop_gradient(tri), jax.lax.stop_gradient(tri_depth)
+    tile_s, face_s, total, n_tiles = _pairs(tri_ng, depth_ng, alive, camera, settings,
+                                            settings.max_tile_pairs)
+    tile_ids = jnp.arange(n_tiles, dtype=tile_s.dtype)
+    t_start = jnp.searchsorted(tile_s, tile_ids, side="left")
+    t_end = jnp.searchsorted(tile_s, tile_ids, side="right")
+    slot = t_start[:, None] + jnp.arange(C)
+    cand_ok = slot < t_end[:, None]
+    cand = jnp.where(cand_ok, face_s[jnp.clip(slot, 0, face_s.shape[0] - 1)], -1)
+    overflow = (jnp.sum(jnp.maximum(t_end - t_start - C, 0))
+                + jnp.maximum(total - settings.max_tile_pairs, 0)).astype(jnp.int32)
+    cand = cand.reshape(ny, nx, 1, 1, C)
+    cand_ok = cand_ok.reshape(ny, nx, 1, 1, C)
+    pix = _pixel_centres(camera, settings, dtype)  # (ny, nx, T, T, 2)
+    safe_cand = jnp.maximum(cand, 0)
+    _, dist_c, depth_c, inside_c = pixel_face_geometry(
+        pix[..., None, :], tri_ng[safe_cand], depth_ng[safe_cand], ndc_scale)
+    if settings.hard:
+        ok = cand_ok & inside_c
+    else:
+        ok = cand_ok & (dist_c > -_CUTOFF * settings.sigma)
+    ok = ok & (depth_c > camera.near) & (depth_c < camera.far)
+    key = jnp.where(ok, depth_c, jnp.inf)
+    k_eff = min(K, C)
+    neg, idx = jax.lax.top_k(-key, k_eff)  # nearest first
+    chosen_ok = jnp.isfinite(neg)
+    chosen = jnp.where(chosen_ok, jnp.take_along_axis(
+        jnp.broadcast_to(safe_cand, key.shape), idx, -1), -1)
+
+    # --- step 4: differentiable geometry and aggregation for the kept faces ---
+    safe = jnp.maximum(chosen, 0)
+    bary, dist, depth, _ = pixel_face_geometry(pix[..., None, :], tri[safe], tri_depth[safe],
+                                               ndc_scale)
+    w, bg = _aggregate(dist, depth, chosen_ok, camera, settings)
+
+    def to_image(x):  # (ny, nx, T, T, ...) -> (H, W, ...)
+        x = jnp.moveaxis(x, 2, 1).reshape((ny * T, nx * T) + x.shape[4:])
+        return x[: camera.height, : camera.width]
+
+    if k_eff < K:  # pad to the requested K so that shapes do not depend on capacity
+        pad = K - k_eff
+
+        def padk(x, value):
+            cfg = [(0, 0)] * x.ndim
+            cfg[4] = (0, pad)
+            return jnp.pad(x, cfg, constant_values=value)
+
+        chosen, w = padk(chosen, -1), padk(w, 0.0)
+        depth, dist = padk(depth, jnp.inf), padk(dist, -jnp.inf)
+        bary = padk(bary, 0.0)
+    bary = jnp.where((chosen >= 0)[..., None], bary, 0.0)
+    return Fragments(pix_to_face=to_image(chosen).astype(jnp.int32), bary=to_image(bary),
+                     weights=to_image(w), background=to_image(bg),
+                     zbuf=to_image(jnp.where(chosen >= 0, depth, jnp.inf)),
+                     dists=to_image(jnp.where(chosen >= 0, dist, -jnp.inf)), overflow=overflow)
+
+
+def rasterize(verts: Float[Array, "V 3"], faces: Int[Array, "F 3"], camera: Camera,
+              settings: RasterSettings | None = None) -> Fragments:
+    """Rasterize a triangle mesh; see the module docstring.
+
+    Arguments:
+        verts: (V, 3) world-space vertex positions (float32 or float64).
+        faces: (F, 3) int vertex indices.
+        camera: the :class:`Camera`.
+        settings: :class:`RasterSettings`; capacities left ``None`` are planned from the
+            geometry (outside jit only).
+
+    Returns:
+        :class:`Fragments` for an (H, W) = (camera.height, camera.width) image. Outside jit a
+        :class:`RasterOverflowWarning` is issued when the bin capacity dropped faces.
+    """
+    verts = jnp.asarray(verts)
+    if not jnp.issubdtype(verts.dtype, jnp.floating):
+        verts = verts.astype(jnp.result_type(float))
+    faces = jnp.asarray(faces, jnp.int32)
+    if verts.ndim != 2 or verts.shape[1] != 3:
+        raise ValueError(f"rasterize: verts must have shape (V, 3), got {verts.shape}")
+    if faces.ndim != 2 or faces.shape[1] != 3 or faces.shape[0] == 0:
+        raise ValueError(f"rasterize: faces must have shape (F, 3) with F >= 1, got "
+                         f"{faces.shape}")
+    settings = plan_raster(verts, faces, camera, settings)
+    frags = _rasterize(verts, faces, camera, settings)
+    if not isinstance(frags.overflow, jax.core.Tracer):
+        n = int(frags.overflow)
+        if n > 0:
+            warnings.warn(
+                f"rasterize: {n} (tile, face) pairs exceeded the bin capacity "
+                f"(max_faces_per_tile={settings.max_faces_per_tile}, max_tile_pairs="
+                f"{settings.max_tile_pairs}) and were not rasterized; raise the capacities or "
+                "let plan_raster size them", RasterOverflowWarning, stacklevel=2)
+    return frags
+
