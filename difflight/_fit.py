@@ -1,0 +1,509 @@
+"""Fit light parameters to one or several target images (optimistix least squares).
+
+The residuals are ``gain * render(lights) - target`` in linear radiance over the fitted
+pixels, with the fragments of each target's scene computed once (geometry and camera are
+fixed), so one residual evaluation is per-vertex lighting plus a gather. The free parameters
+are mapped through smooth bounded transforms (:mod:`difflight._params`). The whole solve (every
+iteration, its loss history and the stopping test) runs inside one ``jit``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import math
+import os
+import sys
+import time
+from collections.abc import Sequence
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import optimistix as optx
+
+from ._diagnostics import identifiability, image_metrics
+from ._io import ImageError, read_image_with_info
+from ._lighting import MODELS
+from ._lights import SpotLight
+from ._params import ParamLayout, parse_free
+from ._renderer import rasterize_scene, render
+from ._scene import Scene
+from ._shading import SHADINGS
+
+__all__ = ["fit", "FitResult", "FitStatus", "SOLVERS", "Target", "prepare_targets"]
+
+SOLVERS: tuple[str, ...] = ("lm", "gn", "dogleg", "bfgs", "adam")
+
+
+class FitStatus(enum.Enum):
+    """How a fit ended; ``message`` tells the user what to do next."""
+
+    CONVERGED = "converged"
+    MAX_STEPS = "max_steps"
+    NONFINITE = "nonfinite"
+    DIVERGED = "diverged"
+    INTERRUPTED = "interrupted"
+
+    @property
+    def message(self) -> str:
+        return {
+            "converged": "the solver met its tolerance",
+            "max_steps": "the solver stopped at max_steps before meeting its tolerance; raise "
+                         "--max-steps, start closer (edit the scene's first guess) or free fewer "
+                         "parameters",
+            "nonfinite": "the solve produced a non-finite loss or parameter; check the target "
+                         "for NaN/inf and start from a first guess that lights the wall",
+            "diverged": "the solver failed to reduce the loss (it diverged or stalled); try "
+                        "--solver lm, a better first guess or fewer free parameters",
+            "interrupted": "interrupted by the user; the result is the best point so far",
+        }[self.value]
+
+
+@dataclasses.dataclass(frozen=True)
+class Target:
+    """One target image prepared for fitting: linear (H, W, 3), a (H, W) mask of fitted
+    pixels, and where it came from."""
+
+    image: np.ndarray
+    mask: np.ndarray
+    scene: Scene
+    source: str
+    clipped: int
+
+
+@dataclasses.dataclass
+class FitResult:
+    """Everything a fit reports. ``lights`` are the fitted lights (radians); ``std`` the
+    standard deviations keyed like the JSON result (degrees for angles, ``None`` where the
+    data cannot determine the parameter); ``identifiability`` rank, condition number and the
+    undetermined combinations; ``metrics`` image errors of the fit; ``images`` the fitted
+    renders (one per target)."""
+
+    model: str
+    status: FitStatus
+    message: str
+    iterations: int
+    loss_history: list[float]
+    time_s: dict[str, float]
+    lights: list
+    gain: float
+    std: list[dict]
+    identifiability: dict
+    correlation: dict
+    metrics: dict
+    n_residuals: int
+    rss: float
+    solver: str
+    free: tuple[tuple[str, ...], ...]
+    gauges: tuple[str, ...]
+    images: list[np.ndarray] = dataclasses.field(repr=False)
+    targets: list[Target] = dataclasses.field(repr=False)
+
+    @property
+    def converged(self) -> bool:
+        return self.status is FitStatus.CONVERGED
+
+
+# ------------------------------------------------------------------------------------------
+# Targets and masks
+# ------------------------------------------------------------------------------------------
+
+def _clip_level(info) -> float | None:
+    return getattr(info, "clip_level", None)
+
+
+def prepare_targets(targets, scenes, mask="auto") -> list[Target]:
+    """Read (if paths) and check targets, pair them with scenes and build the masks.
+
+    ``mask="auto"`` keeps pixels the geometry covers and drops clipped pixels (any channel at
+    the file's clip level: 8/16-bit images); ``"none"`` keeps every pixel; a path or an (H, W)
+    array is a user mask (non-zero = fit) combined with the geometry coverage.
+    """
+    if isinstance(targets, (str, os.PathLike, np.ndarray, jax.Array)):
+        targets = [targets]
+    targets = list(targets)
+    if isinstance(scenes, Scene):
+        scenes = [scenes] * len(targets)
+    scenes = list(scenes)
+    if len(scenes) != len(targets):
+        raise ValueError(f"got {len(targets)} targets but {len(scenes)} scenes")
+    out = []
+    for t, scene in zip(targets, scenes):
+        if isinstance(t, (str, os.PathLike)):
+            image, info = read_image_with_info(t)
+            clip = _clip_level(info)
+            source = os.fspath(t)
+        else:
+            image, clip, source = np.asarray(t, np.float32), None, "<array>"
+            if image.ndim != 3 or image.shape[-1] != 3:
+                raise ValueError(f"target array must be (H, W, 3), got {image.shape}")
+            if not np.all(np.isfinite(image)):
+                raise ValueError("target array has NaN or infinite pixels")
+        h, w = scene.camera.height, scene.camera.width
+        if image.shape[:2] != (h, w):
+            raise ValueError(f"{source}: image is {image.shape[1]}x{image.shape[0]} but the "
+                             f"scene's camera is {w}x{h}")
+        frags = rasterize_scene(scene)
+        covered = np.asarray(frags.background) < 0.5
+        clipped = np.zeros((h, w), bool)
+        if clip is not None:
+            clipped = np.any(image >= clip - 1e-6, axis=-1)
+        if isinstance(mask, str) and mask == "auto":
+            m = covered & ~clipped
+        elif isinstance(mask, str) and mask == "none":
+            m = np.ones((h, w), bool)
+        else:
+            if isinstance(mask, (str, os.PathLike)):
+                user = read_image_with_info(mask)[0].max(-1) > 0
+                mname = os.fspath(mask)
+            else:
+                user = np.asarray(mask) > 0
+                mname = "mask"
+            if user.shape != (h, w):
+                raise ValueError(f"{mname}: mask is {user.shape[1]}x{user.shape[0]} but the "
+                                 f"camera is {w}x{h}")
+            m = user & covered
+        if not m.any():
+            why = "every covered pixel is clipped" if clipped.any() else \
+                "no pixel of the image is covered by the scene's geometry"
+            raise ValueError(f"{source}: nothing to fit: {why}")
+        if float(image[m].max()) <= 1e-6:
+            raise ValueError(f"{source}: the image is black where the scene has geometry; "
+                             "there is no light to fit")
+        if float(np.ptp(image[m])) <= 1e-6:
+            raise ValueError(f"{source}: the image is constant over the fitted pixels; it "
+                             "holds no information about the light's shape")
+        out.append(Target(image=image.astype(np.float32), mask=m, scene=scene, source=source,
+                          clipped=int((clipped & covered).sum())))
+    return out
+
+
+# ------------------------------------------------------------------------------------------
+# The problem and the jitted solve
+# ------------------------------------------------------------------------------------------
+
+class _Problem(eqx.Module):
+    scenes: tuple[Scene, ...]
+    fragments: tuple
+    targets: tuple[jax.Array, ...]
+    masks: tuple[jax.Array, ...]
+    base: tuple
+    layout: ParamLayout = eqx.field(static=True)
+    model: str = eqx.field(static=True)
+    shading: str = eqx.field(static=True)
+    saturate: bool = eqx.field(static=True)
+
+    def renders(self, u):
+        lights, gain = self.layout.lights(u, self.base)
+        return [gain * render(s, lights, fragments=f, model=self.model, shading=self.shading,
+                              saturate=self.saturate)
+                for s, f in zip(self.scenes, self.fragments)]
+
+    def residuals(self, u, args=None):
+        imgs = self.renders(u)
+        r = [((img - t) * m[..., None]).reshape(-1)
+             for img, t, m in zip(imgs, self.targets, self.masks)]
+        return jnp.concatenate(r)
+
+
+def _make_solver(name: str, rtol: float, atol: float):
+    if name == "lm":
+        return optx.LevenbergMarquardt(rtol=rtol, atol=atol)
+    if name == "gn":
+        return optx.GaussNewton(rtol=rtol, atol=atol)
+    if name == "dogleg":
+        return optx.Dogleg(rtol=rtol, atol=atol)
+    if name == "bfgs":
+        return optx.BFGS(rtol=rtol, atol=atol)
+    raise ValueError(f"unknown solver {name!r}; expected one of {', '.join(SOLVERS)}")
+
+
+def _progress(step, loss):
+    print(f"  iter {int(step):4d}  loss {float(loss):.6e}", file=sys.stderr, flush=True)
+
+
+@eqx.filter_jit
+def _solve(problem: _Problem, u0, solver_name: str, max_steps: int, rtol: float, atol: float,
+           lr: float, verbose: bool):
+    """Run the solver to completion in one jit: (u, steps, stopped, history, nonfinite)."""
+    history = jnp.full((max_steps + 1,), jnp.nan, u0.dtype)
+
+    def loss_of(u):
+        r = problem.residuals(u)
+        return 0.5 * jnp.sum(r * r)
+
+    history = history.at[0].set(loss_of(u0))
+    if verbose:
+        jax.debug.callback(_progress, 0, history[0])
+
+    if solver_name == "adam":
+        opt = optax.adam(lr)
+        vg = jax.value_and_grad(loss_of)
+
+        def cond(c):
+            step, _, _, done, _, _ = c
+            return (~done) & (step < max_steps)
+
+        def body(c):
+            step, u, state, _, hist, best = c
+            loss, g = vg(u)
+            upd, state = opt.update(g, state, u)
+            u_new = optax.apply_updates(u, upd)
+            new_loss = loss_of(u_new)
+            hist = hist.at[step + 1].set(new_loss)
+            prev = hist[jnp.maximum(step - 9, 0)]
+            done = (step >= 10) & (jnp.abs(prev - new_loss) <= rtol * jnp.abs(prev) + atol)
+            if verbose:
+                jax.debug.callback(_progress, step + 1, new_loss)
+            return step + 1, u_new, state, done, hist, best
+
+        init = (jnp.asarray(0), u0, opt.init(u0), jnp.asarray(False), history, u0)
+        steps, u, _, done, history, _ = jax.lax.while_loop(cond, body, init)
+        return u, steps, done, history
+
+    solver = _make_solver(solver_name, rtol, atol)
+    options: dict = {}
+    tags = frozenset()
+    if solver_name == "bfgs":
+        fn = lambda u, a: (loss_of(u), None)  # noqa: E731
+    else:
+        fn = lambda u, a: (problem.residuals(u), None)  # noqa: E731
+    f_struct, aux_struct = jax.eval_shape(fn, u0, None)
+    state = solver.init(fn, u0, None, options, f_struct, aux_struct, tags)
+    done0, _ = solver.terminate(fn, u0, None, options, state, tags)
+
+    def cond(c):
+        step, _, _, done, _ = c
+        return (~done) & (step < max_steps)
+
+    def body(c):
+        step, u, state, _, hist = c
+        u, state, _ = solver.step(fn, u, None, options, state, tags)
+        done, result = solver.terminate(fn, u, None, options, state, tags)
+        loss = loss_of(u)
+        hist = hist.at[step + 1].set(loss)
+        if verbose:
+            jax.debug.callback(_progress, step + 1, loss)
+        done = done | ~jnp.isfinite(loss)
+        return step + 1, u, state, done, hist
+
+    init = (jnp.asarray(0), u0, state, jnp.asarray(done0), history)
+    steps, u, _, done, history = jax.lax.while_loop(cond, body, init)
+    return u, steps, done, history
+
+
+# ------------------------------------------------------------------------------------------
+# Public entry point
+# ------------------------------------------------------------------------------------------
+
+def _json_light(light) -> dict:
+    d: dict = {"type": {"SpotLight": "spot", "PointLight": "point",
+                        "DirectionalLight": "directional"}[type(light).__name__]}
+    for k in ("position", "direction", "diffuse", "ambient"):
+        if hasattr(light, k):
+            d[k] = [float(x) for x in np.asarray(getattr(light, k))]
+    if isinstance(light, SpotLight):
+        d["theta_deg"] = math.degrees(float(light.theta))
+        d["phi_deg"] = math.degrees(float(light.phi))
+        d["falloff"] = float(light.falloff)
+    if hasattr(light, "attenuation"):
+        d["attenuation"] = [float(x) for x in np.asarray(light.attenuation)]
+        r = float(light.range)
+        d["range"] = None if math.isinf(r) else r
+    return d
+
+
+def fit(targets, scene, *, model: str = "d3d9",
+        free: str | Sequence[str] | Sequence[Sequence[str]] = ("theta", "phi", "falloff",
+                                                               "attenuation"),
+        solver: str = "lm", shading: str | None = None, mask="auto", max_steps: int = 100,
+        rtol: float = 1e-6, atol: float = 1e-9, exposure: bool = False,
+        lights: Sequence | None = None, multistart: int = 1, learning_rate: float = 0.05,
+        saturate: bool | None = None, verbose: bool = False, seed: int = 0) -> FitResult:
+    """Fit the free parameters of the scene's lights to ``targets``.
+
+    Arguments:
+        targets: an image path (EXR, PNG, JPEG), an (H, W, 3) linear array, or a list of them
+            (several images of the same light, fitted jointly).
+        scene: a :class:`Scene` (or one per target); its lights are the first guess.
+        model: ``"d3d9"``, ``"paper"``, ``"opengl"`` or ``"gltf"``.
+        free: names among ``theta, phi, falloff, attenuation, diffuse, position, direction``
+            (a comma-separated string or a sequence), or one such sequence per light.
+        solver: ``"lm"`` (optimistix LevenbergMarquardt), ``"gn"`` (GaussNewton),
+            ``"dogleg"``, ``"bfgs"`` or ``"adam"`` (optax, a baseline).
+        shading: ``"vertex"`` or ``"pixel"`` (default: the scene's).
+        mask: ``"auto"``, ``"none"``, a mask image path or an (H, W) array.
+        exposure: also fit an exposure gain (a nuisance parameter; fixes intensity gauges).
+        lights: first guess replacing the scene's lights.
+        multistart: number of starts (the first guess plus perturbed cone angles); the best
+            final loss wins.
+        verbose: print iteration and loss on stderr while solving.
+
+    Returns:
+        A :class:`FitResult`. The solve never raises for a failed convergence: look at
+        ``status`` and ``message``.
+    """
+    if model not in MODELS:
+        raise ValueError(f"unknown model {model!r}; expected one of {', '.join(MODELS)}")
+    if solver not in SOLVERS:
+        raise ValueError(f"unknown solver {solver!r}; expected one of {', '.join(SOLVERS)}")
+    if int(max_steps) < 1:
+        raise ValueError("max_steps must be >= 1")
+    t_start = time.perf_counter()
+    prepared = prepare_targets(targets, scene, mask)
+    first_scene = prepared[0].scene
+    shading = first_scene.shading if shading is None else shading
+    if shading not in SHADINGS:
+        raise ValueError(f"unknown shading {shading!r}; expected 'vertex' or 'pixel'")
+    base = list(first_scene.lights if lights is None else lights)
+    if not base:
+        raise ValueError("the scene has no [[lights]]: give a first guess of the light to fit")
+    if isinstance(free, str) or (free and isinstance(free[0], str)):
+        free_per = [parse_free(free)] * len(base)
+    else:
+        free_per = [parse_free(f) for f in free]
+        if len(free_per) != len(base):
+            raise ValueError(f"free lists {len(free_per)} lights but there are {len(base)}")
+    layout = ParamLayout.build(base, free_per, exposure)
+    saturate = first_scene.saturate if saturate is None else saturate
+    problem = _Problem(
+        scenes=tuple(t.scene for t in prepared),
+        fragments=tuple(rasterize_scene(t.scene) for t in prepared),
+        targets=tuple(jnp.asarray(t.image) for t in prepared),
+        masks=tuple(jnp.asarray(t.mask, jnp.float32) for t in prepared),
+        base=tuple(base), layout=layout, model=model, shading=shading,
+        saturate=bool(saturate))
+    u0 = layout.initial(base)
+    first = problem.renders(u0)
+    if all(float(jnp.max(img * jnp.asarray(t.mask)[..., None])) <= 1e-6
+           for img, t in zip(first, prepared)):
+        raise ValueError("the first-guess light lights none of the fitted pixels (the camera "
+                         "cannot see it): point it at the geometry or move it in front")
+
+    starts = [u0]
+    rng = np.random.default_rng(seed)
+    for _ in range(max(multistart, 1) - 1):
+        starts.append(u0 + jnp.asarray(rng.normal(0.0, 0.5, u0.shape), u0.dtype))
+
+    args = (solver, int(max_steps), float(rtol), float(atol), float(learning_rate),
+            bool(verbose))
+    t0 = time.perf_counter()
+    compiled = _solve.lower(problem, u0, *args).compile() if hasattr(_solve, "lower") else None
+    t_compile = time.perf_counter() - t0
+    best = None
+    t0 = time.perf_counter()
+    status = FitStatus.CONVERGED
+    try:
+        for us in starts:
+            out = compiled(problem, us, *args) if compiled is not None else _solve(
+                problem, us, *args)
+            u, steps, done, hist = jax.block_until_ready(out)
+            final = float(hist[int(steps)])
+            if best is None or (math.isfinite(final) and final < best[4]) or not math.isfinite(
+                    best[4]):
+                best = (u, int(steps), bool(done), np.asarray(hist), final)
+    except KeyboardInterrupt:
+        if best is None:
+            raise
+        status = FitStatus.INTERRUPTED
+    t_solve = time.perf_counter() - t0
+    u, steps, done, hist, final = best
+    history = [float(x) for x in hist[: steps + 1]]
+    if status is not FitStatus.INTERRUPTED:
+        if not (math.isfinite(final) and bool(jnp.all(jnp.isfinite(u)))):
+            status = FitStatus.NONFINITE
+        elif final > history[0] * (1 + 1e-6):
+            status = FitStatus.DIVERGED
+        elif not done:
+            status = FitStatus.MAX_STEPS
+    result = _finish(problem, prepared, layout, u, status, steps, history, solver, model,
+                     free_per)
+    result.time_s = {"compile": t_compile, "solve": t_solve,
+                     "total": time.perf_counter() - t_start}
+    return result
+
+
+def _finish(problem, prepared, layout, u, status, steps, history, solver, model, free_per
+            ) -> FitResult:
+    """Diagnostics at the solution (eager: Jacobians, SVD, metrics)."""
+    lights, gain = layout.lights(u, problem.base)
+    finite = bool(jnp.all(jnp.isfinite(u)))
+    images = [np.asarray(x) for x in problem.renders(u)] if finite else [
+        np.full_like(t.image, np.nan) for t in prepared]
+    masks = [t.mask for t in prepared]
+    keep = np.concatenate([np.repeat(m.reshape(-1), 3) for m in masks])
+    nat_keys = layout.natural_names()
+    nat_names = [f"light{i}.{k}" + ("" if c is None else f"[{c}]") if i >= 0 else k
+                 for i, k, c in nat_keys]
+    std_lists: list[dict] = [{} for _ in problem.base]
+    if finite:
+        r = np.asarray(problem.residuals(u))[keep]
+        J = np.asarray(jax.jacfwd(problem.residuals)(u))[keep]
+        G = np.asarray(jax.jacfwd(lambda v: layout.natural(v, problem.base))(u))
+        rtol = 1e-4 if u.dtype == jnp.float32 else 1e-8
+        ident = identifiability(J, G, r, layout.u_names(), nat_names, model, rtol)
+    else:
+        n = int(keep.sum())
+        ident = {"rank": 0, "n_free": layout.size, "condition_number": math.inf,
+                 "singular_values": [], "unidentified": ["the solve did not finish finite"],
+                 "undetermined": list(range(len(nat_names))),
+                 "std": np.full(len(nat_names), np.nan), "correlation":
+                     np.full((len(nat_names),) * 2, np.nan), "rss": math.inf, "n": n,
+                 "noise_sigma": math.nan}
+    for j, (i, k, c) in enumerate(nat_keys):
+        val = None if j in ident["undetermined"] or not finite else float(ident["std"][j])
+        target = std_lists[i] if i >= 0 else std_lists[0]
+        if c is None:
+            target[k] = val
+        else:
+            target.setdefault(k, [None, None, None])[c] = val
+    if status is FitStatus.CONVERGED and not finite:
+        status = FitStatus.NONFINITE
+    metrics = {}
+    if finite:
+        per = [image_metrics(img, t.image, t.mask) for img, t in zip(images, prepared)]
+        metrics = {k: float(np.mean([p[k] for p in per])) for k in per[0]}
+        if len(per) > 1:
+            metrics["per_target"] = per
+    corr = {"names": nat_names,
+            "matrix": [[None if not np.isfinite(x) else float(x) for x in row]
+                       for row in np.asarray(ident["correlation"])]}
+    message = status.message
+    if ident.get("unidentified"):
+        message += "; undetermined: " + "; ".join(ident["unidentified"])
+    return FitResult(
+        model=model, status=status, message=message, iterations=int(steps),
+        loss_history=history, time_s={}, lights=lights, gain=float(gain),
+        std=std_lists, identifiability={k: ident[k] for k in (
+            "rank", "n_free", "condition_number", "unidentified", "singular_values",
+            "noise_sigma")} | {"undetermined": [nat_names[j] for j in ident["undetermined"]],
+                               "gauges": list(layout.gauges)},
+        correlation=corr, metrics=metrics, n_residuals=int(ident["n"]), rss=float(ident["rss"]),
+        solver=solver, free=tuple(free_per), gauges=layout.gauges, images=images,
+        targets=prepared)
+
+
+def result_to_json(result: FitResult) -> dict:
+    """The JSON-ready dictionary of a result (angles in degrees)."""
+    return {
+        "model": result.model, "status": result.status.value, "message": result.message,
+        "iterations": result.iterations, "solver": result.solver,
+        "time_s": {k: round(v, 4) for k, v in result.time_s.items()},
+        "lights": [_json_light(lt) for lt in result.lights],
+        "std": result.std,
+        "exposure_gain": result.gain,
+        "identifiability": result.identifiability,
+        "correlation": result.correlation,
+        "metrics": result.metrics,
+        "loss_history": result.loss_history,
+        "free": [list(f) for f in result.free],
+        "targets": [t.source for t in result.targets],
+        "fitted_pixels": [int(t.mask.sum()) for t in result.targets],
+        "clipped_pixels": [t.clipped for t in result.targets],
+    }
+
+
+ImageError  # re-exported for callers catching fit input errors

@@ -1,0 +1,244 @@
+"""Free light parameters <-> an unconstrained vector, through smooth bounded transforms.
+
+Every point of the unconstrained space maps to a valid light, so no solver step can leave the
+domain:
+
+* ``phi = pi * sigmoid(u)`` and ``theta = phi * sigmoid(v)``: ``0 < theta < phi < pi`` (when only
+  one of the two is free the other bounds it);
+* ``falloff = exp(u)`` (> 0);
+* ``attenuation = exp(u)`` per term (>= 0, never all zero). When the light's ``diffuse`` (or the
+  exposure gain) is free too, intensity and attenuation share one scale: the gauge is fixed by
+  keeping ``a0 + a1 + a2`` at its initial value, ``attenuation = S * softmax([0, u1, u2])``;
+* ``diffuse = exp(u)`` per channel; with the exposure gain free its gauge is fixed the same way
+  (the geometric mean of the channels is kept);
+* ``position`` is free as is; ``direction = normalize(d0 + u1 e1 + u2 e2)`` with ``e1, e2`` an
+  orthonormal basis of the plane perpendicular to the first guess ``d0`` (two degrees of freedom,
+  no gauge).
+
+Natural parameters are what users read: angles in degrees, colours, coefficients.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._lights import SpotLight
+
+__all__ = ["FREE_NAMES", "ParamLayout", "parse_free"]
+
+FREE_NAMES: tuple[str, ...] = ("theta", "phi", "falloff", "attenuation", "diffuse", "position",
+                               "direction")
+_NEEDS_SPOT = {"theta", "phi", "falloff", "direction"}
+_EDGE = 1e-4  # keeps sigmoid arguments of the first guess finite at a closed bound
+
+
+def parse_free(free: str | Sequence[str]) -> tuple[str, ...]:
+    """Validate parameter names (a comma-separated string or a sequence)."""
+    names = [n.strip() for n in (free.split(",") if isinstance(free, str) else free)]
+    names = [n for n in names if n]
+    for n in names:
+        if n not in FREE_NAMES:
+            raise ValueError(f"unknown parameter name {n!r}; expected some of "
+                             f"{', '.join(FREE_NAMES)}")
+    if not names:
+        raise ValueError("no free parameters given")
+    return tuple(dict.fromkeys(names))
+
+
+def _logit(p: float) -> float:
+    p = min(max(p, _EDGE), 1 - _EDGE)
+    return math.log(p / (1 - p))
+
+
+def _basis(d0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    d0 = d0 / np.linalg.norm(d0)
+    helper = np.array([1.0, 0.0, 0.0]) if abs(d0[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    e1 = np.cross(d0, helper)
+    e1 /= np.linalg.norm(e1)
+    return e1, np.cross(d0, e1)
+
+
+@dataclasses.dataclass(frozen=True)
+class _Block:
+    light: int
+    name: str
+    start: int
+    size: int
+
+
+@dataclasses.dataclass(frozen=True)
+class ParamLayout:
+    """How the unconstrained vector ``u`` maps onto the free parameters of ``lights``."""
+
+    blocks: tuple[_Block, ...]
+    free: tuple[tuple[str, ...], ...]  # per light
+    gauges: tuple[str, ...]
+    exposure: bool
+    size: int
+
+    @classmethod
+    def build(cls, lights: Sequence, free: Sequence[Sequence[str]], exposure: bool = False
+              ) -> ParamLayout:
+        blocks, gauges, start = [], [], 0
+        for i, (light, names) in enumerate(zip(lights, free)):
+            if not isinstance(light, SpotLight) and _NEEDS_SPOT & set(names):
+                bad = sorted(_NEEDS_SPOT & set(names))
+                raise ValueError(f"light {i} is a {type(light).__name__}: it has no "
+                                 f"{', '.join(bad)} to fit")
+            for name in FREE_NAMES:
+                if name not in names:
+                    continue
+                size = {"attenuation": 3, "diffuse": 3, "position": 3, "direction": 2}.get(
+                    name, 1)
+                if name == "attenuation" and ("diffuse" in names or exposure):
+                    size = 2
+                    gauges.append(f"light {i}: a0 + a1 + a2 kept at its first guess "
+                                  f"({float(np.sum(light.attenuation)):.4g}); the light's "
+                                  "intensity carries the brightness scale")
+                if name == "diffuse" and exposure:
+                    size = 2
+                    gauges.append(f"light {i}: geometric mean of diffuse kept at its first "
+                                  "guess; the exposure gain carries the brightness scale")
+                blocks.append(_Block(i, name, start, size))
+                start += size
+        if exposure:
+            blocks.append(_Block(-1, "gain", start, 1))
+            start += 1
+        return cls(tuple(blocks), tuple(tuple(n) for n in free), tuple(gauges), exposure, start)
+
+    # -- forward map ---------------------------------------------------------------------
+    def initial(self, lights: Sequence) -> jnp.ndarray:
+        """Unconstrained vector of the first guess."""
+        u = np.zeros(self.size)
+        for b in self.blocks:
+            if b.light < 0:
+                continue
+            lt = lights[b.light]
+            names = self.free[b.light]
+            if b.name == "phi":
+                u[b.start] = _logit(float(lt.phi) / math.pi if "theta" in names else
+                                    (float(lt.phi) - float(lt.theta)) / (math.pi - float(lt.theta)))
+            elif b.name == "theta":
+                u[b.start] = _logit(float(lt.theta) / max(float(lt.phi), 1e-9))
+            elif b.name == "falloff":
+                u[b.start] = math.log(max(float(lt.falloff), 1e-3))
+            elif b.name in ("attenuation", "diffuse"):
+                vals = np.maximum(np.asarray(getattr(lt, b.name), np.float64), 1e-3)
+                logs = np.log(vals)
+                if b.size == 2 and b.name == "attenuation":
+                    u[b.start:b.start + 2] = logs[1:] - logs[0]
+                elif b.size == 2:
+                    u[b.start:b.start + 2] = logs[:2] - logs.mean()
+                else:
+                    u[b.start:b.start + 3] = logs
+            elif b.name == "position":
+                u[b.start:b.start + 3] = np.asarray(lt.position)
+            # direction: u = 0 is the first guess
+        return jnp.asarray(u, dtype=jnp.result_type(float))
+
+    def lights(self, u: jnp.ndarray, base: Sequence) -> tuple[list, jnp.ndarray]:
+        """(lights with the free parameters replaced, exposure gain)."""
+        out = list(base)
+        gain = jnp.asarray(1.0, u.dtype)
+        for i, light in enumerate(base):
+            vals = {}
+            names = self.free[i]
+            mine = {b.name: u[b.start:b.start + b.size] for b in self.blocks if b.light == i}
+            if "phi" in mine:
+                if "theta" in names:
+                    vals["phi"] = math.pi * jax.nn.sigmoid(mine["phi"][0])
+                else:
+                    vals["phi"] = light.theta + (math.pi - light.theta) * jax.nn.sigmoid(
+                        mine["phi"][0])
+            if "theta" in mine:
+                phi = vals.get("phi", light.phi)
+                vals["theta"] = phi * jax.nn.sigmoid(mine["theta"][0])
+            if "falloff" in mine:
+                vals["falloff"] = jnp.exp(mine["falloff"][0])
+            if "attenuation" in mine:
+                m = mine["attenuation"]
+                if m.shape[0] == 2:
+                    total = jnp.sum(light.attenuation)
+                    vals["attenuation"] = total * jax.nn.softmax(jnp.concatenate(
+                        [jnp.zeros(1, u.dtype), m]))
+                else:
+                    vals["attenuation"] = jnp.exp(m)
+            if "diffuse" in mine:
+                m = mine["diffuse"]
+                if m.shape[0] == 2:
+                    logs = jnp.log(jnp.maximum(light.diffuse, 1e-3))
+                    m = jnp.concatenate([m, -jnp.sum(m, keepdims=True)]) + jnp.mean(logs)
+                vals["diffuse"] = jnp.exp(m)
+            if "position" in mine:
+                vals["position"] = mine["position"]
+            if "direction" in mine:
+                d0 = np.asarray(light.direction, np.float64)
+                e1, e2 = _basis(d0)
+                m = mine["direction"]
+                d = d0 / np.linalg.norm(d0) + m[0] * e1 + m[1] * e2
+                vals["direction"] = d / jnp.linalg.norm(d)
+            if vals:
+                out[i] = _replace(light, vals)
+        for b in self.blocks:
+            if b.name == "gain":
+                gain = jnp.exp(u[b.start])
+        return out, gain
+
+    # -- names ---------------------------------------------------------------------------
+    def u_names(self) -> list[str]:
+        """One name per unconstrained coordinate (for identifiability reports)."""
+        names = []
+        for b in self.blocks:
+            prefix = "" if b.light < 0 else f"light{b.light}."
+            if b.size == 1:
+                names.append(prefix + b.name)
+            else:
+                names.extend(f"{prefix}{b.name}[{k}]" for k in range(b.size))
+        return names
+
+    def natural(self, u: jnp.ndarray, base: Sequence) -> jnp.ndarray:
+        """Flat vector of natural values of the free parameters (angles in degrees)."""
+        lights, gain = self.lights(u, base)
+        parts = []
+        for i, names in enumerate(self.free):
+            for name in FREE_NAMES:
+                if name not in names:
+                    continue
+                v = getattr(lights[i], name)
+                if name in ("theta", "phi"):
+                    v = jnp.degrees(v)
+                parts.append(jnp.atleast_1d(v))
+        if self.exposure:
+            parts.append(jnp.atleast_1d(gain))
+        return jnp.concatenate(parts)
+
+    def natural_names(self) -> list[tuple[int, str, int | None]]:
+        """(light, key, component) per natural value; keys as in the JSON result."""
+        out = []
+        for i, names in enumerate(self.free):
+            for name in FREE_NAMES:
+                if name not in names:
+                    continue
+                key = {"theta": "theta_deg", "phi": "phi_deg"}.get(name, name)
+                if name in ("theta", "phi", "falloff"):
+                    out.append((i, key, None))
+                else:
+                    out.extend((i, key, k) for k in range(3))
+        if self.exposure:
+            out.append((-1, "gain", None))
+        return out
+
+
+def _replace(light, vals: dict):
+    """A copy of ``light`` with some fields replaced (traced values are fine)."""
+    import equinox as eqx
+
+    keys = list(vals)
+    return eqx.tree_at(lambda lt: [getattr(lt, k) for k in keys], light,
+                       [jnp.asarray(vals[k], getattr(light, k).dtype) for k in keys])
