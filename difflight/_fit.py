@@ -31,7 +31,7 @@ from ._lights import SpotLight
 from ._params import ParamLayout, parse_free
 from ._renderer import rasterize_scene, render
 from ._scene import Scene
-from ._shading import SHADINGS
+from ._shading import SHADINGS, vertex_map
 
 __all__ = ["fit", "FitResult", "FitStatus", "SOLVERS", "Target", "prepare_targets"]
 
@@ -191,10 +191,15 @@ class _Problem(eqx.Module):
     targets: tuple[jax.Array, ...]
     masks: tuple[jax.Array, ...]
     base: tuple
+    u0: jax.Array
+    scale: jax.Array  # solver coordinates z: u = u0 + z / scale (Jacobi preconditioning)
     layout: ParamLayout = eqx.field(static=True)
     model: str = eqx.field(static=True)
     shading: str = eqx.field(static=True)
     saturate: bool = eqx.field(static=True)
+
+    def to_u(self, z):
+        return self.u0 + z / self.scale
 
     def renders(self, u):
         lights, gain = self.layout.lights(u, self.base)
@@ -203,6 +208,7 @@ class _Problem(eqx.Module):
                 for s, f in zip(self.scenes, self.fragments)]
 
     def residuals(self, u, args=None):
+        """Residuals at unconstrained parameters ``u`` (flat, masked pixels x 3)."""
         imgs = self.renders(u)
         r = [((img - t) * m[..., None]).reshape(-1)
              for img, t, m in zip(imgs, self.targets, self.masks)]
@@ -231,8 +237,8 @@ def _solve(problem: _Problem, u0, solver_name: str, max_steps: int, rtol: float,
     """Run the solver to completion in one jit: (u, steps, stopped, history, nonfinite)."""
     history = jnp.full((max_steps + 1,), jnp.nan, u0.dtype)
 
-    def loss_of(u):
-        r = problem.residuals(u)
+    def loss_of(z):
+        r = problem.residuals(problem.to_u(z))
         return 0.5 * jnp.sum(r * r)
 
     history = history.at[0].set(loss_of(u0))
@@ -270,27 +276,32 @@ def _solve(problem: _Problem, u0, solver_name: str, max_steps: int, rtol: float,
     if solver_name == "bfgs":
         fn = lambda u, a: (loss_of(u), None)  # noqa: E731
     else:
-        fn = lambda u, a: (problem.residuals(u), None)  # noqa: E731
-    f_struct, aux_struct = jax.eval_shape(fn, u0, None)
+        fn = lambda z, a: (problem.residuals(problem.to_u(z)), None)  # noqa: E731
+    # As optimistix's own iterate loop: closure-convert fn so the solver state holds the same
+    # static jaxprs on every step, and carry only the state's arrays through the while loop.
+    fn = eqx.filter_closure_convert(fn, u0, None)
+    f_struct, aux_struct = fn.out_struct
     state = solver.init(fn, u0, None, options, f_struct, aux_struct, tags)
     done0, _ = solver.terminate(fn, u0, None, options, state, tags)
+    dyn0, static_state = eqx.partition(state, eqx.is_array)
 
     def cond(c):
         step, _, _, done, _ = c
         return (~done) & (step < max_steps)
 
     def body(c):
-        step, u, state, _, hist = c
-        u, state, _ = solver.step(fn, u, None, options, state, tags)
+        step, u, dyn, _, hist = c
+        state = eqx.combine(static_state, dyn)
+        u_new, state, _ = solver.step(fn, u, None, options, state, tags)
         done, result = solver.terminate(fn, u, None, options, state, tags)
-        loss = loss_of(u)
+        loss = loss_of(u_new)
         hist = hist.at[step + 1].set(loss)
         if verbose:
             jax.debug.callback(_progress, step + 1, loss)
-        done = done | ~jnp.isfinite(loss)
-        return step + 1, u, state, done, hist
+        done = done | (result != optx.RESULTS.successful) | ~jnp.isfinite(loss)
+        return step + 1, u_new, eqx.partition(state, eqx.is_array)[0], done, hist
 
-    init = (jnp.asarray(0), u0, state, jnp.asarray(done0), history)
+    init = (jnp.asarray(0), u0, dyn0, jnp.asarray(done0), history)
     steps, u, _, done, history = jax.lax.while_loop(cond, body, init)
     return u, steps, done, history
 
@@ -298,6 +309,12 @@ def _solve(problem: _Problem, u0, solver_name: str, max_steps: int, rtol: float,
 # ------------------------------------------------------------------------------------------
 # Public entry point
 # ------------------------------------------------------------------------------------------
+
+def _cache(scene: Scene, shading: str):
+    """Fixed-geometry render cache: the VertexMap for Gouraud, else the fragments."""
+    frags = rasterize_scene(scene)
+    return vertex_map(frags, scene.mesh.faces) if shading == "vertex" else frags
+
 
 def _json_light(light) -> dict:
     d: dict = {"type": {"SpotLight": "spot", "PointLight": "point",
@@ -369,24 +386,29 @@ def fit(targets, scene, *, model: str = "d3d9",
             raise ValueError(f"free lists {len(free_per)} lights but there are {len(base)}")
     layout = ParamLayout.build(base, free_per, exposure)
     saturate = first_scene.saturate if saturate is None else saturate
+    u0 = layout.initial(base)
     problem = _Problem(
-        scenes=tuple(t.scene for t in prepared),
-        fragments=tuple(rasterize_scene(t.scene) for t in prepared),
+        u0=u0, scale=jnp.ones_like(u0), scenes=tuple(t.scene for t in prepared),
+        fragments=tuple(_cache(t.scene, shading) for t in prepared),
         targets=tuple(jnp.asarray(t.image) for t in prepared),
         masks=tuple(jnp.asarray(t.mask, jnp.float32) for t in prepared),
         base=tuple(base), layout=layout, model=model, shading=shading,
         saturate=bool(saturate))
-    u0 = layout.initial(base)
     first = problem.renders(u0)
     if all(float(jnp.max(img * jnp.asarray(t.mask)[..., None])) <= 1e-6
            for img, t in zip(first, prepared)):
         raise ValueError("the first-guess light lights none of the fitted pixels (the camera "
                          "cannot see it): point it at the geometry or move it in front")
 
-    starts = [u0]
+    # Jacobi preconditioning: scale each coordinate so the Jacobian's columns have unit norm
+    # at the first guess (Marquardt's scaling; optimistix damps with the identity).
+    col = jnp.linalg.norm(jax.jacfwd(problem.residuals)(u0), axis=0)
+    col = jnp.where(col > 1e-8 * jnp.max(col), col, jnp.max(col))
+    problem = dataclasses.replace(problem, scale=col)
+    starts = [jnp.zeros_like(u0)]
     rng = np.random.default_rng(seed)
     for _ in range(max(multistart, 1) - 1):
-        starts.append(u0 + jnp.asarray(rng.normal(0.0, 0.5, u0.shape), u0.dtype))
+        starts.append(jnp.asarray(rng.normal(0.0, 0.5, u0.shape), u0.dtype) * col)
 
     args = (solver, int(max_steps), float(rtol), float(atol), float(learning_rate),
             bool(verbose))
@@ -410,7 +432,8 @@ def fit(targets, scene, *, model: str = "d3d9",
             raise
         status = FitStatus.INTERRUPTED
     t_solve = time.perf_counter() - t0
-    u, steps, done, hist, final = best
+    z, steps, done, hist, final = best
+    u = problem.to_u(z)
     history = [float(x) for x in hist[: steps + 1]]
     if status is not FitStatus.INTERRUPTED:
         if not (math.isfinite(final) and bool(jnp.all(jnp.isfinite(u)))):

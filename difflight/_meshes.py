@@ -91,8 +91,9 @@ def _grid(center, u_axis, v_axis, size_u, size_v, subdivisions):
 
 def quad(center=(0.0, 0.0, 0.0), normal=(0.0, 0.0, 1.0), up=(0.0, 1.0, 0.0),
          size=(1.0, 1.0), subdivisions: int = 1, material: Material | None = None) -> Mesh:
-    """A flat rectangle: ``size`` = (width along ``normal x up`` ... i.e. right, height along
-    ``up``), split into ``subdivisions`` x ``subdivisions`` cells of two triangles each."""
+    """A flat rectangle facing ``normal``: ``size`` = (width along ``up x normal``, the
+    viewer's right when looking at its front, height along ``up``), split into
+    ``subdivisions`` x ``subdivisions`` cells of two triangles each."""
     n = _unit(normal, "quad normal")
     up_v = np.asarray(up, dtype=np.float64)
     up_v = up_v - np.dot(up_v, n) * n
@@ -117,6 +118,8 @@ def box(center=(0.0, 0.0, 0.0), size=(1.0, 1.0, 1.0), subdivisions: int = 1,
     size = np.asarray(size, dtype=np.float64)
     if size.shape != (3,) or not np.all(size > 0) or not np.all(np.isfinite(size)):
         raise ValueError(f"box size must be three positive numbers, got {size.tolist()}")
+    if int(subdivisions) != subdivisions or subdivisions < 1:
+        raise ValueError(f"box subdivisions must be a positive integer, got {subdivisions}")
     center = np.asarray(center, dtype=np.float64)
     sides = []
     axes = np.eye(3)

@@ -16,6 +16,7 @@ import dataclasses
 
 import equinox as eqx
 import jax
+import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from ._blending import blend
@@ -23,7 +24,8 @@ from ._lighting import MODELS
 from ._lights import as_light_list
 from ._rasterizer import Fragments, RasterSettings, plan_raster, rasterize
 from ._scene import Scene
-from ._shading import SHADINGS, shade_fragments
+from ._lighting import shade_vertices
+from ._shading import SHADINGS, VertexMap, shade_fragments
 
 __all__ = ["render", "rasterize_scene", "plan_scene"]
 
@@ -44,6 +46,13 @@ def rasterize_scene(scene: Scene, *, compact: bool = True) -> Fragments:
 @eqx.filter_jit
 def _render(scene: Scene, lights, fragments: Fragments | None, model: str, shading: str,
             saturate: bool, specular: bool) -> Array:
+    if isinstance(fragments, VertexMap):
+        mesh = scene.mesh
+        colours = shade_vertices(mesh.vertices, mesh.normals, mesh.material, lights,
+                                 model=model, global_ambient=scene.global_ambient,
+                                 eye=scene.camera.eye, saturate=saturate, specular=specular)
+        bg = jnp.asarray(scene.background, colours.dtype)
+        return fragments.apply(colours) + fragments.background[..., None] * bg
     if fragments is None:
         fragments = rasterize(scene.mesh.vertices, scene.mesh.faces, scene.camera, scene.raster)
     colours = shade_fragments(fragments, scene.mesh, lights, model=model, shading=shading,
@@ -53,7 +62,7 @@ def _render(scene: Scene, lights, fragments: Fragments | None, model: str, shadi
 
 
 def render(scene: Scene, lights=None, *, model: str | None = None, shading: str | None = None,
-           fragments: Fragments | None = None, saturate: bool | None = None,
+           fragments: Fragments | VertexMap | None = None, saturate: bool | None = None,
            specular: bool | None = None) -> Float[Array, "H W 3"]:
     """Render ``scene`` to an (H, W, 3) linear-radiance image (row 0 at the top).
 
@@ -63,8 +72,9 @@ def render(scene: Scene, lights=None, *, model: str | None = None, shading: str 
         model: lighting model, default ``scene.model``; ``shading``: ``"vertex"`` or
             ``"pixel"``, default ``scene.shading``; ``saturate``, ``specular``: default from the
             scene.
-        fragments: precomputed :func:`rasterize_scene` output (geometry and camera fixed);
-            ``None`` rasterizes inside the call (differentiable in vertex positions).
+        fragments: precomputed :func:`rasterize_scene` output (geometry and camera fixed),
+            or its :func:`vertex_map` (vertex shading only, fastest); ``None`` rasterizes
+            inside the call (differentiable in vertex positions).
 
     ``jit`` compiled; new light *values* reuse the compiled code.
     """
@@ -77,6 +87,9 @@ def render(scene: Scene, lights=None, *, model: str | None = None, shading: str 
     lights = tuple(as_light_list(scene.lights if lights is None else lights))
     if not lights:
         raise ValueError("render: no lights (the scene has none and none were given)")
+    if isinstance(fragments, VertexMap) and shading != "vertex":
+        raise ValueError("render: a VertexMap serves vertex shading only; pass the Fragments "
+                         "for shading='pixel'")
     if fragments is None and scene.raster.max_faces_per_tile is None:
         if isinstance(scene.mesh.vertices, jax.core.Tracer):
             raise ValueError("render: call difflight.plan_scene(scene) outside jit/grad first "

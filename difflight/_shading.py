@@ -11,16 +11,18 @@ from __future__ import annotations
 
 from typing import Literal
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Float
+import numpy as np
+from jaxtyping import Array, Float, Int
 
 from ._lighting import shade_vertices
 from ._lights import Material
 from ._meshes import Mesh
 from ._rasterizer import Fragments
 
-__all__ = ["interpolate", "shade_fragments", "SHADINGS"]
+__all__ = ["interpolate", "shade_fragments", "SHADINGS", "VertexMap", "vertex_map"]
 
 Shading = Literal["vertex", "pixel"]
 SHADINGS: tuple[str, ...] = ("vertex", "pixel")
@@ -55,3 +57,50 @@ def shade_fragments(fragments: Fragments, mesh: Mesh, lights, *, model: str = "d
         out = shade_vertices(pos.reshape(-1, 3), nrm.reshape(-1, 3), mat, lights, **kw)
         return out.reshape(lead + (3,))
     raise ValueError(f"unknown shading {shading!r}; expected 'vertex' or 'pixel'")
+
+
+class VertexMap(eqx.Module):
+    """Gouraud rendering of fixed geometry as a sparse linear map from vertex colours.
+
+    ``image[h, w] = sum_u coef[h, w, u] * colours[vertex[h, w, u]] + background[h, w] * bg``:
+    the fragments' SoftRas weights times barycentrics, with the up to ``3 K`` vertex references
+    of a pixel merged into its U distinct vertices (adjacent faces share vertices, so U is
+    about 2.5x smaller than 3 K). Exact, and the cheapest form of a render with fixed
+    geometry and camera (:func:`vertex_map`).
+    """
+
+    vertex: Int[Array, "H W U"]
+    coef: Float[Array, "H W U"]
+    background: Float[Array, "H W"]
+
+    def apply(self, colours: Float[Array, "V C"]) -> Float[Array, "H W C"]:
+        """Map per-vertex values (any number of channels) to pixels (without background)."""
+        return jnp.einsum("hwu,hwuc->hwc", self.coef, colours[self.vertex])
+
+
+def vertex_map(fragments: Fragments, faces: Int[Array, "F 3"]) -> VertexMap:
+    """Build the :class:`VertexMap` of fixed fragments (eager, numpy)."""
+    h, w, k = fragments.pix_to_face.shape
+    face = np.asarray(fragments.pix_to_face).reshape(h * w, k)
+    verts = np.asarray(faces)[np.maximum(face, 0)].reshape(h * w, 3 * k)
+    coef = (np.asarray(fragments.weights)[..., None] * np.asarray(fragments.bary)).reshape(
+        h * w, 3 * k)
+    coef = np.where(np.repeat(face >= 0, 3, axis=1), coef, 0.0)
+    order = np.argsort(verts, axis=1, kind="stable")
+    verts = np.take_along_axis(verts, order, 1)
+    coef = np.take_along_axis(coef, order, 1)
+    first = np.ones_like(verts, bool)
+    first[:, 1:] = verts[:, 1:] != verts[:, :-1]
+    group = np.cumsum(first, 1) - 1
+    rows = np.repeat(np.arange(h * w), 3 * k)
+    merged = np.zeros((h * w, 3 * k), coef.dtype)
+    np.add.at(merged, (rows, group.ravel()), coef.ravel())
+    ids = np.zeros((h * w, 3 * k), np.int32)
+    ids[rows, group.ravel()] = verts.ravel()
+    u = max(int((merged != 0).sum(1).max()), 1)
+    keep = np.argsort(merged == 0, axis=1, kind="stable")[:, :u]  # nonzero entries first
+    ids = np.take_along_axis(ids, keep, 1)
+    merged = np.take_along_axis(merged, keep, 1)
+    return VertexMap(vertex=jnp.asarray(ids.reshape(h, w, u)),
+                     coef=jnp.asarray(merged.reshape(h, w, u), fragments.weights.dtype),
+                     background=fragments.background)

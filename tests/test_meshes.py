@@ -180,10 +180,6 @@ def test_box_bad_size(size):
         dl.box(size=size)
 
 
-@pytest.mark.xfail(
-    reason="box() does not validate subdivisions: 2.5 is silently truncated to 2 by int() in "
-    "_grid, and 0 fails later with 'mesh faces must have shape (F, 3) with F >= 1' instead of "
-    "naming subdivisions (quad() checks both)", strict=True)
 @pytest.mark.parametrize("subdivisions", [0, 2.5])
 def test_box_bad_subdivisions_named(subdivisions):
     with pytest.raises(ValueError, match="subdivisions"):

@@ -1,0 +1,16 @@
+"""Regenerate tests/data/golden_*.npy (run by hand after a deliberate change of output:
+``python tests/make_golden.py``; review the diff of the test before committing)."""
+
+import os
+import sys
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(__file__))
+from test_golden import CASES, golden_image  # noqa: E402
+
+if __name__ == "__main__":
+    for name in CASES:
+        path = os.path.join(os.path.dirname(__file__), "data", f"golden_{name}.npy")
+        np.save(path, golden_image(name).astype(np.float32))
+        print("wrote", path)
