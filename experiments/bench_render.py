@@ -1,7 +1,9 @@
 """Render benchmark: forward and forward+backward (gradient w.r.t. the spot's parameters).
 
 Three renderers on the demo layout (a wall facing the camera, one spot light):
-* ``cached``: tiled rasterizer, fragments computed once (fixed geometry), then lighting + gather;
+* ``cached``: tiled rasterizer, fragments computed once (fixed geometry) and turned into a
+  ``VertexMap``, then per-vertex lighting + one sparse gather (the fitter's path);
+* ``frags``: the same cached ``Fragments`` used directly (interpolate + blend);
 * ``recompute``: tiled rasterizer run inside every call (geometry may change);
 * ``dense``: the naive dense SoftRas reference of the tests (all faces at all pixels), skipped
   where its O(pixels x faces) temporaries would not fit comfortably in memory.
@@ -67,19 +69,25 @@ def bench_case(res: int, subdiv: int, repeats: int, dense: bool) -> dict:
     scene = make_scene(res, subdiv)
     light = scene.lights[0]
     frags = dl.rasterize_scene(scene)
+    vmap_ = dl.vertex_map(frags, scene.mesh.faces)
     p0 = spot_params(light)
 
     def loss_of(image):
         return jnp.mean(image**2)
 
-    cached_fwd = jax.jit(lambda p: dl.render(scene, with_params(light, p), fragments=frags))
+    cached_fwd = jax.jit(lambda p: dl.render(scene, with_params(light, p), fragments=vmap_))
     cached_bwd = jax.jit(jax.grad(lambda p: loss_of(
+        dl.render(scene, with_params(light, p), fragments=vmap_))))
+    frags_fwd = jax.jit(lambda p: dl.render(scene, with_params(light, p), fragments=frags))
+    frags_bwd = jax.jit(jax.grad(lambda p: loss_of(
         dl.render(scene, with_params(light, p), fragments=frags))))
     recompute_fwd = jax.jit(lambda p: dl.render(scene, with_params(light, p)))
     recompute_bwd = jax.jit(jax.grad(lambda p: loss_of(dl.render(scene, with_params(light, p)))))
     row = {"res": res, "faces": 2 * subdiv * subdiv, "K": int(frags.pix_to_face.shape[-1])}
     row["cached_fwd"] = timeit(cached_fwd, p0, repeats=repeats)
     row["cached_bwd"] = timeit(cached_bwd, p0, repeats=repeats)
+    row["frags_fwd"] = timeit(frags_fwd, p0, repeats=repeats)
+    row["frags_bwd"] = timeit(frags_bwd, p0, repeats=repeats)
     row["recompute_fwd"] = timeit(recompute_fwd, p0, repeats=repeats)
     row["recompute_bwd"] = timeit(recompute_bwd, p0, repeats=repeats)
     entries = res * res * 2 * subdiv * subdiv
@@ -122,15 +130,17 @@ def main(argv=None) -> int:
     print(f"# bench_render on {platform.processor() or platform.machine()}, "
           f"{os.cpu_count()} cores, jax {jax.__version__} ({jax.default_backend()}), float32, "
           f"median of {repeats}", flush=True)
-    print("| pixels | faces | K | cached fwd ms | cached fwd+bwd ms | recompute fwd ms | "
-          "recompute fwd+bwd ms | dense fwd ms | dense fwd+bwd ms |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("| pixels | faces | K | cached fwd ms | cached fwd+bwd ms | frags fwd ms | "
+          "frags fwd+bwd ms | recompute fwd ms | recompute fwd+bwd ms | dense fwd ms | "
+          "dense fwd+bwd ms |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     rows = []
     for res, subdiv in cases:
         row = bench_case(res, subdiv, repeats, dense=not args.no_dense)
         rows.append(row)
         print(f"| {res}x{res} | {row['faces']} | {row['K']} | {fmt(row['cached_fwd'])} | "
-              f"{fmt(row['cached_bwd'])} | {fmt(row['recompute_fwd'])} | "
+              f"{fmt(row['cached_bwd'])} | {fmt(row['frags_fwd'])} | {fmt(row['frags_bwd'])} | "
+              f"{fmt(row['recompute_fwd'])} | "
               f"{fmt(row['recompute_bwd'])} | {fmt(row['dense_fwd'])} | "
               f"{fmt(row['dense_bwd'])} |", flush=True)
     by = {(r["res"], r["faces"]): r for r in rows}
