@@ -36,6 +36,7 @@ from ._shading import SHADINGS, vertex_map
 __all__ = ["fit", "FitResult", "FitStatus", "SOLVERS", "Target", "prepare_targets"]
 
 SOLVERS: tuple[str, ...] = ("lm", "gn", "dogleg", "bfgs", "adam")
+_COLUMN_NORM = 30.0
 
 
 class FitStatus(enum.Enum):
@@ -400,10 +401,12 @@ def fit(targets, scene, *, model: str = "d3d9",
         raise ValueError("the first-guess light lights none of the fitted pixels (the camera "
                          "cannot see it): point it at the geometry or move it in front")
 
-    # Jacobi preconditioning: scale each coordinate so the Jacobian's columns have unit norm
-    # at the first guess (Marquardt's scaling; optimistix damps with the identity).
+    # Jacobi preconditioning: scale each coordinate so the Jacobian's columns have equal norm
+    # at the first guess (Marquardt's scaling; optimistix damps with the identity). The norm
+    # _COLUMN_NORM sets optimistix LM's initial damping (lambda = 1) to 1 / _COLUMN_NORM^2 of
+    # the Gauss-Newton curvature, so the first steps are close to Gauss-Newton steps.
     col = jnp.linalg.norm(jax.jacfwd(problem.residuals)(u0), axis=0)
-    col = jnp.where(col > 1e-8 * jnp.max(col), col, jnp.max(col))
+    col = jnp.where(col > 1e-8 * jnp.max(col), col, jnp.max(col)) / _COLUMN_NORM
     problem = dataclasses.replace(problem, scale=col)
     starts = [jnp.zeros_like(u0)]
     rng = np.random.default_rng(seed)
@@ -465,6 +468,8 @@ def _finish(problem, prepared, layout, u, status, steps, history, solver, model,
     if finite:
         r = np.asarray(problem.residuals(u))[keep]
         J = np.asarray(jax.jacfwd(problem.residuals)(u))[keep]
+        finite = bool(np.all(np.isfinite(J)) and np.all(np.isfinite(r)))
+    if finite:
         G = np.asarray(jax.jacfwd(lambda v: layout.natural(v, problem.base))(u))
         rtol = 1e-4 if u.dtype == jnp.float32 else 1e-8
         ident = identifiability(J, G, r, layout.u_names(), nat_names, model, rtol)
