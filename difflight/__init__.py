@@ -32,3 +32,12 @@ from ._shading import vertex_map as vertex_map
 from ._shading import shade_fragments as shade_fragments
 
 __version__ = "0.1.0"
+
+from ._fit import FitResult as FitResult  # noqa: E402
+from ._fit import FitStatus as FitStatus  # noqa: E402
+from ._fit import fit as fit  # noqa: E402
+from ._fit import result_to_json as result_to_json  # noqa: E402
+from ._io import ImageError as ImageError  # noqa: E402
+from ._io import read_image as read_image  # noqa: E402
+from ._io import write_image as write_image  # noqa: E402
+from ._select import select_model as select_model  # noqa: E402

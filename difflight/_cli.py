@@ -10,13 +10,13 @@ import argparse
 import sys
 import time
 
-from ._io import ImageError, write_image
+from ._io import ImageError, check_output_path, write_bytes_atomically, write_image
 from ._lighting import MODELS
 from ._shading import SHADINGS
 
 __all__ = ["main"]
 
-EXIT_OK, EXIT_BAD_INPUT, EXIT_INTERRUPTED = 0, 2, 130
+EXIT_OK, EXIT_NOT_CONVERGED, EXIT_BAD_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 130
 
 
 class _Parser(argparse.ArgumentParser):
@@ -43,6 +43,128 @@ def _render(args) -> int:
     return EXIT_OK
 
 
+def _fit(args) -> int:
+    import json
+
+    from ._fit import SOLVERS, fit, result_to_json  # noqa: F401
+    from ._params import parse_free
+    from ._scene import load_scene
+    from ._select import select_model
+
+    free = parse_free(args.free)
+    for out in (args.out, args.report):
+        if out:
+            check_output_path(out, overwrite=args.force)
+    enable_compilation_cache()
+    scene = load_scene(args.scene)
+    say = (lambda *a: None) if args.quiet else (lambda *a: print(*a, file=sys.stderr))
+    say(f"fitting {', '.join(args.targets)} with model {args.model}, solver {args.solver}, "
+        f"free {','.join(free)}")
+    kw = dict(free=free, solver=args.solver, shading=args.shading, mask=args.mask,
+              max_steps=args.max_steps, exposure=args.exposure, verbose=not args.quiet,
+              multistart=args.multistart)
+    if args.model == "all":
+        result, table = select_model(args.targets, scene, **kw)
+    else:
+        result, table = fit(args.targets, scene, model=args.model, **kw), None
+    doc = result_to_json(result)
+    if table is not None:
+        doc["models"] = table
+    if args.out:
+        payload = json.dumps(doc, indent=2, allow_nan=False, default=_json_default) + "\n"
+        write_bytes_atomically(args.out, payload.encode(), overwrite=args.force)
+    if args.report:
+        from ._report import save_report
+
+        save_report(result, args.report, overwrite=args.force)
+    print(_summary(doc), file=sys.stderr if args.quiet else sys.stdout)
+    return EXIT_OK if result.converged else EXIT_NOT_CONVERGED
+
+
+def _json_default(x):
+    import math
+
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    raise TypeError(f"not JSON serialisable: {type(x).__name__}")
+
+
+def _summary(doc: dict) -> str:
+    lines = [f"{doc['model']}: {doc['status']} after {doc['iterations']} iterations "
+             f"({doc['time_s'].get('solve', 0):.2f} s solve, "
+             f"{doc['time_s'].get('compile', 0):.2f} s compile)"]
+    for i, (lt, sd) in enumerate(zip(doc["lights"], doc["std"])):
+        parts = []
+        for key in ("theta_deg", "phi_deg", "falloff"):
+            if key in lt:
+                s = sd.get(key, "fixed")
+                parts.append(f"{key} {lt[key]:.4g}" + (
+                    "" if key not in sd else " (undetermined)" if s is None else
+                    f" +- {s:.2g}"))
+        if "attenuation" in lt:
+            parts.append("attenuation " + ", ".join(f"{a:.4g}" for a in lt["attenuation"]))
+        lines.append(f"  light {i}: " + "; ".join(parts))
+    m = doc.get("metrics", {})
+    if m:
+        lines.append(f"  RMSE {m['rmse']:.4g}, PSNR {m['psnr']:.1f} dB, SSIM {m['ssim']:.4f}, "
+                     f"mean dE2000 {m['delta_e2000']:.3f}")
+    for u in doc["identifiability"]["unidentified"]:
+        lines.append(f"  undetermined: {u}")
+    if doc["status"] != "converged":
+        lines.append(f"  {doc['message']}")
+    return "\n".join(lines)
+
+
+def enable_compilation_cache() -> None:
+    """JAX's persistent compilation cache, so the first fit of a new process is fast."""
+    import os
+
+    import jax
+
+    path = os.environ.get("DIFFLIGHT_CACHE_DIR",
+                          os.path.join(os.path.expanduser("~"), ".cache", "difflight", "jax"))
+    try:
+        os.makedirs(path, exist_ok=True)
+        jax.config.update("jax_compilation_cache_dir", path)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+        jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    except OSError:
+        pass  # a read-only home: fitting works, only slower to start
+
+
+def _add_fit_arguments(f: argparse.ArgumentParser) -> None:
+    from ._fit import SOLVERS
+    from ._params import FREE_NAMES
+
+    f.add_argument("targets", nargs="+", metavar="TARGET",
+                   help="target image(s): EXR (linear) or PNG/JPEG (sRGB)")
+    f.add_argument("--scene", required=True, help="scene file (.toml) with a first guess")
+    f.add_argument("--model", choices=MODELS + ("all",), default="d3d9",
+                   help="lighting model, or 'all' to rank models by BIC")
+    f.add_argument("--free", default="theta,phi,falloff,attenuation",
+                   help=f"comma-separated free parameters among {','.join(FREE_NAMES)}")
+    f.add_argument("--solver", choices=SOLVERS, default="lm")
+    f.add_argument("--shading", choices=SHADINGS, default=None)
+    f.add_argument("--mask", default="auto", help="auto | none | MASK.png")
+    f.add_argument("--max-steps", type=int, default=200)
+    f.add_argument("--multistart", type=int, default=1)
+    f.add_argument("--exposure", action="store_true", help="also fit an exposure gain")
+    f.add_argument("--out", help="result JSON")
+    f.add_argument("--report", help="report figure (PNG)")
+    f.add_argument("--force", action="store_true", help="overwrite existing outputs")
+    f.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    f.set_defaults(run=_fit)
+
+
+def fit_light_params(argv: list[str] | None = None) -> int:
+    """Console script ``fit-light-params`` (same as ``difflight fit``)."""
+    ap = _Parser(prog="fit-light-params", description="Fit Direct3D 9 style light "
+                 "parameters to target images.")
+    _add_fit_arguments(ap)
+    args = ap.parse_args(argv)
+    return run_safely(args.run, args, "fit-light-params")
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = _Parser(prog="difflight", description="Render scenes lit by Direct3D 9 style lights "
                  "and fit light parameters to images.")
@@ -57,6 +179,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--force", action="store_true", help="overwrite an existing output")
     r.add_argument("--quiet", action="store_true", help="print nothing on success")
     r.set_defaults(run=_render)
+    _add_fit_arguments(sub.add_parser("fit", help="fit light parameters to images"))
     return ap
 
 

@@ -276,12 +276,27 @@ def write_image(
     if depth not in _BIT_DEPTHS[fmt]:
         allowed = " or ".join(map(str, _BIT_DEPTHS[fmt]))
         raise ImageError(f"{name}: bit_depth {bit_depth} is not {allowed} for {fmt.upper()}")
+    write_bytes_atomically(name, _encode(name, fmt, rgb, depth), overwrite=overwrite)
+
+
+def check_output_path(name: str, *, overwrite: bool) -> None:
+    """Fail early (before any work) if ``name`` cannot be written."""
     folder = os.path.dirname(os.path.abspath(name))
     if not os.path.isdir(folder):
         raise ImageError(f"{folder}: output folder does not exist (writing {name})")
     if not overwrite and os.path.lexists(name):
         raise ImageError(f"{name}: file exists; pass --force to overwrite")
-    payload = _encode(name, fmt, rgb, depth)
+    if not os.access(folder, os.W_OK):
+        raise ImageError(f"{name}: output folder is not writable")
+
+
+def write_bytes_atomically(path: str | os.PathLike[str], payload: bytes, *,
+                           overwrite: bool = True) -> None:
+    """Write ``payload`` to a temporary file in the target's folder, then rename it onto the
+    target: the output is written whole or not at all."""
+    name = os.fspath(path)
+    check_output_path(name, overwrite=overwrite)
+    folder = os.path.dirname(os.path.abspath(name))
     base, ext = os.path.splitext(os.path.basename(name))
     try:
         fd, tmp = tempfile.mkstemp(suffix=ext, prefix=f".{base}.", dir=folder)
