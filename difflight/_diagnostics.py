@@ -23,14 +23,17 @@ __all__ = ["identifiability", "image_metrics", "bic"]
 
 def _explain(names: list[str], model: str, zero: bool) -> str:
     """A sentence for one undetermined combination of natural parameter names."""
-    base = sorted({n.split("[")[0].split(".")[-1] for n in names})
+    base = sorted({n.split("[")[0].split(".")[-1].removesuffix("_deg") for n in names})
     listed = ", ".join(names)
     if zero:
         if base == ["theta"] and model == "opengl":
             return f"{listed}: theta does not enter the opengl model (no inner cone)"
+        if base == ["phi"] and model == "opengl":
+            return (f"{listed}: the opengl cutoff is a hard edge, so phi has no gradient; fit "
+                    "it with --multistart or use a model with a penumbra (d3d9, gltf)")
         if base == ["falloff"] and model == "gltf":
             return f"{listed}: falloff is fixed at 2 in the gltf model"
-        return f"{listed}: does not affect the fitted pixels"
+        return f"{listed}: has no effect on (no gradient at) the fitted pixels"
     if "theta" in base and model == "paper":
         return (f"{listed}: theta only scales brightness in the paper model (paper = d3d9 with "
                 "theta = 0 times a gain), so it cannot be told from the light's intensity")
@@ -71,9 +74,17 @@ def identifiability(J: np.ndarray, G: np.ndarray, residual: np.ndarray, u_names:
     cov_nat = G @ cov_u @ G.T
     std = np.sqrt(np.maximum(np.diag(cov_nat), 0.0))
     # Undetermined natural parameters: those moved by a null direction of J.
-    null = Vt[~keep].T / scale[:, None]  # (p, p - rank) in unconstrained units
     undetermined: set[int] = set()
     messages: list[str] = []
+    # Parameters with no gradient at all: one message each.
+    for j in np.flatnonzero(zero_cols):
+        involved = [i for i in range(len(nat_names)) if abs(G[i, j]) > 0]
+        undetermined.update(involved)
+        messages.append(_explain([u_names[j]], model, True))
+    # Other null directions: combinations of parameters the data cannot separate.
+    null_rows = [k for k in np.flatnonzero(~keep) if not np.any(
+        zero_cols[np.abs(Vt[k]) > 0.2])]
+    null = Vt[null_rows].T / scale[:, None]  # (p, m) in unconstrained units
     for k in range(null.shape[1]):
         v = null[:, k]
         moved = G @ v
@@ -82,9 +93,8 @@ def identifiability(J: np.ndarray, G: np.ndarray, residual: np.ndarray, u_names:
         if not involved:
             continue
         undetermined.update(involved)
-        u_involved = [u_names[j] for j in range(p) if abs(Vt[~keep][k, j]) > 0.2]
-        zero = all(zero_cols[j] for j in range(p) if abs(Vt[~keep][k, j]) > 0.2)
-        messages.append(_explain([nat_names[i] for i in involved], model, zero)
+        u_involved = [u_names[j] for j in range(p) if abs(Vt[null_rows[k], j]) > 0.2]
+        messages.append(_explain([nat_names[i] for i in involved], model, False)
                         + (f" [unconstrained: {', '.join(u_involved)}]" if u_involved else ""))
     d = np.sqrt(np.maximum(np.diag(cov_nat), 1e-300))
     corr = cov_nat / np.outer(d, d)

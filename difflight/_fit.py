@@ -406,7 +406,8 @@ def fit(targets, scene, *, model: str = "d3d9",
     # _COLUMN_NORM sets optimistix LM's initial damping (lambda = 1) to 1 / _COLUMN_NORM^2 of
     # the Gauss-Newton curvature, so the first steps are close to Gauss-Newton steps.
     col = jnp.linalg.norm(jax.jacfwd(problem.residuals)(u0), axis=0)
-    col = jnp.where(col > 1e-8 * jnp.max(col), col, jnp.max(col)) / _COLUMN_NORM
+    fallback = jnp.where(jnp.max(col) > 0, jnp.max(col), 1.0)  # no gradient at all: unit scale
+    col = jnp.where(col > 1e-8 * jnp.max(col), col, fallback) / _COLUMN_NORM
     problem = dataclasses.replace(problem, scale=col)
     starts = [jnp.zeros_like(u0)]
     rng = np.random.default_rng(seed)

@@ -122,15 +122,22 @@ def attenuation_factor(distance: Array, attenuation: Array, light_range: Array,
 
 def _check_domain(light: SpotLight | PointLight | DirectionalLight, model: Model):
     """Guards for traced light values (concrete ones were checked at construction)."""
+    if isinstance(light, (DirectionalLight, SpotLight)):
+        d = light.direction
+        bad_dir = ~jnp.all(jnp.isfinite(d)) | (jnp.sum(d * d, -1) < 1e-24)
+        d = eqx.error_if(d, bad_dir, "light direction must be finite and nonzero")
+        light = eqx.tree_at(lambda lt: lt.direction, light, d)
     if isinstance(light, DirectionalLight):
         return light
-    bad_att = jnp.any(light.attenuation < 0) | jnp.all(light.attenuation == 0)
+    bad_att = (jnp.any(light.attenuation < 0) | jnp.all(light.attenuation == 0)
+               | ~(light.range > 0))
     att = eqx.error_if(light.attenuation, bad_att,
-                       "light attenuation must be >= 0 and not all zero")
+                       "light attenuation must be >= 0 and not all zero, and range > 0")
     light = eqx.tree_at(lambda lt: lt.attenuation, light, att)
     if isinstance(light, SpotLight):
         bad = (light.theta > light.phi) | (light.theta < 0) | (light.phi >= jnp.pi)
-        bad = bad | (light.falloff < 0)
+        bad = bad | (light.falloff < 0) | ~jnp.isfinite(light.theta) | ~jnp.isfinite(light.phi)
+        bad = bad | ~jnp.isfinite(light.falloff)
         theta = eqx.error_if(light.theta, bad,
                              "spot light needs 0 <= theta <= phi < pi and falloff >= 0")
         light = eqx.tree_at(lambda lt: lt.theta, light, theta)

@@ -1,0 +1,160 @@
+"""The fitter: transforms, recovery on self-rendered targets, statuses, identifiability on
+known degenerate cases, and the fit CLI end to end with its bad inputs."""
+
+import json
+import math
+import os
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import difflight as dl
+from difflight._cli import fit_light_params
+from difflight._params import ParamLayout, parse_free
+
+
+def _scene(light, res=40, subdiv=16, normal=(0.0, -1.0, 0.0)):
+    cam = dl.Camera.look_at((0, -3, 0), (0, 0, 0), (0, 0, 1), 39.6, "x", res, res)
+    wall = dl.quad((0, 0, 0), normal, (0, 0, 1), (3, 3), subdiv, dl.Material(diffuse=(0.7,) * 3))
+    return dl.plan_scene(dl.Scene(camera=cam, mesh=wall, lights=(light,),
+                                  global_ambient=jnp.zeros(3), background=jnp.zeros(3)))
+
+
+TRUE = dl.SpotLight((0.0, -1.2, 0.0), (0.0, 1.0, 0.0), theta=math.radians(25),
+                    phi=math.radians(50), falloff=1.0, attenuation=(0.2, 0.0, 1.0))
+GUESS = dl.SpotLight((0.0, -1.2, 0.0), (0.0, 1.0, 0.0), theta=math.radians(18),
+                     phi=math.radians(58), falloff=1.0, attenuation=(0.2, 0.0, 1.0))
+
+
+def test_transforms_round_trip_and_stay_valid():
+    layout = ParamLayout.build([TRUE], [parse_free("theta,phi,falloff,attenuation,direction")])
+    u0 = layout.initial([TRUE])
+    (back,), _ = layout.lights(u0, [TRUE])
+    np.testing.assert_allclose(back.theta, TRUE.theta, rtol=1e-9)
+    np.testing.assert_allclose(back.phi, TRUE.phi, rtol=1e-9)
+    np.testing.assert_allclose(back.falloff, TRUE.falloff, rtol=1e-9)
+    np.testing.assert_allclose(back.direction, [0, 1, 0], atol=1e-12)
+    rng = np.random.default_rng(0)
+    for _ in range(50):  # every point of the unconstrained space is a valid light
+        (lt,), _ = layout.lights(jnp.asarray(rng.normal(0, 5, u0.shape)), [TRUE])
+        assert 0 <= float(lt.theta) <= float(lt.phi) < math.pi
+        assert float(lt.falloff) > 0 and np.all(np.asarray(lt.attenuation) >= 0)
+        assert np.any(np.asarray(lt.attenuation) > 0)
+        assert abs(float(jnp.linalg.norm(lt.direction)) - 1) < 1e-12
+
+
+def test_gauge_fixed_when_intensity_and_attenuation_free():
+    layout = ParamLayout.build([TRUE], [parse_free("attenuation,diffuse")])
+    assert layout.size == 5 and layout.gauges
+    (lt,), _ = layout.lights(jnp.asarray([1.0, -2.0, 0.3, 0.1, 0.2]), [TRUE])
+    np.testing.assert_allclose(jnp.sum(lt.attenuation), jnp.sum(TRUE.attenuation), rtol=1e-12)
+
+
+def test_unknown_parameter_name():
+    with pytest.raises(ValueError, match="unknown parameter name 'thetta'"):
+        parse_free("thetta,phi")
+
+
+@pytest.mark.parametrize("solver", ["lm", "bfgs"])
+def test_recovers_cone_angles_noise_free(solver):
+    scene = _scene(TRUE)
+    target = np.asarray(dl.render(scene))
+    res = dl.fit(target, scene, lights=[GUESS], free="theta,phi,falloff", solver=solver,
+                 max_steps=300)
+    assert res.status is dl.FitStatus.CONVERGED, res.message
+    (lt,) = res.lights
+    assert abs(math.degrees(float(lt.theta)) - 25) < 0.01
+    assert abs(math.degrees(float(lt.phi)) - 50) < 0.01
+    assert res.metrics["rmse"] < 1e-5 and res.identifiability["rank"] == 3
+    assert res.loss_history[-1] < res.loss_history[0]
+
+
+def test_max_steps_status_has_a_message():
+    scene = _scene(TRUE)
+    res = dl.fit(np.asarray(dl.render(scene)), scene, lights=[GUESS], free="theta,phi",
+                 max_steps=1)
+    assert res.status is dl.FitStatus.MAX_STEPS and "max-steps" in res.message
+
+
+def test_paper_theta_only_scales_brightness():
+    scene = _scene(TRUE)
+    target = np.asarray(dl.render(scene, model="paper", saturate=False))
+    res = dl.fit(target, scene, model="paper", free="theta,phi,diffuse", lights=[GUESS],
+                 saturate=False, max_steps=100)
+    ident = res.identifiability
+    assert ident["rank"] < ident["n_free"]
+    assert any("theta only scales brightness" in u for u in ident["unidentified"])
+    assert res.std[0]["theta_deg"] is None  # reported as undetermined, not a number
+
+
+def test_opengl_has_no_inner_cone():
+    scene = _scene(TRUE)
+    target = np.asarray(dl.render(scene, model="opengl"))
+    res = dl.fit(target, scene, model="opengl", free="theta,phi", lights=[GUESS])
+    assert any("theta does not enter the opengl model" in u
+               for u in res.identifiability["unidentified"])
+    assert res.std[0]["theta_deg"] is None
+    # The OpenGL cutoff is a hard edge: phi has no gradient, and the report says so.
+    assert any("hard edge" in u for u in res.identifiability["unidentified"])
+
+
+def test_bad_targets():
+    scene = _scene(TRUE)
+    with pytest.raises(ValueError, match="black"):
+        dl.fit(np.zeros((40, 40, 3)), scene)
+    with pytest.raises(ValueError, match="camera is 40x40"):
+        dl.fit(np.ones((30, 40, 3)) * 0.5, scene)
+    away = dl.SpotLight((0.0, -1.2, 0.0), (0.0, -1.0, 0.0))
+    with pytest.raises(ValueError, match="cannot see it"):
+        dl.fit(np.asarray(dl.render(scene)), scene, lights=[away])
+
+
+@pytest.fixture(scope="module")
+def demo_files(tmp_path_factory):
+    d = tmp_path_factory.mktemp("demo")
+    text = open(os.path.join(os.path.dirname(__file__), "..", "data", "demo_scene.toml")).read()
+    text = text.replace("width = 256", "width = 48").replace("height = 256", "height = 48")
+    text = text.replace("subdivisions = 64", "subdivisions = 16")
+    (d / "true.toml").write_text(text)
+    (d / "guess.toml").write_text(text.replace("theta_deg = 25.0", "theta_deg = 18.0")
+                                  .replace("phi_deg = 50.0", "phi_deg = 58.0"))
+    from difflight._cli import main
+
+    assert main(["render", str(d / "true.toml"), "--out", str(d / "target.png"), "--quiet"]) == 0
+    return d
+
+
+def test_cli_fit_end_to_end(demo_files, capsys):
+    d = demo_files
+    code = fit_light_params([str(d / "target.png"), "--scene", str(d / "guess.toml"),
+                             "--free", "theta,phi,falloff", "--out", str(d / "r.json"),
+                             "--report", str(d / "r.png"), "--quiet"])
+    assert code == 0
+    doc = json.loads((d / "r.json").read_text())
+    assert doc["status"] == "converged" and doc["model"] == "d3d9"
+    for key in ("message", "iterations", "time_s", "lights", "std", "identifiability",
+                "metrics"):
+        assert key in doc
+    assert abs(doc["lights"][0]["theta_deg"] - 25) < 0.3  # 8-bit sRGB target
+    assert abs(doc["lights"][0]["phi_deg"] - 50) < 0.3
+    assert (d / "r.png").read_bytes()[:4] == b"\x89PNG"
+
+
+@pytest.mark.parametrize("extra, needle", [
+    (["--free", "theta,bogus"], "unknown parameter name"),
+    (["--out", "/nonexistent-dir/r.json"], "does not exist"),
+])
+def test_cli_fit_bad_input(demo_files, extra, needle, capsys):
+    d = demo_files
+    code = fit_light_params([str(d / "target.png"), "--scene", str(d / "guess.toml"),
+                             "--quiet", *extra])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and needle in err and len(err.splitlines()) == 1, err
+
+
+def test_cli_fit_missing_target(demo_files, capsys):
+    d = demo_files
+    code = fit_light_params([str(d / "nope.png"), "--scene", str(d / "guess.toml"), "--quiet"])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and "nope.png" in err and len(err.splitlines()) == 1
