@@ -24,12 +24,12 @@ from ._renderer import plan_scene as plan_scene
 from ._renderer import rasterize_scene as rasterize_scene
 from ._renderer import render as render
 from ._scene import Scene as Scene
-from ._scene import load_scene as load_scene
 from ._scene import SceneError as SceneError
+from ._scene import load_scene as load_scene
 from ._shading import VertexMap as VertexMap
 from ._shading import interpolate as interpolate
-from ._shading import vertex_map as vertex_map
 from ._shading import shade_fragments as shade_fragments
+from ._shading import vertex_map as vertex_map
 
 __version__ = "0.1.0"
 

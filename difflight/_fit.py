@@ -25,7 +25,7 @@ import optax
 import optimistix as optx
 
 from ._diagnostics import identifiability, image_metrics
-from ._io import ImageError, read_image_with_info
+from ._io import read_image_with_info
 from ._lighting import MODELS
 from ._lights import SpotLight
 from ._params import ParamLayout, parse_free
@@ -535,4 +535,4 @@ def result_to_json(result: FitResult) -> dict:
     }
 
 
-ImageError  # re-exported for callers catching fit input errors
+

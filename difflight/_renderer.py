@@ -20,11 +20,10 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from ._blending import blend
-from ._lighting import MODELS
+from ._lighting import MODELS, shade_vertices
 from ._lights import as_light_list
 from ._rasterizer import Fragments, RasterSettings, plan_raster, rasterize
 from ._scene import Scene
-from ._lighting import shade_vertices
 from ._shading import SHADINGS, VertexMap, shade_fragments
 
 __all__ = ["render", "rasterize_scene", "plan_scene"]
