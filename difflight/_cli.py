@@ -29,6 +29,7 @@ def _render(args) -> int:
     from ._scene import load_scene
 
     t0 = time.perf_counter()
+    check_output_path(args.out, overwrite=args.force)  # fail before the work, not after
     scene = load_scene(args.scene)
     if not scene.lights:
         raise ValueError(f"{args.scene}: the scene has no [[lights]] to render with")
