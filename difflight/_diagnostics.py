@@ -1,8 +1,10 @@
 """What a fit can claim: uncertainties, identifiability, image metrics and BIC.
 
-* Uncertainty: Gauss-Newton covariance ``s^2 (J^T J)^+`` in the unconstrained coordinates with
-  the noise variance ``s^2 = RSS / (n - rank)`` estimated from the residuals, carried to the
-  natural parameters by the delta method ``G C G^T`` (``G`` the Jacobian of the transforms).
+* Uncertainty: Gauss-Newton covariance ``s^2 (J^T J)^+`` with the noise variance
+  ``s^2 = RSS / (n - rank)`` estimated from the residuals. ``J`` is taken with respect to the
+  natural parameters themselves (not the fit's bounded transforms, whose derivative vanishes
+  on a bound), restricted to the complement of the known gauge directions (the length of a
+  direction; intensity against attenuation; exposure against either): the minimum-norm gauge.
 * Identifiability: singular values of the column-scaled residual Jacobian at the solution.
   Directions with a singular value below ``rtol * s_max`` cannot be determined by the data;
   the parameters they involve are reported as undetermined (no standard deviation), with a
@@ -45,65 +47,61 @@ def _explain(names: list[str], model: str, zero: bool) -> str:
     return f"{listed}: cannot be determined separately from this image"
 
 
-def identifiability(J: np.ndarray, G: np.ndarray, residual: np.ndarray, u_names: list[str],
-                    nat_names: list[str], model: str, rtol: float) -> dict:
-    """Rank, condition number, covariance and undetermined parameters.
+def identifiability(J: np.ndarray, gauge: np.ndarray, residual: np.ndarray,
+                    names: list[str], model: str, rtol: float) -> dict:
+    """Rank, condition number, covariance and undetermined parameters, in natural units.
 
-    ``J`` (n, p) residual Jacobian in the unconstrained coordinates, ``G`` (q, p) Jacobian of
-    the natural parameters, ``residual`` (n,) at the solution.
+    ``J`` (n, q) residual Jacobian with respect to the natural parameters (degrees for
+    angles) at the solution; ``gauge`` (q, m) directions known to leave the image unchanged
+    (fixed by the fit's gauge, so not reported as undetermined); ``residual`` (n,).
     """
     J = np.asarray(J, np.float64)
-    G = np.asarray(G, np.float64)
-    n, p = J.shape
+    n, q = J.shape
     col = np.linalg.norm(J, axis=0)
-    zero_cols = col <= 1e-12 * max(col.max(), 1e-300)
-    scale = np.where(zero_cols, 1.0, col)
-    Js = J / scale
-    U, s, Vt = np.linalg.svd(Js, full_matrices=False)
+    zero = col <= 1e-12 * max(col.max(), 1e-300)
+    live = np.flatnonzero(~zero)
+    undetermined: set[int] = set(np.flatnonzero(zero).tolist())
+    messages = [_explain([names[j]], model, True) for j in np.flatnonzero(zero)]
+    # Basis of the live natural coordinates orthogonal to the gauge directions.
+    g = np.asarray(gauge, np.float64)[live] if gauge.size else np.zeros((len(live), 0))
+    g = g[:, np.linalg.norm(g, axis=0) > 0]
+    if g.shape[1]:
+        ug, sg, _ = np.linalg.svd(g, full_matrices=True)
+        m = int((sg > 1e-9 * sg.max()).sum())
+        B = ug[:, m:]
+    else:
+        B = np.eye(len(live))
+    Jb = J[:, live] @ B
+    cb = np.linalg.norm(Jb, axis=0)
+    cb = np.where(cb > 0, cb, 1.0)
+    _, s, Vt = np.linalg.svd(Jb / cb, full_matrices=False)
     s_max = s.max() if s.size else 0.0
     keep = s > rtol * s_max
     rank = int(keep.sum())
     cond = float(s_max / s.min()) if s.size and s.min() > 0 else math.inf
     rss = float(np.sum(np.asarray(residual, np.float64) ** 2))
-    dof = max(n - rank, 1)
-    sigma2 = rss / dof
-    # Covariance in scaled coordinates over the identifiable subspace, then unscaled.
+    sigma2 = rss / max(n - rank, 1)
     Vk = Vt[keep].T
-    cov_s = (Vk / s[keep] ** 2) @ Vk.T * sigma2
-    cov_u = cov_s / np.outer(scale, scale)
-    cov_nat = G @ cov_u @ G.T
-    std = np.sqrt(np.maximum(np.diag(cov_nat), 0.0))
-    # Undetermined natural parameters: those moved by a null direction of J.
-    undetermined: set[int] = set()
-    messages: list[str] = []
-    # Parameters with no gradient at all: one message each.
-    for j in np.flatnonzero(zero_cols):
-        involved = [i for i in range(len(nat_names)) if abs(G[i, j]) > 0]
-        undetermined.update(involved)
-        messages.append(_explain([u_names[j]], model, True))
-    # Other null directions: combinations of parameters the data cannot separate.
-    null_rows = [k for k in np.flatnonzero(~keep) if not np.any(
-        zero_cols[np.abs(Vt[k]) > 0.2])]
-    null = Vt[null_rows].T / scale[:, None]  # (p, m) in unconstrained units
-    for k in range(null.shape[1]):
-        v = null[:, k]
-        moved = G @ v
-        ref = np.linalg.norm(G, axis=1) * np.linalg.norm(v) + 1e-300
-        involved = [i for i in range(len(nat_names)) if abs(moved[i]) > 0.05 * ref[i]]
-        if not involved:
-            continue
-        undetermined.update(involved)
-        u_involved = [u_names[j] for j in range(p) if abs(Vt[null_rows[k], j]) > 0.2]
-        messages.append(_explain([nat_names[i] for i in involved], model, False)
-                        + (f" [unconstrained: {', '.join(u_involved)}]" if u_involved else ""))
-    d = np.sqrt(np.maximum(np.diag(cov_nat), 1e-300))
-    corr = cov_nat / np.outer(d, d)
+    cov_b = (Vk / s[keep] ** 2) @ Vk.T * sigma2 / np.outer(cb, cb)
+    cov = np.zeros((q, q))
+    cov[np.ix_(live, live)] = B @ cov_b @ B.T
+    # Null directions beyond the gauge: combinations the data cannot separate.
+    for k in np.flatnonzero(~keep):
+        move = B @ (Vt[k] / cb)
+        move = np.abs(move) / (np.abs(move).max() + 1e-300)
+        involved = [int(live[i]) for i in np.flatnonzero(move > 0.05)]
+        if involved:
+            undetermined.update(involved)
+            messages.append(_explain([names[i] for i in involved], model, False))
+    std = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    d = np.sqrt(np.maximum(np.diag(cov), 1e-300))
+    corr = cov / np.outer(d, d)
     for i in undetermined:
         corr[i, :] = np.nan
         corr[:, i] = np.nan
-    return {"rank": rank, "n_free": p, "condition_number": cond,
+    return {"rank": rank, "n_free": q - g.shape[1], "condition_number": cond,
             "singular_values": s.tolist(), "unidentified": messages,
-            "undetermined": sorted(undetermined), "std": std, "cov": cov_nat,
+            "undetermined": sorted(undetermined), "std": std, "cov": cov,
             "correlation": corr, "noise_sigma": math.sqrt(sigma2), "rss": rss, "n": n}
 
 

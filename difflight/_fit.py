@@ -20,6 +20,7 @@ from collections.abc import Sequence
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import lineax as lx
 import numpy as np
 import optax
 import optimistix as optx
@@ -37,6 +38,12 @@ __all__ = ["fit", "FitResult", "FitStatus", "SOLVERS", "Target", "prepare_target
 
 SOLVERS: tuple[str, ...] = ("lm", "gn", "dogleg", "bfgs", "adam")
 _COLUMN_NORM = 30.0
+_FTOL_WINDOW = 5
+# The damped Gauss-Newton system [J; sqrt(lambda) I] dz = [r; 0] is solved through its normal
+# equations (p x p, Cholesky) rather than a QR of the (n + p) x p matrix: XLA's QR of a tall
+# matrix costs ~8 ms at n = 196608, p = 6 on 2 CPU cores, the normal equations well under 1.
+# The Jacobi scaling of the coordinates keeps J^T J well conditioned.
+_LM_LINEAR_SOLVER = lx.Normal(lx.Cholesky())
 
 
 class FitStatus(enum.Enum):
@@ -218,7 +225,7 @@ class _Problem(eqx.Module):
 
 def _make_solver(name: str, rtol: float, atol: float):
     if name == "lm":
-        return optx.LevenbergMarquardt(rtol=rtol, atol=atol)
+        return optx.LevenbergMarquardt(rtol=rtol, atol=atol, linear_solver=_LM_LINEAR_SOLVER)
     if name == "gn":
         return optx.GaussNewton(rtol=rtol, atol=atol)
     if name == "dogleg":
@@ -228,13 +235,23 @@ def _make_solver(name: str, rtol: float, atol: float):
     raise ValueError(f"unknown solver {name!r}; expected one of {', '.join(SOLVERS)}")
 
 
+def _state_loss(state, fallback):
+    """Loss at the accepted point, read from the solver state when it holds it."""
+    info = getattr(state, "f_info", None)
+    if isinstance(info, optx.FunctionInfo.ResidualJac):
+        return 0.5 * jnp.sum(info.residual**2)
+    if hasattr(info, "f"):
+        return info.f
+    return fallback()
+
+
 def _progress(step, loss):
     print(f"  iter {int(step):4d}  loss {float(loss):.6e}", file=sys.stderr, flush=True)
 
 
 @eqx.filter_jit
 def _solve(problem: _Problem, u0, solver_name: str, max_steps: int, rtol: float, atol: float,
-           lr: float, verbose: bool):
+           ftol: float, lr: float, verbose: bool):
     """Run the solver to completion in one jit: (u, steps, stopped, history, nonfinite)."""
     history = jnp.full((max_steps + 1,), jnp.nan, u0.dtype)
 
@@ -274,10 +291,32 @@ def _solve(problem: _Problem, u0, solver_name: str, max_steps: int, rtol: float,
     solver = _make_solver(solver_name, rtol, atol)
     options: dict = {}
     tags = frozenset()
+
+    # The residuals with their Jacobian materialised once per linearisation (n x p, p small):
+    # optimistix linearises fn and then applies the linear map p + 1 times per step (to
+    # build the damped system and to predict the reduction); with this rule each application
+    # is a small matmul instead of a pass through the renderer.
+    @jax.custom_jvp
+    def residuals_z(z):
+        return problem.residuals(problem.to_u(z))
+
+    @residuals_z.defjvp
+    def _residuals_z_jvp(primals, tangents):
+        (z,), (dz,) = primals, tangents
+
+        def f(v):
+            r = problem.residuals(problem.to_u(v))
+            return r, r
+
+        jac, r = jax.jacfwd(f, has_aux=True)(z)  # one pass gives residuals and Jacobian
+        return r, jac @ dz
+
+    # BFGS's line search may sit on one point for several steps: no ftol test there.
+    use_ftol = solver_name != "bfgs"
     if solver_name == "bfgs":
-        fn = lambda u, a: (loss_of(u), None)  # noqa: E731
+        fn = lambda z, a: (loss_of(z), None)  # noqa: E731
     else:
-        fn = lambda z, a: (problem.residuals(problem.to_u(z)), None)  # noqa: E731
+        fn = lambda z, a: (residuals_z(z), None)  # noqa: E731
     # As optimistix's own iterate loop: closure-convert fn so the solver state holds the same
     # static jaxprs on every step, and carry only the state's arrays through the while loop.
     fn = eqx.filter_closure_convert(fn, u0, None)
@@ -295,11 +334,16 @@ def _solve(problem: _Problem, u0, solver_name: str, max_steps: int, rtol: float,
         state = eqx.combine(static_state, dyn)
         u_new, state, _ = solver.step(fn, u, None, options, state, tags)
         done, result = solver.terminate(fn, u, None, options, state, tags)
-        loss = loss_of(u_new)
+        loss = _state_loss(state, lambda: loss_of(u_new))
         hist = hist.at[step + 1].set(loss)
         if verbose:
             jax.debug.callback(_progress, step + 1, loss)
-        done = done | (result != optx.RESULTS.successful) | ~jnp.isfinite(loss)
+        # MINPACK-style ftol: the sum of squares fell by less than ftol (relative) over the
+        # last _FTOL_WINDOW steps, i.e. the solve sits at its precision floor or in a flat
+        # valley (a direction the data cannot determine, reported by the diagnostics).
+        past = hist[jnp.maximum(step + 1 - _FTOL_WINDOW, 0)]
+        flat = (step + 1 >= _FTOL_WINDOW) & (past - loss <= ftol * past) & use_ftol
+        done = done | flat | (result != optx.RESULTS.successful) | ~jnp.isfinite(loss)
         return step + 1, u_new, eqx.partition(state, eqx.is_array)[0], done, hist
 
     init = (jnp.asarray(0), u0, dyn0, jnp.asarray(done0), history)
@@ -338,7 +382,8 @@ def fit(targets, scene, *, model: str = "d3d9",
         free: str | Sequence[str] | Sequence[Sequence[str]] = ("theta", "phi", "falloff",
                                                                "attenuation"),
         solver: str = "lm", shading: str | None = None, mask="auto", max_steps: int = 100,
-        rtol: float = 1e-6, atol: float = 1e-9, exposure: bool = False,
+        rtol: float = 1e-6, atol: float = 1e-9, ftol: float | None = None,
+        exposure: bool = False,
         lights: Sequence | None = None, multistart: int = 1, learning_rate: float = 0.05,
         saturate: bool | None = None, verbose: bool = False, seed: int = 0) -> FitResult:
     """Fit the free parameters of the scene's lights to ``targets``.
@@ -358,6 +403,9 @@ def fit(targets, scene, *, model: str = "d3d9",
         lights: first guess replacing the scene's lights.
         multistart: number of starts (the first guess plus perturbed cone angles); the best
             final loss wins.
+        rtol, atol: optimistix's step tolerances; ftol: also stop when the loss fell by less
+            than this fraction over the last 5 steps (default 1e-6 in float32, 1e-10 in
+            float64).
         verbose: print iteration and loss on stderr while solving.
 
     Returns:
@@ -414,8 +462,10 @@ def fit(targets, scene, *, model: str = "d3d9",
     for _ in range(max(multistart, 1) - 1):
         starts.append(jnp.asarray(rng.normal(0.0, 0.5, u0.shape), u0.dtype) * col)
 
-    args = (solver, int(max_steps), float(rtol), float(atol), float(learning_rate),
-            bool(verbose))
+    if ftol is None:  # a few float32 ulps of the loss, or tighter in float64
+        ftol = 1e-6 if u0.dtype == jnp.float32 else 1e-10
+    args = (solver, int(max_steps), float(rtol), float(atol), float(ftol),
+            float(learning_rate), bool(verbose))
     t0 = time.perf_counter()
     compiled = _solve.lower(problem, u0, *args).compile() if hasattr(_solve, "lower") else None
     t_compile = time.perf_counter() - t0
@@ -467,13 +517,23 @@ def _finish(problem, prepared, layout, u, status, steps, history, solver, model,
                  for i, k, c in nat_keys]
     std_lists: list[dict] = [{} for _ in problem.base]
     if finite:
-        r = np.asarray(problem.residuals(u))[keep]
-        J = np.asarray(jax.jacfwd(problem.residuals)(u))[keep]
+        nat = layout.natural(u, problem.base)
+
+        def residual_nat(v):
+            lights_v, gain_v = layout.from_natural(v, problem.base)
+            imgs = [gain_v * render(sc, lights_v, fragments=f, model=problem.model,
+                                    shading=problem.shading, saturate=problem.saturate)
+                    for sc, f in zip(problem.scenes, problem.fragments)]
+            return jnp.concatenate([(img - t).reshape(-1) for img, t in
+                                    zip(imgs, problem.targets)])
+
+        r = np.asarray(residual_nat(nat))[keep]
+        J = np.asarray(jax.jacfwd(residual_nat)(nat))[keep]
         finite = bool(np.all(np.isfinite(J)) and np.all(np.isfinite(r)))
     if finite:
-        G = np.asarray(jax.jacfwd(lambda v: layout.natural(v, problem.base))(u))
         rtol = 1e-4 if u.dtype == jnp.float32 else 1e-8
-        ident = identifiability(J, G, r, layout.u_names(), nat_names, model, rtol)
+        ident = identifiability(J, layout.gauge_vectors(np.asarray(nat, np.float64)), r,
+                                nat_names, model, rtol)
     else:
         n = int(keep.sum())
         ident = {"rank": 0, "n_free": layout.size, "condition_number": math.inf,

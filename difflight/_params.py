@@ -6,9 +6,12 @@ domain:
 * ``phi = pi * sigmoid(u)`` and ``theta = phi * sigmoid(v)``: ``0 < theta < phi < pi`` (when only
   one of the two is free the other bounds it);
 * ``falloff = exp(u)`` (> 0);
-* ``attenuation = exp(u)`` per term (>= 0, never all zero). When the light's ``diffuse`` (or the
-  exposure gain) is free too, intensity and attenuation share one scale: the gauge is fixed by
-  keeping ``a0 + a1 + a2`` at its initial value, ``attenuation = S * softmax([0, u1, u2])``;
+* ``attenuation = u^2 + 1e-9`` per term: >= 0, never all zero, and able to *reach* 0 (pure
+  inverse-square light has a0 = a1 = 0, which ``exp(u)`` would only approach as u -> -inf,
+  with ever slower steps). When the light's ``diffuse`` (or the exposure gain) is free too,
+  intensity and attenuation share one scale: the gauge is fixed by keeping ``a0 + a1 + a2`` at
+  its first guess ``S``, ``attenuation = S w / sum(w)`` with ``w = 1`` for the first guess's
+  largest term and ``w = u^2`` for the other two;
 * ``diffuse = exp(u)`` per channel; with the exposure gain free its gauge is fixed the same way
   (the geometric mean of the channels is kept);
 * ``position`` is free as is; ``direction = normalize(d0 + u1 e1 + u2 e2)`` with ``e1, e2`` an
@@ -36,6 +39,8 @@ FREE_NAMES: tuple[str, ...] = ("theta", "phi", "falloff", "attenuation", "diffus
                                "direction")
 _NEEDS_SPOT = {"theta", "phi", "falloff", "direction"}
 _EDGE = 1e-4  # keeps sigmoid arguments of the first guess finite at a closed bound
+_ATT_FLOOR = 1e-9  # attenuation = u^2 + floor: never all zero
+_ATT_START = 1e-2  # a zero term starts at this fraction of the largest (u = 0 has no gradient)
 
 
 def parse_free(free: str | Sequence[str]) -> tuple[str, ...]:
@@ -56,12 +61,14 @@ def _logit(p: float) -> float:
     return math.log(p / (1 - p))
 
 
-def _basis(d0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    d0 = d0 / np.linalg.norm(d0)
-    helper = np.array([1.0, 0.0, 0.0]) if abs(d0[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    e1 = np.cross(d0, helper)
-    e1 /= np.linalg.norm(e1)
-    return e1, np.cross(d0, e1)
+def _basis(d0):
+    """Unit ``d0`` and an orthonormal basis (e1, e2) of the plane perpendicular to it."""
+    d0 = d0 / jnp.linalg.norm(d0)
+    helper = jnp.where(jnp.abs(d0[0]) < 0.9, jnp.array([1.0, 0.0, 0.0], d0.dtype),
+                       jnp.array([0.0, 1.0, 0.0], d0.dtype))
+    e1 = jnp.cross(d0, helper)
+    e1 = e1 / jnp.linalg.norm(e1)
+    return d0, e1, jnp.cross(d0, e1)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -128,12 +135,19 @@ class ParamLayout:
                 u[b.start] = _logit(float(lt.theta) / max(float(lt.phi), 1e-9))
             elif b.name == "falloff":
                 u[b.start] = math.log(max(float(lt.falloff), 1e-3))
-            elif b.name in ("attenuation", "diffuse"):
-                vals = np.maximum(np.asarray(getattr(lt, b.name), np.float64), 1e-3)
+            elif b.name == "attenuation":
+                a = np.asarray(lt.attenuation, np.float64)
+                a = np.maximum(a, _ATT_START * a.max())
+                if b.size == 2:
+                    pin = int(np.argmax(np.asarray(lt.attenuation)))
+                    others = [k for k in range(3) if k != pin]
+                    u[b.start:b.start + 2] = np.sqrt(a[others] / a[pin])
+                else:
+                    u[b.start:b.start + 3] = np.sqrt(a)
+            elif b.name == "diffuse":
+                vals = np.maximum(np.asarray(lt.diffuse, np.float64), 1e-3)
                 logs = np.log(vals)
-                if b.size == 2 and b.name == "attenuation":
-                    u[b.start:b.start + 2] = logs[1:] - logs[0]
-                elif b.size == 2:
+                if b.size == 2:
                     u[b.start:b.start + 2] = logs[:2] - logs.mean()
                 else:
                     u[b.start:b.start + 3] = logs
@@ -164,11 +178,13 @@ class ParamLayout:
             if "attenuation" in mine:
                 m = mine["attenuation"]
                 if m.shape[0] == 2:
-                    total = jnp.sum(light.attenuation)
-                    vals["attenuation"] = total * jax.nn.softmax(jnp.concatenate(
-                        [jnp.zeros(1, u.dtype), m]))
+                    pin = jnp.argmax(light.attenuation)
+                    w = jnp.ones(3, u.dtype)
+                    others = jnp.array([[1, 2], [0, 2], [0, 1]])[pin]
+                    w = w.at[others].set(m * m + _ATT_FLOOR)
+                    vals["attenuation"] = jnp.sum(light.attenuation) * w / jnp.sum(w)
                 else:
-                    vals["attenuation"] = jnp.exp(m)
+                    vals["attenuation"] = m * m + _ATT_FLOOR
             if "diffuse" in mine:
                 m = mine["diffuse"]
                 if m.shape[0] == 2:
@@ -178,10 +194,9 @@ class ParamLayout:
             if "position" in mine:
                 vals["position"] = mine["position"]
             if "direction" in mine:
-                d0 = np.asarray(light.direction, np.float64)
-                e1, e2 = _basis(d0)
+                d0, e1, e2 = _basis(light.direction)
                 m = mine["direction"]
-                d = d0 / np.linalg.norm(d0) + m[0] * e1 + m[1] * e2
+                d = d0 + m[0] * e1 + m[1] * e2
                 vals["direction"] = d / jnp.linalg.norm(d)
             if vals:
                 out[i] = _replace(light, vals)
@@ -217,6 +232,56 @@ class ParamLayout:
         if self.exposure:
             parts.append(jnp.atleast_1d(gain))
         return jnp.concatenate(parts)
+
+    def from_natural(self, nat: jnp.ndarray, base: Sequence) -> tuple[list, jnp.ndarray]:
+        """Inverse of :meth:`natural`: lights (and gain) with the free fields set directly
+        from natural values (angles in degrees). No transforms: for diagnostics at the
+        solution, where bounded transforms would hide a parameter sitting on its bound."""
+        out, k = list(base), 0
+        for i, names in enumerate(self.free):
+            vals = {}
+            for name in FREE_NAMES:
+                if name not in names:
+                    continue
+                if name in ("theta", "phi", "falloff"):
+                    v = nat[k]
+                    vals[name] = jnp.radians(v) if name != "falloff" else v
+                    k += 1
+                else:
+                    vals[name] = nat[k:k + 3]
+                    k += 3
+            if vals:
+                out[i] = _replace(base[i], vals)
+        gain = nat[k] if self.exposure else jnp.asarray(1.0, nat.dtype)
+        return out, gain
+
+    def gauge_vectors(self, nat: np.ndarray) -> np.ndarray:
+        """(q, m) directions in natural space that leave every image unchanged: the length of
+        a free direction; intensity against attenuation; exposure gain against either."""
+        keys = self.natural_names()
+        q = len(keys)
+        where = {}
+        for j, (i, key, c) in enumerate(keys):
+            where.setdefault((i, key), []).append(j)
+        vecs = []
+
+        def vec(pairs):
+            v = np.zeros(q)
+            for (i, key), sign in pairs:
+                idx = where[(i, key)]
+                v[idx] = sign * nat[idx]
+            return v
+
+        for i, names in enumerate(self.free):
+            if "direction" in names:
+                vecs.append(vec([((i, "direction"), 1.0)]))
+            if "diffuse" in names and "attenuation" in names:
+                vecs.append(vec([((i, "diffuse"), 1.0), ((i, "attenuation"), 1.0)]))
+            if self.exposure and "diffuse" in names:
+                vecs.append(vec([((-1, "gain"), 1.0), ((i, "diffuse"), -1.0)]))
+            elif self.exposure and "attenuation" in names:
+                vecs.append(vec([((-1, "gain"), 1.0), ((i, "attenuation"), 1.0)]))
+        return np.stack(vecs, 1) if vecs else np.zeros((q, 0))
 
     def natural_names(self) -> list[tuple[int, str, int | None]]:
         """(light, key, component) per natural value; keys as in the JSON result."""
