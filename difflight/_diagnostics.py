@@ -22,6 +22,8 @@ import numpy as np
 
 __all__ = ["identifiability", "image_metrics", "bic"]
 
+_INVOLVED = 0.01  # relative image effect above which a null direction involves a parameter
+
 
 def _explain(names: list[str], model: str, zero: bool) -> str:
     """A sentence for one undetermined combination of natural parameter names."""
@@ -86,10 +88,13 @@ def identifiability(J: np.ndarray, gauge: np.ndarray, residual: np.ndarray,
     cov = np.zeros((q, q))
     cov[np.ix_(live, live)] = B @ cov_b @ B.T
     # Null directions beyond the gauge: combinations the data cannot separate.
+    # A null direction can be followed without bound, so every parameter it moves by a
+    # visible amount is undetermined: judge "visible" by the image effect of the move
+    # (|move_i| times the parameter's own column norm), relative to the largest one.
     for k in np.flatnonzero(~keep):
-        move = B @ (Vt[k] / cb)
-        move = np.abs(move) / (np.abs(move).max() + 1e-300)
-        involved = [int(live[i]) for i in np.flatnonzero(move > 0.05)]
+        move = np.abs(B @ (Vt[k] / cb)) * col[live]
+        move = move / (move.max() + 1e-300)
+        involved = [int(live[i]) for i in np.flatnonzero(move > _INVOLVED)]
         if involved:
             undetermined.update(involved)
             messages.append(_explain([names[i] for i in involved], model, False))

@@ -264,7 +264,9 @@ def _solve(problem: _Problem, u0, solver_name: str, max_steps: int, rtol: float,
         jax.debug.callback(_progress, 0, history[0])
 
     if solver_name == "adam":
-        opt = optax.adam(lr)
+        # lr is in unit-column coordinates (each step changes the image by about lr); the
+        # solver coordinates z have columns of norm _COLUMN_NORM.
+        opt = optax.adam(lr / _COLUMN_NORM)
         vg = jax.value_and_grad(loss_of)
 
         def cond(c):

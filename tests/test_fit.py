@@ -158,3 +158,70 @@ def test_cli_fit_missing_target(demo_files, capsys):
     code = fit_light_params([str(d / "nope.png"), "--scene", str(d / "guess.toml"), "--quiet"])
     err = capsys.readouterr().err.strip()
     assert code == 2 and "nope.png" in err and len(err.splitlines()) == 1
+
+
+@pytest.mark.parametrize("solver", ["gn", "dogleg"])
+def test_other_least_squares_solvers(solver):
+    scene = _scene(TRUE)
+    target = np.asarray(dl.render(scene))
+    near = dl.SpotLight((0.0, -1.2, 0.0), (0.0, 1.0, 0.0), theta=math.radians(23),
+                        phi=math.radians(52), falloff=1.0, attenuation=(0.2, 0.0, 1.0))
+    res = dl.fit(target, scene, lights=[near], free="theta,phi", solver=solver)
+    assert res.status is dl.FitStatus.CONVERGED, res.message
+    assert abs(math.degrees(float(res.lights[0].theta)) - 25) < 0.01
+    assert abs(math.degrees(float(res.lights[0].phi)) - 50) < 0.01
+
+
+def test_adam_baseline_reduces_the_loss():
+    scene = _scene(TRUE)
+    res = dl.fit(np.asarray(dl.render(scene)), scene, lights=[GUESS], free="theta,phi",
+                 solver="adam", max_steps=150, learning_rate=0.05)
+    assert res.loss_history[-1] < 0.01 * res.loss_history[0]
+    assert res.status in (dl.FitStatus.CONVERGED, dl.FitStatus.MAX_STEPS)
+
+
+def test_exposure_gain_is_a_nuisance():
+    scene = _scene(TRUE)
+    target = 0.6 * np.asarray(dl.render(scene))
+    res = dl.fit(target, scene, lights=[GUESS], free="theta,phi,falloff", exposure=True)
+    assert res.converged, res.message
+    assert abs(res.gain - 0.6) < 1e-3
+    assert abs(math.degrees(float(res.lights[0].theta)) - 25) < 0.01
+
+
+def test_model_selection_prefers_the_smallest_model_that_fits():
+    scene = _scene(TRUE, res=32, subdiv=12)
+    target = np.asarray(dl.render(scene))
+    best, table = dl.select_model(target, scene, free="theta,phi,falloff",
+                                  models=("d3d9", "opengl"))
+    assert best.model == "d3d9"
+    assert (table[0]["model"], table[0]["lights"]) == ("d3d9", 1)
+    assert [r["bic"] for r in table] == sorted(r["bic"] for r in table)
+
+
+@pytest.fixture()
+def clipped_png(tmp_path):
+    path = tmp_path / "white.png"
+    dl.write_image(path, np.ones((48, 48, 3)))
+    return path
+
+
+def test_cli_all_clipped_image(demo_files, clipped_png, capsys):
+    code = fit_light_params([str(clipped_png), "--scene", str(demo_files / "guess.toml"),
+                             "--quiet"])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and "clipped" in err and len(err.splitlines()) == 1, err
+
+
+def test_cli_wrong_size_and_bad_scene(demo_files, tmp_path, capsys):
+    small = tmp_path / "small.png"
+    dl.write_image(small, np.full((20, 30, 3), 0.3))
+    assert fit_light_params([str(small), "--scene", str(demo_files / "guess.toml"),
+                             "--quiet"]) == 2
+    assert "30x20" in capsys.readouterr().err
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[camera\n")
+    assert fit_light_params([str(demo_files / "target.png"), "--scene", str(bad),
+                             "--quiet"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "bad.toml" in err and len(err.splitlines()) == 1

@@ -1,0 +1,260 @@
+"""How well the fitter recovers known lights from images difflight rendered itself.
+
+Measures, in one run, what the fitter issue asks for:
+
+* noise-free targets: cone-angle errors (degrees) and relative errors of Falloff and of the
+  attenuation ratios a0/a2, a1/a2 where the image determines them (an oblique wall, and a joint
+  fit of two walls at different distances), and what the frontal wall cannot determine;
+* 8-bit sRGB quantisation plus 1% Gaussian noise: cone-angle errors;
+* calibration over N noisy trials: how often the true value lies within two reported standard
+  deviations;
+* speed: median solve time of a 256x256 fit with five and with six free parameters after
+  compilation, and the first fit in a fresh process with a cold and with a warm persistent
+  compilation cache.
+
+Writes ``experiments/results/fit_accuracy.md`` and ``fit_accuracy.json``. Usage::
+
+    python experiments/fit_accuracy.py            # full (several minutes on 2 CPU cores)
+    python experiments/fit_accuracy.py --quick    # small sizes, for the test suite
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import difflight as dl
+from difflight._io import linear_to_srgb, srgb_to_linear
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+RESULTS = os.path.join(HERE, "results")
+
+TRUE = dict(theta=math.radians(25.0), phi=math.radians(50.0), falloff=1.3,
+            attenuation=(0.3, 0.2, 1.0))
+GUESS = dict(theta=math.radians(18.0), phi=math.radians(58.0), falloff=1.0,
+             attenuation=(0.5, 0.1, 0.5))
+
+
+def wall_scene(res: int, subdiv: int, tilt_deg: float = 0.0, distance: float = 1.2,
+               light=None) -> dl.Scene:
+    """A 3x3 wall at the origin, turned ``tilt_deg`` about z; the spot ``distance`` in front."""
+    t = math.radians(tilt_deg)
+    normal = (math.sin(t), -math.cos(t), 0.0)
+    cam = dl.Camera.look_at((0, -3, 0), (0, 0, 0), (0, 0, 1), 39.6, "x", res, res)
+    wall = dl.quad((0, 0, 0), normal, (0, 0, 1), (3, 3), subdiv, dl.Material(diffuse=(0.7,) * 3))
+    if light is None:
+        light = spot(TRUE, distance)
+    return dl.plan_scene(dl.Scene(camera=cam, mesh=wall, lights=(light,),
+                                  global_ambient=jnp.zeros(3), background=jnp.zeros(3)))
+
+
+def spot(p: dict, distance: float = 1.2) -> dl.SpotLight:
+    return dl.SpotLight((0.0, -distance, 0.0), (0.0, 1.0, 0.0), theta=p["theta"], phi=p["phi"],
+                        falloff=p["falloff"], attenuation=p["attenuation"])
+
+
+def photo(image: np.ndarray, rng: np.random.Generator, noise: float) -> np.ndarray:
+    """As a photo arrives: + Gaussian noise (sigma = noise x peak), clip, sRGB 8-bit, decode."""
+    noisy = image + rng.normal(0.0, noise * float(image.max()), image.shape)
+    codes = np.round(linear_to_srgb(np.clip(noisy, 0.0, 1.0)) * 255.0) / 255.0
+    return srgb_to_linear(codes).astype(np.float32)
+
+
+def errors(res: dl.FitResult, distance: float = 1.2) -> dict:
+    (lt,) = res.lights
+    a = np.asarray(lt.attenuation, np.float64)
+    at = np.asarray(TRUE["attenuation"], np.float64)
+    std = res.std[0]
+    return {
+        "status": res.status.value, "iterations": res.iterations,
+        "theta_err_deg": math.degrees(float(lt.theta) - TRUE["theta"]),
+        "phi_err_deg": math.degrees(float(lt.phi) - TRUE["phi"]),
+        "falloff_rel_err": float(lt.falloff) / TRUE["falloff"] - 1.0,
+        "a0_a2_rel_err": (a[0] / a[2]) / (at[0] / at[2]) - 1.0,
+        "a1_a2_rel_err": (a[1] / a[2]) / (at[1] / at[2]) - 1.0,
+        "std": std, "undetermined": res.identifiability["undetermined"],
+        "solve_s": res.time_s["solve"],
+    }
+
+
+def fmt_err(x: float, digits: int = 4) -> str:
+    return f"{x:+.{digits}f}"
+
+
+def cold_warm_first_fit(res: int) -> dict:
+    """First fit in a fresh process (the CLI), with an empty and then a warm JAX cache."""
+    out = {}
+    with tempfile.TemporaryDirectory() as d:
+        scene_true = os.path.join(d, "true.toml")
+        demo = open(os.path.join(HERE, "..", "data", "demo_scene.toml")).read()
+        demo = demo.replace("width = 256", f"width = {res}").replace(
+            "height = 256", f"height = {res}")
+        open(scene_true, "w").write(demo)
+        guess = demo.replace("theta_deg = 25.0", "theta_deg = 18.0").replace(
+            "phi_deg = 50.0", "phi_deg = 58.0")
+        scene_guess = os.path.join(d, "guess.toml")
+        open(scene_guess, "w").write(guess)
+        target = os.path.join(d, "target.exr")
+        subprocess.run([sys.executable, "-m", "difflight._cli", "render", scene_true, "--out",
+                        target, "--quiet"], check=True)
+        env = dict(os.environ, DIFFLIGHT_CACHE_DIR=os.path.join(d, "cache"))
+        for label in ("cold", "warm"):
+            result = os.path.join(d, f"{label}.json")
+            t0 = time.perf_counter()
+            subprocess.run([sys.executable, "-m", "difflight._cli", "fit", target, "--scene",
+                            scene_guess, "--free", "theta,phi,falloff", "--out", result,
+                            "--quiet", "--force"], check=True, env=env,
+                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            wall = time.perf_counter() - t0
+            doc = json.load(open(result))
+            out[label] = {"process_wall_s": wall, **doc["time_s"]}
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="small sizes, few trials")
+    ap.add_argument("--trials", type=int, default=50)
+    ap.add_argument("--out-dir", default=RESULTS)
+    args = ap.parse_args(argv)
+    res, subdiv = (48, 16) if args.quick else (256, 64)
+    trials = 3 if args.quick else args.trials
+    rng = np.random.default_rng(0)
+    report: dict = {"machine": f"{platform.machine()}, {os.cpu_count()} cores, jax "
+                               f"{jax.__version__} ({jax.default_backend()}), float32",
+                    "resolution": res, "subdivisions": subdiv}
+    free = "theta,phi,falloff,attenuation"
+    kw = dict(free=free, max_steps=300)
+
+    # -- A: noise-free ----------------------------------------------------------------------
+    print("A: noise-free targets", flush=True)
+    rows = {}
+    for name, tilt in (("frontal", 0.0), ("oblique 60 deg", 60.0)):
+        scene = wall_scene(res, subdiv, tilt)
+        target = np.asarray(dl.render(scene))
+        r = dl.fit(target, scene, lights=[spot(GUESS)], **kw)
+        rows[name] = errors(r)
+        print(f"  {name}: {rows[name]['status']} it={rows[name]['iterations']}", flush=True)
+    report["noise_free"] = rows
+    # Several images of one light fitted jointly: the same spot on two walls at distances 1.2
+    # and 2.0 (the fitter shares every light parameter between targets).
+    wall2 = wall_scene(res, subdiv, 0.0, 1.2)
+    far_wall = dl.plan_scene(dl.Scene(
+        camera=dl.Camera.look_at((0, -3, 0), (0, 0.8, 0), (0, 0, 1), 39.6, "x", res, res),
+        mesh=dl.quad((0, 0.8, 0), (0, -1, 0), (0, 0, 1), (4, 4), subdiv,
+                     dl.Material(diffuse=(0.7,) * 3)),
+        lights=(spot(TRUE),), global_ambient=jnp.zeros(3), background=jnp.zeros(3)))
+    t2 = np.asarray(dl.render(far_wall))
+    rj = dl.fit([np.asarray(dl.render(wall2)), t2], [wall2, far_wall], lights=[spot(GUESS)],
+                **kw)
+    rows["two walls (distances 1.2 and 2.0)"] = errors(rj)
+    print(f"  joint: {rj.status.value} it={rj.iterations}", flush=True)
+
+    # -- B + C: photo-like noise, calibration ----------------------------------------------
+    print(f"B/C: {trials} trials with 8-bit sRGB + 1% noise", flush=True)
+    calib = {"theta_deg": [], "phi_deg": [], "falloff": []}
+    trial_rows = []
+    for tilt, label in ((0.0, "frontal"), (60.0, "oblique 60 deg")):
+        scene = wall_scene(res, subdiv, tilt)
+        clean = np.asarray(dl.render(scene))
+        for k in range(trials):
+            target = photo(clean, rng, 0.01)
+            r = dl.fit(target, scene, lights=[spot(GUESS)], **kw)
+            e = errors(r)
+            e["wall"] = label
+            trial_rows.append(e)
+            for key, err in (("theta_deg", e["theta_err_deg"]), ("phi_deg", e["phi_err_deg"]),
+                             ("falloff", e["falloff_rel_err"] * TRUE["falloff"])):
+                s = e["std"].get(key)
+                calib[key].append((label, err, s))
+        print(f"  {label}: done", flush=True)
+    report["noisy_trials"] = trial_rows
+
+    # -- D: speed ---------------------------------------------------------------------------
+    print("D: speed", flush=True)
+    scene = wall_scene(res, subdiv, 0.0)
+    target = np.asarray(dl.render(scene))
+    speed = {}
+    for free_set in ("theta,phi,falloff,direction", "theta,phi,falloff,attenuation"):
+        times, its = [], []
+        for _ in range(3 if args.quick else 7):
+            r = dl.fit(target, scene, lights=[spot(GUESS)], free=free_set, max_steps=300)
+            times.append(r.time_s["solve"])
+            its.append(r.iterations)
+        n = len(r.identifiability["singular_values"])
+        speed[free_set] = {"n_free": n, "median_solve_s": statistics.median(times[1:]),
+                           "iterations": its[-1], "compile_s": r.time_s["compile"]}
+    report["speed"] = speed
+    report["first_fit"] = cold_warm_first_fit(res)
+
+    # -- write ------------------------------------------------------------------------------
+    os.makedirs(args.out_dir, exist_ok=True)
+    cmd = "python experiments/fit_accuracy.py" + (" --quick" if args.quick else "")
+    lines = [f"# fit_accuracy ({report['machine']})", "",
+             f"Command: `{cmd}`. Targets rendered by difflight ({res}x{res}, wall "
+             f"{subdiv}x{subdiv} cells, d3d9 model, vertex shading); true spot theta 25, "
+             "phi 50, falloff 1.3, attenuation (0.3, 0.2, 1); first guess theta 18, phi 58, "
+             "falloff 1, attenuation (0.5, 0.1, 0.5); free: theta, phi, falloff, attenuation.",
+             "", "## Noise-free", "",
+             "| target | status | iterations | theta err (deg) | phi err (deg) | falloff rel err "
+             "| a0/a2 rel err | a1/a2 rel err | undetermined |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for name, e in report["noise_free"].items():
+        und = ", ".join(e["undetermined"]) or "none"
+        lines.append(f"| {name} | {e['status']} | {e['iterations']} | "
+                     f"{fmt_err(e['theta_err_deg'])} | {fmt_err(e['phi_err_deg'])} | "
+                     f"{fmt_err(e['falloff_rel_err'], 5)} | {fmt_err(e['a0_a2_rel_err'], 5)} | "
+                     f"{fmt_err(e['a1_a2_rel_err'], 5)} | {und} |")
+    lines += ["", f"## 8-bit sRGB + 1% Gaussian noise, {trials} trials per wall", "",
+              "| wall | converged | median abs theta err | max abs theta err | median abs phi "
+              "err | max abs phi err | theta within 2 std | phi within 2 std | falloff within "
+              "2 std |", "|---|---|---|---|---|---|---|---|---|"]
+    for label in ("frontal", "oblique 60 deg"):
+        rows_ = [e for e in trial_rows if e["wall"] == label]
+        th = np.abs([e["theta_err_deg"] for e in rows_])
+        ph = np.abs([e["phi_err_deg"] for e in rows_])
+        conv = sum(e["status"] == "converged" for e in rows_)
+
+        def cover(key):
+            c = [(abs(err) <= 2 * s) for (lab, err, s) in calib[key] if lab == label and s]
+            und = sum(1 for (lab, _, s) in calib[key] if lab == label and not s)
+            text = f"{100 * np.mean(c):.0f}%" if c else "n/a"
+            return text + (f" ({und} undetermined)" if und else "")
+
+        lines.append(f"| {label} | {conv}/{len(rows_)} | {np.median(th):.3f} | {th.max():.3f} "
+                     f"| {np.median(ph):.3f} | {ph.max():.3f} | {cover('theta_deg')} | "
+                     f"{cover('phi_deg')} | {cover('falloff')} |")
+    lines += ["", "## Speed (after compilation; medians)", "",
+              "| free | free parameters | iterations | median solve (s) | compile (s) |",
+              "|---|---|---|---|---|"]
+    for k, v in speed.items():
+        lines.append(f"| {k} | {v['n_free']} | {v['iterations']} | {v['median_solve_s']:.3f} "
+                     f"| {v['compile_s']:.2f} |")
+    ff = report["first_fit"]
+    lines += ["", "First fit in a fresh process (`difflight fit`, free theta,phi,falloff): "
+              f"cold cache {ff['cold']['process_wall_s']:.1f} s wall "
+              f"(compile {ff['cold']['compile']:.2f} s), warm cache "
+              f"{ff['warm']['process_wall_s']:.1f} s wall (compile {ff['warm']['compile']:.2f} s)."]
+    text = "\n".join(lines) + "\n"
+    with open(os.path.join(args.out_dir, "fit_accuracy.md"), "w") as f:
+        f.write(text)
+    with open(os.path.join(args.out_dir, "fit_accuracy.json"), "w") as f:
+        json.dump(report, f, indent=1, default=float)
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
