@@ -50,12 +50,16 @@ def _explain(names: list[str], model: str, zero: bool) -> str:
 
 
 def identifiability(J: np.ndarray, gauge: np.ndarray, residual: np.ndarray,
-                    names: list[str], model: str, rtol: float) -> dict:
+                    names: list[str], model: str, rtol: float,
+                    noise_mask: np.ndarray | None = None) -> dict:
     """Rank, condition number, covariance and undetermined parameters, in natural units.
 
     ``J`` (n, q) residual Jacobian with respect to the natural parameters (degrees for
     angles) at the solution; ``gauge`` (q, m) directions known to leave the image unchanged
-    (fixed by the fit's gauge, so not reported as undetermined); ``residual`` (n,).
+    (fixed by the fit's gauge, so not reported as undetermined); ``residual`` (n,);
+    ``noise_mask`` (n,) the residuals to estimate the noise from (default: all). Residuals
+    where image or model sit at the black level are censored (noise clipped at 0 has a third
+    of the variance), so pooling them would understate the noise.
     """
     J = np.asarray(J, np.float64)
     n, q = J.shape
@@ -82,7 +86,11 @@ def identifiability(J: np.ndarray, gauge: np.ndarray, residual: np.ndarray,
     rank = int(keep.sum())
     cond = float(s_max / s.min()) if s.size and s.min() > 0 else math.inf
     rss = float(np.sum(np.asarray(residual, np.float64) ** 2))
-    sigma2 = rss / max(n - rank, 1)
+    if noise_mask is not None and int(np.sum(noise_mask)) > 10 * max(rank, 1):
+        r_ok = np.asarray(residual, np.float64)[noise_mask]
+        sigma2 = float(np.sum(r_ok**2)) / max(r_ok.size - rank, 1)
+    else:
+        sigma2 = rss / max(n - rank, 1)
     Vk = Vt[keep].T
     cov_b = (Vk / s[keep] ** 2) @ Vk.T * sigma2 / np.outer(cb, cb)
     cov = np.zeros((q, q))

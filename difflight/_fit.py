@@ -26,7 +26,7 @@ import optax
 import optimistix as optx
 
 from ._diagnostics import identifiability, image_metrics
-from ._io import read_image_with_info
+from ._io import read_image_with_info, srgb_to_linear
 from ._lighting import MODELS
 from ._lights import SpotLight
 from ._params import ParamLayout, parse_free
@@ -80,6 +80,8 @@ class Target:
     scene: Scene
     source: str
     clipped: int
+    censored: np.ndarray  # (H, W, 3) channels at the black level (code 0) on covered pixels
+    black: float  # linear value of half a code step: below it a channel reads as 0
 
 
 @dataclasses.dataclass
@@ -123,12 +125,15 @@ def _clip_level(info) -> float | None:
     return getattr(info, "clip_level", None)
 
 
-def prepare_targets(targets, scenes, mask="auto") -> list[Target]:
+def prepare_targets(targets, scenes, mask="auto", levels=None) -> list[Target]:
     """Read (if paths) and check targets, pair them with scenes and build the masks.
 
     ``mask="auto"`` keeps pixels the geometry covers and drops clipped pixels (any channel at
-    the file's clip level: 8/16-bit images); ``"none"`` keeps every pixel; a path or an (H, W)
-    array is a user mask (non-zero = fit) combined with the geometry coverage.
+    the file's clip level: 8/16-bit images); channels at code 0 are marked *censored* (the
+    fit treats them as "at most the black level", not as 0). ``"none"`` keeps every pixel; a
+    path or an (H, W) array is a user mask (non-zero = fit) combined with the geometry
+    coverage. ``levels=(black, white)`` gives the censoring levels of array targets (linear;
+    files know their own).
     """
     if isinstance(targets, (str, os.PathLike, np.ndarray, jax.Array)):
         targets = [targets]
@@ -140,12 +145,17 @@ def prepare_targets(targets, scenes, mask="auto") -> list[Target]:
         raise ValueError(f"got {len(targets)} targets but {len(scenes)} scenes")
     out = []
     for t, scene in zip(targets, scenes):
+        black = None
         if isinstance(t, (str, os.PathLike)):
             image, info = read_image_with_info(t)
             clip = _clip_level(info)
+            if clip is not None:  # half a code step above 0, decoded from sRGB
+                black = float(srgb_to_linear(np.asarray(0.5 / (2**info.bit_depth - 1))))
             source = os.fspath(t)
         else:
             image, clip, source = np.asarray(t, np.float32), None, "<array>"
+            if levels is not None:
+                black, clip = float(levels[0]), float(levels[1])
             if image.ndim != 3 or image.shape[-1] != 3:
                 raise ValueError(f"target array must be (H, W, 3), got {image.shape}")
             if not np.all(np.isfinite(image)):
@@ -157,8 +167,11 @@ def prepare_targets(targets, scenes, mask="auto") -> list[Target]:
         frags = rasterize_scene(scene)
         covered = np.asarray(frags.background) < 0.5
         clipped = np.zeros((h, w), bool)
+        dark = np.zeros((h, w, 3), bool)
         if clip is not None:
-            clipped = np.any(image >= clip - 1e-6, axis=-1)
+            clipped = np.any(image >= clip - 1e-6, axis=-1)  # white: no information
+        if black is not None:
+            dark = image <= black  # channels at code 0: censored, "at most black"
         if isinstance(mask, str) and mask == "auto":
             m = covered & ~clipped
         elif isinstance(mask, str) and mask == "none":
@@ -184,8 +197,11 @@ def prepare_targets(targets, scenes, mask="auto") -> list[Target]:
         if float(np.ptp(image[m])) <= 1e-6:
             raise ValueError(f"{source}: the image is constant over the fitted pixels; it "
                              "holds no information about the light's shape")
+        censored = dark & m[..., None] if not (isinstance(mask, str) and mask == "none") \
+            else np.zeros_like(dark)
         out.append(Target(image=image.astype(np.float32), mask=m, scene=scene, source=source,
-                          clipped=int((clipped & covered).sum())))
+                          clipped=int((clipped & covered).sum()), censored=censored,
+                          black=0.0 if black is None else black))
     return out
 
 
@@ -197,7 +213,10 @@ class _Problem(eqx.Module):
     scenes: tuple[Scene, ...]
     fragments: tuple
     targets: tuple[jax.Array, ...]
-    masks: tuple[jax.Array, ...]
+    masks: tuple[jax.Array, ...]  # (H, W, 3) 1 where a channel is fitted as a plain residual
+    censored: tuple[jax.Array, ...]  # (H, W, 3) 1 where a channel sits at the black level
+    black: tuple[jax.Array, ...]  # () linear value below which a channel reads as code 0
+    sigma: jax.Array  # () noise level for the censored residuals
     base: tuple
     u0: jax.Array
     scale: jax.Array  # solver coordinates z: u = u0 + z / scale (Jacobi preconditioning)
@@ -205,22 +224,34 @@ class _Problem(eqx.Module):
     model: str = eqx.field(static=True)
     shading: str = eqx.field(static=True)
     saturate: bool = eqx.field(static=True)
+    tobit: bool = eqx.field(static=True, default=False)
 
     def to_u(self, z):
         return self.u0 + z / self.scale
 
-    def renders(self, u):
-        lights, gain = self.layout.lights(u, self.base)
+    def renders_of(self, lights, gain):
         return [gain * render(s, lights, fragments=f, model=self.model, shading=self.shading,
                               saturate=self.saturate)
                 for s, f in zip(self.scenes, self.fragments)]
 
-    def residuals(self, u, args=None):
-        """Residuals at unconstrained parameters ``u`` (flat, masked pixels x 3)."""
-        imgs = self.renders(u)
-        r = [((img - t) * m[..., None]).reshape(-1)
-             for img, t, m in zip(imgs, self.targets, self.masks)]
+    def renders(self, u):
+        return self.renders_of(*self.layout.lights(u, self.base))
+
+    def residuals_of(self, imgs):
+        """Plain residuals ``img - target`` on fitted channels; with ``tobit``, channels
+        censored at the black level add ``sigma sqrt(-2 log Phi((black - img) / sigma))``
+        (the censored-Gaussian likelihood, as a least-squares residual): a model brighter
+        than the black level there is penalised, a darker one is not."""
+        r = [((img - t) * m).reshape(-1) for img, t, m in zip(imgs, self.targets, self.masks)]
+        if self.tobit:
+            for img, c, b in zip(imgs, self.censored, self.black):
+                nll = -2.0 * jax.scipy.special.log_ndtr((b - img) / self.sigma)
+                r.append((self.sigma * jnp.sqrt(jnp.maximum(nll, 0.0) + 1e-30) * c).reshape(-1))
         return jnp.concatenate(r)
+
+    def residuals(self, u, args=None):
+        """Residuals at unconstrained parameters ``u`` (flat)."""
+        return self.residuals_of(self.renders(u))
 
 
 def _make_solver(name: str, rtol: float, atol: float):
@@ -357,6 +388,19 @@ def _solve(problem: _Problem, u0, solver_name: str, max_steps: int, rtol: float,
 # Public entry point
 # ------------------------------------------------------------------------------------------
 
+def _with_censoring(problem: _Problem, u) -> _Problem:
+    """The problem with censored residuals switched on, the noise level estimated from the
+    plain residuals at ``u`` where the fit is clearly above black, and ``u`` as the start."""
+    r = np.asarray(problem.residuals(u))
+    fit_vals = np.concatenate([np.asarray(x).reshape(-1) for x in problem.renders(u)])
+    used = np.concatenate([np.asarray(m).reshape(-1) for m in problem.masks]) > 0
+    rough = math.sqrt(float(np.mean(r[used] ** 2)))
+    ok = used & (fit_vals > 3 * rough)
+    sigma = math.sqrt(float(np.mean(r[ok] ** 2))) if ok.sum() > 10 else rough
+    return dataclasses.replace(problem, tobit=True, u0=u,
+                               sigma=jnp.asarray(max(sigma, 1e-6), u.dtype))
+
+
 def _cache(scene: Scene, shading: str):
     """Fixed-geometry render cache: the VertexMap for Gouraud, else the fragments."""
     frags = rasterize_scene(scene)
@@ -387,7 +431,8 @@ def fit(targets, scene, *, model: str = "d3d9",
         rtol: float = 1e-6, atol: float = 1e-9, ftol: float | None = None,
         exposure: bool = False,
         lights: Sequence | None = None, multistart: int = 1, learning_rate: float = 0.05,
-        saturate: bool | None = None, verbose: bool = False, seed: int = 0) -> FitResult:
+        saturate: bool | None = None, levels: tuple[float, float] | None = None,
+        verbose: bool = False, seed: int = 0) -> FitResult:
     """Fit the free parameters of the scene's lights to ``targets``.
 
     Arguments:
@@ -401,6 +446,8 @@ def fit(targets, scene, *, model: str = "d3d9",
             ``"dogleg"``, ``"bfgs"`` or ``"adam"`` (optax, a baseline).
         shading: ``"vertex"`` or ``"pixel"`` (default: the scene's).
         mask: ``"auto"``, ``"none"``, a mask image path or an (H, W) array.
+        levels: (black, white) censoring levels for array targets (linear); image files
+            know their own (8/16-bit: code 0 and the top code).
         exposure: also fit an exposure gain (a nuisance parameter; fixes intensity gauges).
         lights: first guess replacing the scene's lights.
         multistart: number of starts (the first guess plus perturbed cone angles); the best
@@ -421,7 +468,7 @@ def fit(targets, scene, *, model: str = "d3d9",
     if int(max_steps) < 1:
         raise ValueError("max_steps must be >= 1")
     t_start = time.perf_counter()
-    prepared = prepare_targets(targets, scene, mask)
+    prepared = prepare_targets(targets, scene, mask, levels)
     first_scene = prepared[0].scene
     shading = first_scene.shading if shading is None else shading
     if shading not in SHADINGS:
@@ -442,9 +489,12 @@ def fit(targets, scene, *, model: str = "d3d9",
         u0=u0, scale=jnp.ones_like(u0), scenes=tuple(t.scene for t in prepared),
         fragments=tuple(_cache(t.scene, shading) for t in prepared),
         targets=tuple(jnp.asarray(t.image) for t in prepared),
-        masks=tuple(jnp.asarray(t.mask, jnp.float32) for t in prepared),
-        base=tuple(base), layout=layout, model=model, shading=shading,
-        saturate=bool(saturate))
+        masks=tuple(jnp.asarray(t.mask[..., None] & ~t.censored, jnp.float32)
+                    for t in prepared),
+        censored=tuple(jnp.asarray(t.censored, jnp.float32) for t in prepared),
+        black=tuple(jnp.asarray(t.black, jnp.float32) for t in prepared),
+        sigma=jnp.asarray(1.0), base=tuple(base), layout=layout, model=model,
+        shading=shading, saturate=bool(saturate))
     first = problem.renders(u0)
     if all(float(jnp.max(img * jnp.asarray(t.mask)[..., None])) <= 1e-6
            for img, t in zip(first, prepared)):
@@ -469,20 +519,32 @@ def fit(targets, scene, *, model: str = "d3d9",
     args = (solver, int(max_steps), float(rtol), float(atol), float(ftol),
             float(learning_rate), bool(verbose))
     t0 = time.perf_counter()
-    compiled = _solve.lower(problem, u0, *args).compile() if hasattr(_solve, "lower") else None
+    compiled = _solve.lower(problem, u0, *args).compile()
     t_compile = time.perf_counter() - t0
     best = None
     t0 = time.perf_counter()
     status = FitStatus.CONVERGED
     try:
         for us in starts:
-            out = compiled(problem, us, *args) if compiled is not None else _solve(
-                problem, us, *args)
-            u, steps, done, hist = jax.block_until_ready(out)
+            u, steps, done, hist = jax.block_until_ready(compiled(problem, us, *args))
             final = float(hist[int(steps)])
             if best is None or (math.isfinite(final) and final < best[4]) or not math.isfinite(
                     best[4]):
                 best = (u, int(steps), bool(done), np.asarray(hist), final)
+        if any(t.censored.any() for t in prepared) and math.isfinite(best[4]):
+            # Stage 2: with the noise level from stage 1, refit with the channels at the
+            # black level as censored observations (without them, noise clipped at 0 biases
+            # the cone edges outward).
+            problem = _with_censoring(problem, problem.to_u(best[0]))
+            t1 = time.perf_counter()
+            compiled2 = _solve.lower(problem, jnp.zeros_like(u0), *args).compile()
+            t_compile += time.perf_counter() - t1
+            u, steps, done, hist = jax.block_until_ready(
+                compiled2(problem, jnp.zeros_like(u0), *args))
+            h1 = best[3][: best[1] + 1]
+            hist2 = np.asarray(hist)[: int(steps) + 1]
+            best = (u, best[1] + int(steps), bool(done), np.concatenate([h1, hist2[1:]]),
+                    float(hist2[-1]))
     except KeyboardInterrupt:
         if best is None:
             raise
@@ -491,10 +553,11 @@ def fit(targets, scene, *, model: str = "d3d9",
     z, steps, done, hist, final = best
     u = problem.to_u(z)
     history = [float(x) for x in hist[: steps + 1]]
+    first_loss = history[0]
     if status is not FitStatus.INTERRUPTED:
         if not (math.isfinite(final) and bool(jnp.all(jnp.isfinite(u)))):
             status = FitStatus.NONFINITE
-        elif final > history[0] * (1 + 1e-6):
+        elif final > first_loss * (1 + 1e-6):
             status = FitStatus.DIVERGED
         elif not done:
             status = FitStatus.MAX_STEPS
@@ -512,8 +575,11 @@ def _finish(problem, prepared, layout, u, status, steps, history, solver, model,
     finite = bool(jnp.all(jnp.isfinite(u)))
     images = [np.asarray(x) for x in problem.renders(u)] if finite else [
         np.full_like(t.image, np.nan) for t in prepared]
-    masks = [t.mask for t in prepared]
-    keep = np.concatenate([np.repeat(m.reshape(-1), 3) for m in masks])
+    rows = [np.asarray(m).reshape(-1) > 0 for m in problem.masks]
+    if problem.tobit:
+        rows += [np.asarray(c).reshape(-1) > 0 for c in problem.censored]
+    keep = np.concatenate(rows)
+    n_plain = sum(int(np.asarray(m).size) for m in problem.masks)
     nat_keys = layout.natural_names()
     nat_names = [f"light{i}.{k}" + ("" if c is None else f"[{c}]") if i >= 0 else k
                  for i, k, c in nat_keys]
@@ -522,20 +588,22 @@ def _finish(problem, prepared, layout, u, status, steps, history, solver, model,
         nat = layout.natural(u, problem.base)
 
         def residual_nat(v):
-            lights_v, gain_v = layout.from_natural(v, problem.base)
-            imgs = [gain_v * render(sc, lights_v, fragments=f, model=problem.model,
-                                    shading=problem.shading, saturate=problem.saturate)
-                    for sc, f in zip(problem.scenes, problem.fragments)]
-            return jnp.concatenate([(img - t).reshape(-1) for img, t in
-                                    zip(imgs, problem.targets)])
+            return problem.residuals_of(problem.renders_of(*layout.from_natural(
+                v, problem.base)))
 
         r = np.asarray(residual_nat(nat))[keep]
         J = np.asarray(jax.jacfwd(residual_nat)(nat))[keep]
         finite = bool(np.all(np.isfinite(J)) and np.all(np.isfinite(r)))
     if finite:
         rtol = 1e-4 if u.dtype == jnp.float32 else 1e-8
+        # Estimate the noise from plain residuals where the fit is clearly above black.
+        fit_all = np.concatenate([np.asarray(x).reshape(-1) for x in images])
+        plain = np.arange(keep.size) < n_plain
+        rough = math.sqrt(float(np.mean(r[plain[keep]] ** 2)))
+        fit_rows = np.concatenate([fit_all, np.zeros(keep.size - n_plain)])[keep]
+        noise_mask = plain[keep] & (fit_rows > 3 * rough)
         ident = identifiability(J, layout.gauge_vectors(np.asarray(nat, np.float64)), r,
-                                nat_names, model, rtol)
+                                nat_names, model, rtol, noise_mask=noise_mask)
     else:
         n = int(keep.sum())
         ident = {"rank": 0, "n_free": layout.size, "condition_number": math.inf,

@@ -43,6 +43,7 @@ RESULTS = os.path.join(HERE, "results")
 
 TRUE = dict(theta=math.radians(25.0), phi=math.radians(50.0), falloff=1.3,
             attenuation=(0.3, 0.2, 1.0))
+EIGHT_BIT = (float(srgb_to_linear(np.asarray(0.5 / 255))), 1.0)  # (black, white) levels
 GUESS = dict(theta=math.radians(18.0), phi=math.radians(58.0), falloff=1.0,
              attenuation=(0.5, 0.1, 0.5))
 
@@ -171,7 +172,8 @@ def main(argv=None) -> int:
         clean = np.asarray(dl.render(scene))
         for k in range(trials):
             target = photo(clean, rng, 0.01)
-            r = dl.fit(target, scene, lights=[spot(GUESS)], **kw)
+            # As from an 8-bit file: code 0 is censored below half a code step.
+            r = dl.fit(target, scene, lights=[spot(GUESS)], levels=EIGHT_BIT, **kw)
             e = errors(r)
             e["wall"] = label
             trial_rows.append(e)
