@@ -13,3 +13,19 @@ def test_bench_render_quick(capsys):
     assert bench_render.main(["--quick", "--repeats", "1"]) == 0
     out = capsys.readouterr().out
     assert "| 32x32 | 32 |" in out and "dense / cached" in out
+
+
+def test_fit_accuracy_quick(tmp_path, capsys):
+    import fit_accuracy
+
+    assert fit_accuracy.main(["--quick", "--out-dir", str(tmp_path)]) == 0
+    text = (tmp_path / "fit_accuracy.md").read_text()
+    assert "## Noise-free" in text and "| oblique 60 deg | converged |" in text
+
+
+def test_fit_mitsuba_quick(tmp_path, capsys):
+    import fit_mitsuba
+
+    assert fit_mitsuba.main(["--quick", "--out-dir", str(tmp_path)]) == 0
+    text = (tmp_path / "fit_mitsuba.md").read_text()
+    assert "| spot_wall | d3d9 | converged |" in text
