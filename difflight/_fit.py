@@ -39,6 +39,7 @@ __all__ = ["fit", "FitResult", "FitStatus", "SOLVERS", "Target", "prepare_target
 SOLVERS: tuple[str, ...] = ("lm", "gn", "dogleg", "bfgs", "adam")
 _COLUMN_NORM = 30.0
 _FTOL_WINDOW = 5
+_RANK_RTOL = 1e-4
 # The damped Gauss-Newton system [J; sqrt(lambda) I] dz = [r; 0] is solved through its normal
 # equations (p x p, Cholesky) rather than a QR of the (n + p) x p matrix: XLA's QR of a tall
 # matrix costs ~8 ms at n = 196608, p = 6 on 2 CPU cores, the normal equations well under 1.
@@ -595,7 +596,10 @@ def _finish(problem, prepared, layout, u, status, steps, history, solver, model,
         J = np.asarray(jax.jacfwd(residual_nat)(nat))[keep]
         finite = bool(np.all(np.isfinite(J)) and np.all(np.isfinite(r)))
     if finite:
-        rtol = 1e-4 if u.dtype == jnp.float32 else 1e-8
+        # Directions weaker than _RANK_RTOL of the strongest count as undetermined, in float32
+        # and float64 alike: it is the data, not the arithmetic, that cannot fix them (with
+        # 8-bit noise they would need ~1e4 times the signal of the best-determined one).
+        rtol = _RANK_RTOL
         # Estimate the noise from plain residuals where the fit is clearly above black.
         fit_all = np.concatenate([np.asarray(x).reshape(-1) for x in images])
         plain = np.arange(keep.size) < n_plain
