@@ -44,42 +44,84 @@ def _render(args) -> int:
     return EXIT_OK
 
 
-def _fit(args) -> int:
-    import json
-
-    from ._fit import SOLVERS, fit, result_to_json  # noqa: F401
-    from ._params import parse_free
-    from ._scene import load_scene
+def _fit_document(targets, scene, args, free, say) -> tuple[dict, object]:
+    """Fit (or select a model) and return the JSON document and the result."""
+    from ._fit import fit, result_to_json
     from ._select import select_model
 
+    say(f"fitting {', '.join(map(str, targets))} with model {args.model}, solver "
+        f"{args.solver}, free {','.join(free)}")
+    kw = dict(free=free, solver=args.solver, shading=args.shading, mask=args.mask,
+              max_steps=args.max_steps, exposure=args.exposure, verbose=not args.quiet,
+              multistart=args.multistart)
+    if args.model == "all":
+        result, table = select_model(targets, scene, **kw)
+    else:
+        result, table = fit(targets, scene, model=args.model, **kw), None
+    doc = result_to_json(result, timings=not args.no_timings)
+    if table is not None:
+        doc["models"] = table
+    return doc, result
+
+
+def _json_bytes(doc: dict) -> bytes:
+    import json
+
+    return (json.dumps(doc, indent=2, allow_nan=False, default=_json_default) + "\n").encode()
+
+
+def _fit(args) -> int:
+    from ._params import parse_free
+    from ._scene import load_scene
+
     free = parse_free(args.free)
+    say = (lambda *a: None) if args.quiet else (lambda *a: print(*a, file=sys.stderr))
+    if args.batch:
+        return _fit_batch(args, free, say)
+    if not args.targets:
+        raise ValueError("give TARGET image(s) and --scene, or --batch LIST --out-dir DIR")
+    if not args.scene:
+        raise ValueError("--scene is required (a scene file with a first guess of the light)")
     for out in (args.out, args.report):
         if out:
             check_output_path(out, overwrite=args.force)
     enable_compilation_cache()
     scene = load_scene(args.scene)
-    say = (lambda *a: None) if args.quiet else (lambda *a: print(*a, file=sys.stderr))
-    say(f"fitting {', '.join(args.targets)} with model {args.model}, solver {args.solver}, "
-        f"free {','.join(free)}")
-    kw = dict(free=free, solver=args.solver, shading=args.shading, mask=args.mask,
-              max_steps=args.max_steps, exposure=args.exposure, verbose=not args.quiet,
-              multistart=args.multistart)
-    if args.model == "all":
-        result, table = select_model(args.targets, scene, **kw)
-    else:
-        result, table = fit(args.targets, scene, model=args.model, **kw), None
-    doc = result_to_json(result)
-    if table is not None:
-        doc["models"] = table
+    doc, result = _fit_document(args.targets, scene, args, free, say)
     if args.out:
-        payload = json.dumps(doc, indent=2, allow_nan=False, default=_json_default) + "\n"
-        write_bytes_atomically(args.out, payload.encode(), overwrite=args.force)
+        write_bytes_atomically(args.out, _json_bytes(doc), overwrite=args.force)
     if args.report:
         from ._report import save_report
 
         save_report(result, args.report, overwrite=args.force)
     print(_summary(doc), file=sys.stderr if args.quiet else sys.stdout)
+    if doc["status"] == "interrupted":
+        return EXIT_INTERRUPTED
     return EXIT_OK if result.converged else EXIT_NOT_CONVERGED
+
+
+def _fit_batch(args, free, say) -> int:
+    from ._batch import run_batch
+    from ._scene import load_scene
+
+    if args.targets or args.scene or args.out or args.report:
+        raise ValueError("--batch takes its targets and scenes from the list; give only "
+                         "--out-dir (no TARGET, --scene, --out or --report)")
+    if not args.out_dir:
+        raise ValueError("--batch needs --out-dir DIR")
+    enable_compilation_cache()
+
+    def fit_one(target, scene_path):
+        doc, _ = _fit_document([target], load_scene(scene_path), args, free,
+                               lambda *a: None)
+        return doc
+
+    summary = run_batch(args.batch, args.out_dir, fit_one, redo=args.force,
+                        say=lambda m: say(m))
+    counts = summary["counts"]
+    print("batch: " + ", ".join(f"{v} {k}" for k, v in sorted(counts.items())),
+          file=sys.stderr if args.quiet else sys.stdout)
+    return EXIT_OK if set(counts) <= {"converged"} else EXIT_NOT_CONVERGED
 
 
 def _json_default(x):
@@ -91,9 +133,9 @@ def _json_default(x):
 
 
 def _summary(doc: dict) -> str:
-    lines = [f"{doc['model']}: {doc['status']} after {doc['iterations']} iterations "
-             f"({doc['time_s'].get('solve', 0):.2f} s solve, "
-             f"{doc['time_s'].get('compile', 0):.2f} s compile)"]
+    t = doc.get("time_s")
+    lines = [f"{doc['model']}: {doc['status']} after {doc['iterations']} iterations"
+             + (f" ({t['solve']:.2f} s solve, {t['compile']:.2f} s compile)" if t else "")]
     for i, (lt, sd) in enumerate(zip(doc["lights"], doc["std"])):
         parts = []
         for key in ("theta_deg", "phi_deg", "falloff"):
@@ -137,9 +179,9 @@ def _add_fit_arguments(f: argparse.ArgumentParser) -> None:
     from ._fit import SOLVERS
     from ._params import FREE_NAMES
 
-    f.add_argument("targets", nargs="+", metavar="TARGET",
+    f.add_argument("targets", nargs="*", metavar="TARGET",
                    help="target image(s): EXR (linear) or PNG/JPEG (sRGB)")
-    f.add_argument("--scene", required=True, help="scene file (.toml) with a first guess")
+    f.add_argument("--scene", help="scene file (.toml) with a first guess")
     f.add_argument("--model", choices=MODELS + ("all",), default="d3d9",
                    help="lighting model, or 'all' to rank models by BIC")
     f.add_argument("--free", default="theta,phi,falloff,attenuation",
@@ -152,7 +194,13 @@ def _add_fit_arguments(f: argparse.ArgumentParser) -> None:
     f.add_argument("--exposure", action="store_true", help="also fit an exposure gain")
     f.add_argument("--out", help="result JSON")
     f.add_argument("--report", help="report figure (PNG)")
-    f.add_argument("--force", action="store_true", help="overwrite existing outputs")
+    f.add_argument("--force", action="store_true",
+                   help="overwrite existing outputs (with --batch: redo finished entries)")
+    f.add_argument("--no-timings", action="store_true",
+                   help="leave time_s out of the JSON, so equal inputs give equal files")
+    f.add_argument("--batch", metavar="LIST",
+                   help="fit every 'TARGET SCENE' line of LIST (resumable; needs --out-dir)")
+    f.add_argument("--out-dir", help="folder for --batch results")
     f.add_argument("--quiet", action="store_true", help="no progress on stderr")
     f.set_defaults(run=_fit)
 

@@ -9,11 +9,14 @@ iteration, its loss history and the stopping test) runs inside one ``jit``.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import enum
 import math
 import os
+import signal
 import sys
+import threading
 import time
 from collections.abc import Sequence
 
@@ -24,6 +27,7 @@ import lineax as lx
 import numpy as np
 import optax
 import optimistix as optx
+from jax.experimental import io_callback
 
 from ._diagnostics import identifiability, image_metrics
 from ._io import read_image_with_info, srgb_to_linear
@@ -40,6 +44,7 @@ SOLVERS: tuple[str, ...] = ("lm", "gn", "dogleg", "bfgs", "adam")
 _COLUMN_NORM = 30.0
 _FTOL_WINDOW = 5
 _RANK_RTOL = 1e-4
+_MIN_R2 = 0.5  # a converged fit explaining less of the target's variance is "poor_fit"
 # The damped Gauss-Newton system [J; sqrt(lambda) I] dz = [r; 0] is solved through its normal
 # equations (p x p, Cholesky) rather than a QR of the (n + p) x p matrix: XLA's QR of a tall
 # matrix costs ~8 ms at n = 196608, p = 6 on 2 CPU cores, the normal equations well under 1.
@@ -54,6 +59,8 @@ class FitStatus(enum.Enum):
     MAX_STEPS = "max_steps"
     NONFINITE = "nonfinite"
     DIVERGED = "diverged"
+    UNDETERMINED = "undetermined"
+    POOR_FIT = "poor_fit"
     INTERRUPTED = "interrupted"
 
     @property
@@ -67,6 +74,12 @@ class FitStatus(enum.Enum):
                          "for NaN/inf and start from a first guess that lights the wall",
             "diverged": "the solver failed to reduce the loss (it diverged or stalled); try "
                         "--solver lm, a better first guess or fewer free parameters",
+            "undetermined": "the image determines none of the free parameters: check that the "
+                            "scene matches the photo (camera, wall, light roughly in place) "
+                            "and that the light's cone and penumbra fall on the geometry",
+            "poor_fit": "the solver converged but the fit explains less than half of the "
+                        "target's variation (R^2 < 0.5): the scene, the light type or the "
+                        "model does not match the image",
             "interrupted": "interrupted by the user; the result is the best point so far",
         }[self.value]
 
@@ -126,6 +139,24 @@ def _clip_level(info) -> float | None:
     return getattr(info, "clip_level", None)
 
 
+def _check_front_facing(scene: Scene, frags, covered: np.ndarray, source: str) -> None:
+    """A camera inside or behind the geometry sees the back of its faces: say so."""
+    if not covered.any():
+        return
+    face = np.asarray(frags.pix_to_face[..., 0])[covered]
+    face = face[face >= 0]
+    mesh = scene.mesh
+    tri = np.asarray(mesh.faces)[face]
+    centre = np.asarray(mesh.vertices)[tri].mean(1)
+    normal = np.asarray(mesh.normals)[tri].mean(1)
+    facing = np.sum(normal * (np.asarray(scene.camera.eye) - centre), -1)
+    if face.size and np.mean(facing < 0) > 0.5:
+        raise ValueError(f"{source}: the camera sees the back of the geometry on "
+                         f"{100 * np.mean(facing < 0):.0f}% of the covered pixels: is it "
+                         "inside or behind the wall? (lights act on the side the normals "
+                         "face)")
+
+
 def prepare_targets(targets, scenes, mask="auto", levels=None) -> list[Target]:
     """Read (if paths) and check targets, pair them with scenes and build the masks.
 
@@ -167,6 +198,7 @@ def prepare_targets(targets, scenes, mask="auto", levels=None) -> list[Target]:
                              f"scene's camera is {w}x{h}")
         frags = rasterize_scene(scene)
         covered = np.asarray(frags.background) < 0.5
+        _check_front_facing(scene, frags, covered, source)
         clipped = np.zeros((h, w), bool)
         dark = np.zeros((h, w, 3), bool)
         if clip is not None:
@@ -281,6 +313,26 @@ def _progress(step, loss):
     print(f"  iter {int(step):4d}  loss {float(loss):.6e}", file=sys.stderr, flush=True)
 
 
+class _Interrupt:
+    """Ctrl-C during a solve: the SIGINT handler sets ``requested``; every iteration polls it
+    through an ``io_callback`` and the jitted loop stops at the current (accepted, so best
+    so far) point, which the fit then reports with status "interrupted"."""
+
+    requested = False
+
+    @classmethod
+    def poll(cls, step, loss, verbose):
+        if verbose:
+            _progress(step, loss)
+        return np.asarray(cls.requested)
+
+
+def _iteration(step, loss, verbose: bool):
+    """Per-iteration host callback: progress line, and whether the user asked to stop."""
+    return io_callback(lambda s, v: _Interrupt.poll(s, v, verbose),
+                       jax.ShapeDtypeStruct((), jnp.bool_), step, loss, ordered=False)
+
+
 @eqx.filter_jit
 def _solve(problem: _Problem, u0, solver_name: str, max_steps: int, rtol: float, atol: float,
            ftol: float, lr: float, verbose: bool):
@@ -294,6 +346,7 @@ def _solve(problem: _Problem, u0, solver_name: str, max_steps: int, rtol: float,
     history = history.at[0].set(loss_of(u0))
     if verbose:
         jax.debug.callback(_progress, 0, history[0])
+    # (each iteration reports through _iteration, which also polls for Ctrl-C)
 
     if solver_name == "adam":
         # lr is in unit-column coordinates (each step changes the image by about lr); the
@@ -314,8 +367,7 @@ def _solve(problem: _Problem, u0, solver_name: str, max_steps: int, rtol: float,
             hist = hist.at[step + 1].set(new_loss)
             prev = hist[jnp.maximum(step - 9, 0)]
             done = (step >= 10) & (jnp.abs(prev - new_loss) <= rtol * jnp.abs(prev) + atol)
-            if verbose:
-                jax.debug.callback(_progress, step + 1, new_loss)
+            done = done | _iteration(step + 1, new_loss, verbose)
             return step + 1, u_new, state, done, hist, best
 
         init = (jnp.asarray(0), u0, opt.init(u0), jnp.asarray(False), history, u0)
@@ -370,14 +422,13 @@ def _solve(problem: _Problem, u0, solver_name: str, max_steps: int, rtol: float,
         done, result = solver.terminate(fn, u, None, options, state, tags)
         loss = _state_loss(state, lambda: loss_of(u_new))
         hist = hist.at[step + 1].set(loss)
-        if verbose:
-            jax.debug.callback(_progress, step + 1, loss)
+        stop = _iteration(step + 1, loss, verbose)
         # MINPACK-style ftol: the sum of squares fell by less than ftol (relative) over the
         # last _FTOL_WINDOW steps, i.e. the solve sits at its precision floor or in a flat
         # valley (a direction the data cannot determine, reported by the diagnostics).
         past = hist[jnp.maximum(step + 1 - _FTOL_WINDOW, 0)]
         flat = (step + 1 >= _FTOL_WINDOW) & (past - loss <= ftol * past) & use_ftol
-        done = done | flat | (result != optx.RESULTS.successful) | ~jnp.isfinite(loss)
+        done = done | flat | stop | (result != optx.RESULTS.successful) | ~jnp.isfinite(loss)
         return step + 1, u_new, eqx.partition(state, eqx.is_array)[0], done, hist
 
     init = (jnp.asarray(0), u0, dyn0, jnp.asarray(done0), history)
@@ -388,6 +439,29 @@ def _solve(problem: _Problem, u0, solver_name: str, max_steps: int, rtol: float,
 # ------------------------------------------------------------------------------------------
 # Public entry point
 # ------------------------------------------------------------------------------------------
+
+@contextlib.contextmanager
+def _interrupt_handler():
+    """While solving, the first Ctrl-C asks the solver to stop at its current point (see
+    _Interrupt); a second one interrupts at once. Outside the main thread, nothing changes."""
+    _Interrupt.requested = False
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum, frame):
+        if _Interrupt.requested:
+            raise KeyboardInterrupt
+        _Interrupt.requested = True
+        print("interrupt: stopping at the current point (Ctrl-C again to abort)",
+              file=sys.stderr, flush=True)
+
+    previous = signal.signal(signal.SIGINT, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
 
 def _with_censoring(problem: _Problem, u) -> _Problem:
     """The problem with censored residuals switched on, the noise level estimated from the
@@ -525,17 +599,22 @@ def fit(targets, scene, *, model: str = "d3d9",
     best = None
     t0 = time.perf_counter()
     status = FitStatus.CONVERGED
-    try:
+    stage_start = None
+    with _interrupt_handler():
         for us in starts:
             u, steps, done, hist = jax.block_until_ready(compiled(problem, us, *args))
             final = float(hist[int(steps)])
             if best is None or (math.isfinite(final) and final < best[4]) or not math.isfinite(
                     best[4]):
                 best = (u, int(steps), bool(done), np.asarray(hist), final)
-        if any(t.censored.any() for t in prepared) and math.isfinite(best[4]):
+            if _Interrupt.requested:
+                break
+        if (not _Interrupt.requested and any(t.censored.any() for t in prepared)
+                and math.isfinite(best[4])):
             # Stage 2: with the noise level from stage 1, refit with the channels at the
             # black level as censored observations (without them, noise clipped at 0 biases
             # the cone edges outward).
+            stage1 = problem
             problem = _with_censoring(problem, problem.to_u(best[0]))
             t1 = time.perf_counter()
             compiled2 = _solve.lower(problem, jnp.zeros_like(u0), *args).compile()
@@ -544,17 +623,19 @@ def fit(targets, scene, *, model: str = "d3d9",
                 compiled2(problem, jnp.zeros_like(u0), *args))
             h1 = best[3][: best[1] + 1]
             hist2 = np.asarray(hist)[: int(steps) + 1]
-            best = (u, best[1] + int(steps), bool(done), np.concatenate([h1, hist2[1:]]),
-                    float(hist2[-1]))
-    except KeyboardInterrupt:
-        if best is None:
-            raise
-        status = FitStatus.INTERRUPTED
+            if _Interrupt.requested and not np.isfinite(hist2[-1]):
+                problem = stage1  # keep stage 1's point
+            else:
+                best = (u, best[1] + int(steps), bool(done), np.concatenate([h1, hist2[1:]]),
+                        float(hist2[-1]))
+                stage_start = float(hist2[0])  # stage 2 minimises its own objective
+        if _Interrupt.requested:
+            status = FitStatus.INTERRUPTED
     t_solve = time.perf_counter() - t0
     z, steps, done, hist, final = best
     u = problem.to_u(z)
     history = [float(x) for x in hist[: steps + 1]]
-    first_loss = history[0]
+    first_loss = history[0] if stage_start is None else stage_start
     if status is not FitStatus.INTERRUPTED:
         if not (math.isfinite(final) and bool(jnp.all(jnp.isfinite(u)))):
             status = FitStatus.NONFINITE
@@ -625,10 +706,23 @@ def _finish(problem, prepared, layout, u, status, steps, history, solver, model,
             target.setdefault(k, [None, None, None])[c] = val
     if status is FitStatus.CONVERGED and not finite:
         status = FitStatus.NONFINITE
+    if status is FitStatus.CONVERGED and len(ident["undetermined"]) == len(nat_names):
+        status = FitStatus.UNDETERMINED
+    if finite:
+        tgt = np.concatenate([t.image[t.mask].reshape(-1) for t in prepared])
+        fit_px = np.concatenate([img[t.mask].reshape(-1) for img, t in zip(images, prepared)])
+        tss = float(np.sum((tgt - tgt.mean()) ** 2))
+        r2 = 1.0 - float(np.sum((fit_px - tgt) ** 2)) / max(tss, 1e-300)
+        metrics_r2 = r2
+        if status is FitStatus.CONVERGED and r2 < _MIN_R2:
+            status = FitStatus.POOR_FIT
+    else:
+        metrics_r2 = math.nan
     metrics = {}
     if finite:
         per = [image_metrics(img, t.image, t.mask) for img, t in zip(images, prepared)]
         metrics = {k: float(np.mean([p[k] for p in per])) for k in per[0]}
+        metrics["r2"] = metrics_r2
         if len(per) > 1:
             metrics["per_target"] = per
     corr = {"names": nat_names,
@@ -649,9 +743,10 @@ def _finish(problem, prepared, layout, u, status, steps, history, solver, model,
         targets=prepared)
 
 
-def result_to_json(result: FitResult) -> dict:
-    """The JSON-ready dictionary of a result (angles in degrees)."""
-    return {
+def result_to_json(result: FitResult, *, timings: bool = True) -> dict:
+    """The JSON-ready dictionary of a result (angles in degrees). ``timings=False`` leaves
+    out ``time_s``, the one part that differs between runs on the same inputs."""
+    doc = {
         "model": result.model, "status": result.status.value, "message": result.message,
         "iterations": result.iterations, "solver": result.solver,
         "time_s": {k: round(v, 4) for k, v in result.time_s.items()},
@@ -667,6 +762,9 @@ def result_to_json(result: FitResult) -> dict:
         "fitted_pixels": [int(t.mask.sum()) for t in result.targets],
         "clipped_pixels": [t.clipped for t in result.targets],
     }
+    if not timings:
+        del doc["time_s"]
+    return doc
 
 
 

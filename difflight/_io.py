@@ -156,6 +156,8 @@ def _read_srgb(name: str, fmt: str, head: bytes) -> tuple[np.ndarray, int]:
     bits, ctype = (head[24], head[25]) if fmt == "png" and head[12:16] == b"IHDR" else (0, -1)
     if ctype == 4:  # Pillow turns 16-bit grey+alpha into RGBA, so check the header
         raise ImageError(f"{name}: expected 3 colour channels (RGB), got 2 (grey+alpha)")
+    if bits in (1, 2, 4) and ctype != 3:  # palette images index 8-bit colours: fine
+        raise ImageError(f"{name}: {bits}-bit image; expected 8 or 16 bits per channel")
     codes = _read_png16_rgb(name) if bits == 16 and ctype in (2, 6) else skimage.io.imread(name)
     if codes.ndim == 2:
         codes = codes[..., None]

@@ -1,0 +1,105 @@
+"""Batch fitting: many (target, scene) pairs, unattended, resumable.
+
+A list file holds one pair a line, ``TARGET SCENE`` separated by white space (``#`` starts a
+comment; relative paths are relative to the list file's folder). Each pair gets a result
+``OUT_DIR/NAME.json`` (the fit, whatever its status) or ``OUT_DIR/NAME.error.json`` (bad
+input, with the one-line message), where NAME is the target's file stem plus a short hash of
+the two paths, so a re-run finds what a killed run finished and skips it. ``batch.json`` in
+the output folder lists every entry with its status and is rewritten after each one. Every
+file is written to a temporary name and renamed: a kill leaves no half-written output.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from collections.abc import Callable
+
+from ._io import check_output_path, write_bytes_atomically
+
+__all__ = ["read_batch_list", "run_batch"]
+
+
+def read_batch_list(path: str) -> list[dict]:
+    """Entries ``{"line", "target", "scene", "name"}`` or ``{"line", "error"}`` per line."""
+    if not os.path.isfile(path):
+        raise ValueError(f"{path}: batch list not found")
+    try:
+        with open(path, encoding="utf-8") as f:
+            lines = f.read().splitlines()
+    except (OSError, UnicodeDecodeError) as e:
+        raise ValueError(f"{path}: cannot read batch list ({e})") from None
+    base = os.path.dirname(os.path.abspath(path))
+    entries = []
+    for i, raw in enumerate(lines, 1):
+        text = raw.split("#", 1)[0].strip()
+        if not text:
+            continue
+        fields = text.split()
+        if len(fields) != 2:
+            entries.append({"line": i, "name": f"line{i:05d}", "error":
+                            f"{path}:{i}: expected 'TARGET SCENE', got {len(fields)} fields"})
+            continue
+        target, scene = (os.path.normpath(os.path.join(base, x)) for x in fields)
+        digest = hashlib.sha1(f"{target}\n{scene}".encode()).hexdigest()[:8]
+        stem = os.path.splitext(os.path.basename(target))[0] or "target"
+        entries.append({"line": i, "target": target, "scene": scene,
+                        "name": f"{stem}-{digest}"})
+    if not entries:
+        raise ValueError(f"{path}: batch list has no entries")
+    return entries
+
+
+def _write_json(path: str, doc: dict) -> None:
+    payload = json.dumps(doc, indent=2, allow_nan=False, sort_keys=False) + "\n"
+    write_bytes_atomically(path, payload.encode(), overwrite=True)
+
+
+def run_batch(list_path: str, out_dir: str, fit_one: Callable[[str, str], dict], *,
+              redo: bool = False, say: Callable[[str], None] = lambda m: None) -> dict:
+    """Fit every entry of ``list_path``; ``fit_one(target, scene)`` returns the JSON result
+    or raises ``ValueError``/``OSError`` for bad input. Returns the summary (also written)."""
+    if not os.path.isdir(out_dir):
+        raise ValueError(f"{out_dir}: output folder does not exist")
+    check_output_path(os.path.join(out_dir, "batch.json"), overwrite=True)
+    entries = read_batch_list(list_path)
+    summary = {"list": os.path.abspath(list_path), "entries": []}
+    for k, e in enumerate(entries, 1):
+        out = os.path.join(out_dir, e["name"] + ".json")
+        err = os.path.join(out_dir, e["name"] + ".error.json")
+        row = {"line": e["line"], "name": e["name"], "target": e.get("target"),
+               "scene": e.get("scene")}
+        if not redo and (os.path.exists(out) or os.path.exists(err)):
+            done = json.load(open(out if os.path.exists(out) else err))
+            row.update(status=done.get("status", "error"), skipped=True,
+                       message=done.get("message", done.get("error")))
+            say(f"[{k}/{len(entries)}] {e['name']}: already done ({row['status']})")
+        elif "error" in e:
+            _write_json(err, {"status": "error", "error": e["error"], "line": e["line"]})
+            row.update(status="error", message=e["error"])
+            say(f"[{k}/{len(entries)}] {e['error']}")
+        else:
+            try:
+                doc = fit_one(e["target"], e["scene"])
+                _write_json(out, doc)
+                row.update(status=doc["status"], message=doc["message"])
+            except KeyboardInterrupt:
+                raise
+            except Exception as ex:  # keep going: record the failure and move on
+                msg = str(ex).strip().splitlines()[0] if str(ex).strip() else type(ex).__name__
+                _write_json(err, {"status": "error", "error": msg, "target": e["target"],
+                                  "scene": e["scene"], "type": type(ex).__name__})
+                row.update(status="error", message=msg)
+            say(f"[{k}/{len(entries)}] {e['name']}: {row['status']}"
+                + (f" ({row['message']})" if row["status"] == "error" else ""))
+        summary["entries"].append(row)
+        _write_json(os.path.join(out_dir, "batch.json"), summary)
+    counts: dict[str, int] = {}
+    for row in summary["entries"]:
+        counts[row["status"]] = counts.get(row["status"], 0) + 1
+    summary["counts"] = counts
+    _write_json(os.path.join(out_dir, "batch.json"), summary)
+    return summary
+
+

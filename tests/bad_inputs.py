@@ -1,0 +1,220 @@
+"""The table of bad inputs: each case builds its files, runs the CLI and states the exit code
+and a piece of the one-line message. Used by tests/test_bad_inputs.py and, through
+``python tests/bad_inputs.py``, to print the README's table (paths shown as DIR)."""
+
+from __future__ import annotations
+
+import io
+import os
+import sys
+from contextlib import redirect_stderr, redirect_stdout
+
+import numpy as np
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+
+from difflight._cli import fit_light_params, main  # noqa: E402
+from difflight._io import write_image  # noqa: E402
+
+DEMO = os.path.join(os.path.dirname(__file__), "..", "data", "demo_scene.toml")
+
+
+def small_scene_text() -> str:
+    text = open(DEMO).read()
+    return (text.replace("width = 256", "width = 48").replace("height = 256", "height = 48")
+            .replace("subdivisions = 64", "subdivisions = 12"))
+
+
+def setup_dir(d: str) -> None:
+    """DIR/s.toml (a 48x48 demo scene) and DIR/t.png (its render)."""
+    with open(os.path.join(d, "s.toml"), "w") as f:
+        f.write(small_scene_text())
+    assert main(["render", os.path.join(d, "s.toml"), "--out", os.path.join(d, "t.png"),
+                 "--quiet"]) == 0
+
+
+def _scene(d, name, old, new):
+    text = small_scene_text()
+    assert old in text, old
+    with open(os.path.join(d, name), "w") as f:
+        f.write(text.replace(old, new))
+    return name
+
+
+def _without(d, name, start, end):
+    """The small scene with the text from ``start`` up to ``end`` removed."""
+    text = small_scene_text()
+    a, b = text.index(start), text.index(end)
+    with open(os.path.join(d, name), "w") as f:
+        f.write(text[:a] + text[b:])
+    return name
+
+
+def _write(d, name, data: bytes):
+    with open(os.path.join(d, name), "wb") as f:
+        f.write(data)
+    return name
+
+
+def _png(d, name, array, **kw):
+    write_image(os.path.join(d, name), array, **kw)
+    return name
+
+
+def _grey_alpha(d, name):
+    from PIL import Image
+
+    Image.fromarray(np.zeros((48, 48, 2), np.uint8), mode="LA").save(os.path.join(d, name))
+    return name
+
+
+def _one_bit(d, name):
+    from PIL import Image
+
+    Image.fromarray(np.ones((48, 48), bool)).save(os.path.join(d, name))
+    return name
+
+
+def _nan_exr(d, name):
+    img = np.full((48, 48, 3), 0.2, np.float32)
+    img[3, 4, 1] = np.nan
+    import OpenEXR
+
+    chans = {c: np.ascontiguousarray(img[..., k]) for k, c in enumerate("RGB")}
+    OpenEXR.File({"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage},
+                 chans).write(os.path.join(d, name))
+    return name
+
+
+def _truncated(d, name):
+    data = open(os.path.join(d, "t.png"), "rb").read()
+    return _write(d, name, data[: len(data) // 2])
+
+
+def _obj(d, name, text):
+    with open(os.path.join(d, name), "w") as f:
+        f.write(text)
+    return name
+
+
+def _file_mesh_scene(d, name, mesh_file):
+    text = small_scene_text()
+    start = text.index("[[meshes]]")
+    end = text.index("[[lights]]")
+    mesh = (f'[[meshes]]\nkind = "file"\npath = "{mesh_file}"\nmaterial = "wall"\n\n')
+    with open(os.path.join(d, name), "w") as f:
+        f.write(text[:start] + mesh + text[end:])
+    return name
+
+
+FIT = ["--quiet"]
+
+# (what, build(d) -> argv, exit code, piece of the message)
+CASES = [
+    ("missing target file", lambda d: ["nope.png", "--scene", "s.toml"], 2, "not found"),
+    ("empty target file", lambda d: [_write(d, "e.png", b""), "--scene", "s.toml"], 2,
+     "empty"),
+    ("truncated PNG", lambda d: [_truncated(d, "half.png"), "--scene", "s.toml"], 2,
+     "truncated"),
+    ("not an image (text named .png)", lambda d: [_write(d, "x.png", b"hello\n"), "--scene",
+                                                  "s.toml"], 2, "cannot read"),
+    ("image of the wrong size", lambda d: [_png(d, "small.png", np.full((20, 30, 3), .3)),
+                                           "--scene", "s.toml"], 2, "camera is 48x48"),
+    ("wrong channel count (grey+alpha)", lambda d: [_grey_alpha(d, "ga.png"), "--scene",
+                                                    "s.toml"], 2, "channels"),
+    ("wrong bit depth (1-bit PNG)", lambda d: [_one_bit(d, "bw.png"), "--scene", "s.toml"],
+     2, "1-bit"),
+    ("NaN pixels in an EXR", lambda d: [_nan_exr(d, "nan.exr"), "--scene", "s.toml"], 2,
+     "NaN"),
+    ("all-black image", lambda d: [_png(d, "black.png", np.zeros((48, 48, 3))), "--scene",
+                                   "s.toml"], 2, "black"),
+    ("constant image", lambda d: [_png(d, "grey.png", np.full((48, 48, 3), 0.4)), "--scene",
+                                  "s.toml"], 2, "constant"),
+    ("fully clipped image", lambda d: [_png(d, "white.png", np.ones((48, 48, 3))), "--scene",
+                                       "s.toml"], 2, "clipped"),
+    ("missing scene file", lambda d: ["t.png", "--scene", "none.toml"], 2, "not found"),
+    ("scene with a TOML syntax error", lambda d: ["t.png", "--scene",
+                                                  _scene(d, "syn.toml", "[camera]", "[camera")],
+     2, "syntax"),
+    ("scene with an unknown key", lambda d: ["t.png", "--scene", _scene(
+        d, "key.toml", "falloff = 1.0", "falof = 1.0")], 2, "unknown key 'falof'"),
+    ("scene with a wrong type", lambda d: ["t.png", "--scene", _scene(
+        d, "type.toml", "width = 48", 'width = "wide"')], 2, "'width'"),
+    ("scene without [camera]", lambda d: ["t.png", "--scene", _without(
+        d, "nocam.toml", "[camera]", "[ambient]")], 2, "[camera]"),
+    ("camera inside/behind the wall", lambda d: ["t.png", "--scene", _scene(
+        d, "inside.toml", "eye = [0.0, -3.0, 0.0]", "eye = [0.0, 0.5, 0.0]")], 2,
+     "back of the geometry"),
+    ("zero-length light direction", lambda d: ["t.png", "--scene", _scene(
+        d, "dir.toml", "direction = [0.0, 1.0, 0.0]", "direction = [0.0, 0.0, 0.0]")], 2,
+     "zero length"),
+    ("Theta > Phi", lambda d: ["t.png", "--scene", _scene(
+        d, "cone.toml", "theta_deg = 25.0", "theta_deg = 70.0")], 2, "must not exceed"),
+    ("negative Falloff", lambda d: ["t.png", "--scene", _scene(
+        d, "fall.toml", "falloff = 1.0", "falloff = -1.0")], 2, "falloff"),
+    ("all-zero attenuation", lambda d: ["t.png", "--scene", _scene(
+        d, "att.toml", "attenuation = [0.2, 0.0, 1.0]", "attenuation = [0.0, 0.0, 0.0]")], 2,
+     "all zero"),
+    ("mesh file missing", lambda d: ["t.png", "--scene", _file_mesh_scene(
+        d, "nomesh.toml", "gone.obj")], 2, "not found"),
+    ("mesh file with no faces", lambda d: ["t.png", "--scene", _file_mesh_scene(
+        d, "noface.toml", _obj(d, "pts.obj", "v 0 0 0\nv 1 0 0\nv 0 1 0\n"))], 2,
+     "no faces"),
+    ("no light in the scene", lambda d: ["t.png", "--scene", _without(
+        d, "dark.toml", "[[lights]]", "[render]")], 2, "no [[lights]]"),
+    ("a light the camera cannot see", lambda d: ["t.png", "--scene", _scene(
+        d, "away.toml", "direction = [0.0, 1.0, 0.0]", "direction = [0.0, -1.0, 0.0]")], 2,
+     "cannot see it"),
+    ("unknown model", lambda d: ["t.png", "--scene", "s.toml", "--model", "phong"], 2,
+     "invalid choice"),
+    ("unknown solver", lambda d: ["t.png", "--scene", "s.toml", "--solver", "newton"], 2,
+     "invalid choice"),
+    ("unknown parameter name", lambda d: ["t.png", "--scene", "s.toml", "--free",
+                                          "theta,gamma"], 2, "unknown parameter name"),
+    ("mask of the wrong size", lambda d: ["t.png", "--scene", "s.toml", "--mask", _png(
+        d, "m.png", np.ones((10, 10, 3)))], 2, "mask is 10x10"),
+    ("output in a missing folder", lambda d: ["t.png", "--scene", "s.toml", "--out",
+                                              "nodir/r.json"], 2, "does not exist"),
+    ("output folder is a file", lambda d: ["t.png", "--scene", "s.toml", "--out",
+                                           "t.png/r.json"], 2, "does not exist"),
+    ("existing output without --force", lambda d: ["t.png", "--scene", "s.toml", "--out",
+                                                   _write(d, "old.json", b"{}")], 2,
+     "--force"),
+    ("batch list missing", lambda d: ["--batch", "none.txt", "--out-dir", "."], 2,
+     "batch list not found"),
+]
+
+
+def run_case(d: str, build) -> tuple[int, str]:
+    """Run one case in folder ``d``; (exit code, stderr)."""
+    cwd = os.getcwd()
+    os.chdir(d)
+    err, out = io.StringIO(), io.StringIO()
+    try:
+        argv = build(d) + FIT
+        with redirect_stderr(err), redirect_stdout(out):
+            try:
+                code = fit_light_params(argv)
+            except SystemExit as e:
+                code = e.code
+    finally:
+        os.chdir(cwd)
+    return code, err.getvalue().strip()
+
+
+def markdown_table(d: str) -> str:
+    rows = ["| # | bad input | exit | message (DIR = the folder) |", "|---|---|---|---|"]
+    for k, (what, build, _, _) in enumerate(CASES, 1):
+        code, err = run_case(d, build)
+        msg = err.splitlines()[-1] if err else ""
+        msg = msg.replace(os.path.realpath(d), "DIR").replace(d, "DIR").replace("|", "\\|")
+        rows.append(f"| {k} | {what} | {code} | `{msg}` |")
+    return "\n".join(rows)
+
+
+if __name__ == "__main__":
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as d:
+        setup_dir(d)
+        print(markdown_table(d))

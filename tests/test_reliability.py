@@ -1,0 +1,94 @@
+"""Unattended use: Ctrl-C keeps the best point, batch mode keeps going and resumes, equal
+inputs give equal JSON, outputs are never half-written or silently overwritten."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+from bad_inputs import setup_dir
+
+from difflight._cli import fit_light_params
+
+ROOT = os.path.join(os.path.dirname(__file__), "..")
+
+
+@pytest.fixture(scope="module")
+def folder(tmp_path_factory):
+    d = str(tmp_path_factory.mktemp("rel"))
+    setup_dir(d)
+    return d
+
+
+def test_ctrl_c_writes_best_so_far_and_exits_130(tmp_path):
+    out = tmp_path / "r.json"
+    env = dict(os.environ, PYTHONUNBUFFERED="1", DIFFLIGHT_CACHE_DIR=str(tmp_path / "cache"))
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "difflight._cli", "fit", os.path.join(ROOT, "data",
+                                                                   "demo_target.png"),
+         "--scene", os.path.join(ROOT, "data", "demo_guess.toml"), "--out", str(out),
+         "--max-steps", "100000"],
+        stderr=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env)
+    deadline = time.time() + 240
+    for line in proc.stderr:  # wait until the solver iterates, then press Ctrl-C
+        if "iter" in line:
+            proc.send_signal(signal.SIGINT)
+            break
+        assert time.time() < deadline
+    proc.communicate(timeout=240)
+    assert proc.returncode == 130
+    doc = json.loads(out.read_text())
+    assert doc["status"] == "interrupted" and "best point so far" in doc["message"]
+    assert all(x is not None for x in doc["lights"][0]["position"])
+
+
+def test_same_inputs_same_json(folder, tmp_path):
+    args = [os.path.join(folder, "t.png"), "--scene", os.path.join(folder, "s.toml"),
+            "--free", "theta,phi,falloff", "--quiet", "--no-timings"]
+    assert fit_light_params(args + ["--out", str(tmp_path / "a.json")]) == 0
+    assert fit_light_params(args + ["--out", str(tmp_path / "b.json")]) == 0
+    assert (tmp_path / "a.json").read_bytes() == (tmp_path / "b.json").read_bytes()
+    assert "time_s" not in json.loads((tmp_path / "a.json").read_text())
+
+
+def test_batch_keeps_going_records_failures_and_resumes(folder, tmp_path, capsys):
+    lst = tmp_path / "list.txt"
+    t, s = os.path.join(folder, "t.png"), os.path.join(folder, "s.toml")
+    lst.write_text(f"# target scene\n{t} {s}\n{folder}/missing.png {s}\nonly-one-field\n"
+                   f"{t}   {s}  # the same pair again is one entry name\n")
+    out = tmp_path / "out"
+    out.mkdir()
+    args = ["--batch", str(lst), "--out-dir", str(out), "--free", "theta,phi,falloff",
+            "--quiet"]
+    assert fit_light_params(args) == 1  # not everything converged: two bad lines
+    summary = json.loads((out / "batch.json").read_text())
+    statuses = [e["status"] for e in summary["entries"]]
+    assert statuses.count("converged") == 2 and statuses.count("error") == 2
+    errors = sorted(p.name for p in out.glob("*.error.json"))
+    assert len(errors) == 2
+    missing = json.loads((out / next(e for e in errors if e.startswith("missing"))).read_text())
+    assert "not found" in missing["error"]
+    good = next(p for p in out.glob("t-*.json"))
+    stamp = good.stat().st_mtime_ns
+    # A killed run is resumed: a finished entry is skipped, a missing one is redone.
+    errors_before = {p.name: p.stat().st_mtime_ns for p in out.glob("*.error.json")}
+    capsys.readouterr()
+    assert fit_light_params(args[:-1]) == 1
+    assert good.stat().st_mtime_ns == stamp
+    assert {p.name: p.stat().st_mtime_ns for p in out.glob("*.error.json")} == errors_before
+    assert "already done" in capsys.readouterr().err
+    good.unlink()
+    assert fit_light_params(args) == 1
+    assert good.exists()
+
+
+def test_no_temporary_files_left(folder, tmp_path):
+    out = tmp_path / "r.json"
+    assert fit_light_params([os.path.join(folder, "t.png"), "--scene",
+                             os.path.join(folder, "s.toml"), "--free", "theta,phi",
+                             "--out", str(out), "--report", str(tmp_path / "r.png"),
+                             "--quiet"]) == 0
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["r.json", "r.png"]
