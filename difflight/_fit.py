@@ -180,6 +180,9 @@ def prepare_targets(targets, scenes, mask="auto", levels=None) -> list[Target]:
         black = None
         if isinstance(t, (str, os.PathLike)):
             image, info = read_image_with_info(t)
+            if info.bit_depth < 8:  # fine for a mask, not for a photo of a light
+                raise ValueError(f"{os.fspath(t)}: {info.bit_depth}-bit image; expected 8 or "
+                                 "16 bits per channel")
             clip = _clip_level(info)
             if clip is not None:  # half a code step above 0, decoded from sRGB
                 black = float(srgb_to_linear(np.asarray(0.5 / (2**info.bit_depth - 1))))

@@ -40,7 +40,8 @@ class ImageError(ValueError):
 class ImageInfo:
     """What `read_image_with_info` learned about a file.
 
-    ``bit_depth`` is 8 or 16 for PNG/JPEG, 16 (half) or 32 (float) for EXR. ``clip_level`` is
+    ``bit_depth`` is 8 or 16 for PNG/JPEG (1, 2 or 4 for low-bit grey PNG), 16 (half) or 32
+    (float) for EXR. ``clip_level`` is
     the linear value at which pixels were clipped when the file was made (1.0 for PNG/JPEG,
     whose brightest code means "this bright or brighter"), or None for EXR.
     """
@@ -156,8 +157,6 @@ def _read_srgb(name: str, fmt: str, head: bytes) -> tuple[np.ndarray, int]:
     bits, ctype = (head[24], head[25]) if fmt == "png" and head[12:16] == b"IHDR" else (0, -1)
     if ctype == 4:  # Pillow turns 16-bit grey+alpha into RGBA, so check the header
         raise ImageError(f"{name}: expected 3 colour channels (RGB), got 2 (grey+alpha)")
-    if bits in (1, 2, 4) and ctype != 3:  # palette images index 8-bit colours: fine
-        raise ImageError(f"{name}: {bits}-bit image; expected 8 or 16 bits per channel")
     codes = _read_png16_rgb(name) if bits == 16 and ctype in (2, 6) else skimage.io.imread(name)
     if codes.ndim == 2:
         codes = codes[..., None]
@@ -172,6 +171,8 @@ def _read_srgb(name: str, fmt: str, head: bytes) -> tuple[np.ndarray, int]:
     top = np.iinfo(codes.dtype).max
     lut = srgb_to_linear(np.arange(top + 1, dtype=np.float32) / np.float32(top))  # fast decode
     rgb = lut[codes[..., :3] if chans >= 3 else np.repeat(codes, 3, axis=-1)]
+    if bits in (1, 2, 4) and ctype != 3:  # low-bit grey PNG (palette images index 8 bits)
+        return rgb, int(bits)
     return rgb, 16 if top == 65535 else 8
 
 

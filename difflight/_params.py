@@ -40,6 +40,8 @@ FREE_NAMES: tuple[str, ...] = ("theta", "phi", "falloff", "attenuation", "diffus
 _NEEDS_SPOT = {"theta", "phi", "falloff", "direction"}
 _EDGE = 1e-4  # keeps sigmoid arguments of the first guess finite at a closed bound
 _ATT_FLOOR = 1e-9  # attenuation = u^2 + floor: never all zero
+# phi's upper bound: strictly below pi even where float32 rounds sigmoid(u) to 1.
+_PI_MAX = math.pi * (1.0 - 1e-6)
 _ATT_START = 1e-2  # a zero term starts at this fraction of the largest (u = 0 has no gradient)
 
 
@@ -166,15 +168,15 @@ class ParamLayout:
             mine = {b.name: u[b.start:b.start + b.size] for b in self.blocks if b.light == i}
             if "phi" in mine:
                 if "theta" in names:
-                    vals["phi"] = math.pi * jax.nn.sigmoid(mine["phi"][0])
+                    vals["phi"] = _PI_MAX * jax.nn.sigmoid(mine["phi"][0])
                 else:
-                    vals["phi"] = light.theta + (math.pi - light.theta) * jax.nn.sigmoid(
+                    vals["phi"] = light.theta + (_PI_MAX - light.theta) * jax.nn.sigmoid(
                         mine["phi"][0])
             if "theta" in mine:
                 phi = vals.get("phi", light.phi)
-                vals["theta"] = phi * jax.nn.sigmoid(mine["theta"][0])
+                vals["theta"] = jnp.minimum(phi * jax.nn.sigmoid(mine["theta"][0]), phi)
             if "falloff" in mine:
-                vals["falloff"] = jnp.exp(mine["falloff"][0])
+                vals["falloff"] = jnp.exp(jnp.clip(mine["falloff"][0], -30.0, 30.0))
             if "attenuation" in mine:
                 m = mine["attenuation"]
                 if m.shape[0] == 2:

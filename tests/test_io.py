@@ -366,5 +366,5 @@ def test_one_bit_png(tmp_path: Path) -> None:
     mask = _srgb_codes(c=1)[..., 0] > 127
     Image.fromarray(mask).save(tmp_path / "mask.png")
     out, info = read_image_with_info(tmp_path / "mask.png")
-    assert info.bit_depth == 8
+    assert info.bit_depth == 1  # the file's own depth; the fitter refuses it for targets
     np.testing.assert_array_equal(out, np.repeat(mask[..., None], 3, -1).astype(np.float32))
