@@ -36,14 +36,15 @@ import jax.numpy as jnp
 import numpy as np
 
 import difflight as dl
-from difflight._io import linear_to_srgb, srgb_to_linear
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from common import EIGHT_BIT, photo  # noqa: E402
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 RESULTS = os.path.join(HERE, "results")
 
 TRUE = dict(theta=math.radians(25.0), phi=math.radians(50.0), falloff=1.3,
             attenuation=(0.3, 0.2, 1.0))
-EIGHT_BIT = (float(srgb_to_linear(np.asarray(0.5 / 255))), 1.0)  # (black, white) levels
 GUESS = dict(theta=math.radians(18.0), phi=math.radians(58.0), falloff=1.0,
              attenuation=(0.5, 0.1, 0.5))
 
@@ -66,11 +67,6 @@ def spot(p: dict, distance: float = 1.2) -> dl.SpotLight:
                         falloff=p["falloff"], attenuation=p["attenuation"])
 
 
-def photo(image: np.ndarray, rng: np.random.Generator, noise: float) -> np.ndarray:
-    """As a photo arrives: + Gaussian noise (sigma = noise x peak), clip, sRGB 8-bit, decode."""
-    noisy = image + rng.normal(0.0, noise * float(image.max()), image.shape)
-    codes = np.round(linear_to_srgb(np.clip(noisy, 0.0, 1.0)) * 255.0) / 255.0
-    return srgb_to_linear(codes).astype(np.float32)
 
 
 def errors(res: dl.FitResult, distance: float = 1.2) -> dict:

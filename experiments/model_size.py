@@ -26,12 +26,14 @@ import jax.numpy as jnp
 import numpy as np
 
 import difflight as dl
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from common import EIGHT_BIT, photo  # noqa: E402
+
 from difflight._diagnostics import bic
-from difflight._io import linear_to_srgb, srgb_to_linear
 from difflight._select import spill_guess
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-EIGHT_BIT = (float(srgb_to_linear(np.asarray(0.5 / 255))), 1.0)
 FREE = ("theta", "phi", "falloff", "attenuation")
 
 
@@ -50,10 +52,6 @@ def spot(theta, phi, falloff=1.0, pos=(0.0, -1.3, 0.0), direction=(0.0, 1.0, 0.0
                         phi=math.radians(phi), falloff=falloff, attenuation=att)
 
 
-def photo(image, rng, noise=0.01):
-    noisy = image + rng.normal(0.0, noise * float(image.max()), image.shape)
-    codes = np.round(linear_to_srgb(np.clip(noisy, 0.0, 1.0)) * 255.0) / 255.0
-    return srgb_to_linear(codes).astype(np.float32)
 
 
 def targets():
@@ -89,8 +87,8 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--out-dir", default=os.path.join(HERE, "results"))
     args = ap.parse_args(argv)
-    res, subdiv = (40, 16) if args.quick else (128, 48)
-    models = ("d3d9", "paper") if args.quick else dl.MODELS
+    res, subdiv = (32, 12) if args.quick else (128, 48)
+    models = ("d3d9",) if args.quick else dl.MODELS
     cases = targets()[:1] if args.quick else targets()
     rng = np.random.default_rng(0)
     lines = [f"# E4: no more model than the scene needs ({platform.machine()}, "

@@ -29,6 +29,8 @@ import subprocess
 import sys
 
 HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, HERE)
+from common import EIGHT_BIT, photo  # noqa: E402
 
 
 def run_point(cfg: dict) -> dict:
@@ -74,7 +76,6 @@ def noise_floor(res: int) -> float:
     import numpy as np
 
     import difflight as dl
-    from difflight._io import linear_to_srgb, srgb_to_linear
 
     cfg = {"res": res, "cells": 64, "shading": "vertex", "solver": "lm", "repeats": 1}
     base = run_point(cfg)  # noqa: F841  (warms the compile cache)
@@ -89,11 +90,8 @@ def noise_floor(res: int) -> float:
                              phi=math.radians(50), falloff=1.3, attenuation=(0.3, 0.2, 1.)),),
         global_ambient=jnp.zeros(3), background=jnp.zeros(3)))
     truth = np.asarray(dl.render(mk(128), shading="pixel"))
-    rng = np.random.default_rng(0)
-    noisy = truth + rng.normal(0, 0.01 * truth.max(), truth.shape)
-    photo = srgb_to_linear(np.round(linear_to_srgb(np.clip(noisy, 0, 1)) * 255) / 255)
-    r = dl.fit(photo.astype(np.float32), mk(64), free="theta,phi,falloff,attenuation",
-               levels=(float(srgb_to_linear(np.asarray(0.5 / 255))), 1.0), max_steps=400)
+    r = dl.fit(photo(truth, np.random.default_rng(0)), mk(64), levels=EIGHT_BIT,
+               free="theta,phi,falloff,attenuation", max_steps=400)
     return max(r.std[0]["theta_deg"] or 0.0, r.std[0]["phi_deg"] or 0.0)
 
 
@@ -101,7 +99,7 @@ def configs(quick: bool) -> list[dict]:
     base = {"res": 64 if quick else 256, "cells": 16 if quick else 64, "shading": "vertex",
             "solver": "lm", "repeats": 1 if quick else 2}
     if quick:
-        return [base, {**base, "cells": 8}, {**base, "solver": "bfgs"}]
+        return [base, {**base, "cells": 8}]
     out = [base]
     out += [{**base, "cells": c} for c in (8, 16, 32, 128, 256)]
     out += [{**base, "shading": "pixel", "cells": c} for c in (16, 64)]

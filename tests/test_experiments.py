@@ -32,3 +32,19 @@ def test_fit_mitsuba_quick(tmp_path, capsys):
     theta, phi = (float(c.split()[0]) for c in row.split("|")[5:7])
     # Mitsuba's cone: 2 x beam_width = 25, 2 x cutoff = 50 (different ramp shape: +- 2 deg).
     assert abs(theta - 25) < 2 and abs(phi - 50) < 2
+
+
+def test_model_size_quick(tmp_path, capsys):
+    import model_size
+
+    assert model_size.main(["--quick", "--out-dir", str(tmp_path)]) == 0
+    text = (tmp_path / "model_size.md").read_text()
+    assert "BIC prefers" in text and "Coarsest wall" in text
+
+
+def test_speed_accuracy_quick(tmp_path, capsys):
+    import speed_accuracy
+
+    assert speed_accuracy.main(["--quick", "--out-dir", str(tmp_path)]) == 0
+    assert (tmp_path / "speed_accuracy.png").stat().st_size > 1000
+    assert "Pareto" in (tmp_path / "speed_accuracy.md").read_text()
