@@ -430,7 +430,10 @@ def _solve(problem: _Problem, u0, solver_name: str, max_steps: int, rtol: float,
         # last _FTOL_WINDOW steps, i.e. the solve sits at its precision floor or in a flat
         # valley (a direction the data cannot determine, reported by the diagnostics).
         past = hist[jnp.maximum(step + 1 - _FTOL_WINDOW, 0)]
-        flat = (step + 1 >= _FTOL_WINDOW) & (past - loss <= ftol * past) & use_ftol
+        # Only once the solve has made progress: LM rejecting its first steps while it
+        # raises the damping is not convergence (it stalls there, loudly, at max_steps).
+        moved = loss < hist[0] * (1.0 - 1e-6)
+        flat = (step + 1 >= _FTOL_WINDOW) & (past - loss <= ftol * past) & use_ftol & moved
         done = done | flat | stop | (result != optx.RESULTS.successful) | ~jnp.isfinite(loss)
         return step + 1, u_new, eqx.partition(state, eqx.is_array)[0], done, hist
 
@@ -709,7 +712,7 @@ def _finish(problem, prepared, layout, u, status, steps, history, solver, model,
             target.setdefault(k, [None, None, None])[c] = val
     if status is FitStatus.CONVERGED and not finite:
         status = FitStatus.NONFINITE
-    if status is FitStatus.CONVERGED and len(ident["undetermined"]) == len(nat_names):
+    if status is FitStatus.CONVERGED and ident["rank"] == 0:
         status = FitStatus.UNDETERMINED
     if finite:
         tgt = np.concatenate([t.image[t.mask].reshape(-1) for t in prepared])

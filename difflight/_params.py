@@ -3,8 +3,12 @@
 Every point of the unconstrained space maps to a valid light, so no solver step can leave the
 domain:
 
-* ``phi = pi * sigmoid(u)`` and ``theta = phi * sigmoid(v)``: ``0 < theta < phi < pi`` (when only
-  one of the two is free the other bounds it);
+* the cone angles through their half-angle cosines, which is what the spot factor depends on:
+  ``cos(phi/2) = e + (1 - 2e) sigmoid(u)`` and ``cos(theta/2) = cos(phi/2) + (1 - e' -
+  cos(phi/2)) sigmoid(v)``, so ``0 < theta < phi < pi`` (when only one of the two is free the
+  other bounds it). In the angles themselves the image is flat at ``theta = 0``
+  (``d cos(theta/2) / d theta = 0``), and a fit started near a zero inner cone never left it;
+  in the cosines the gradient does not vanish there;
 * ``falloff = exp(u)`` (> 0);
 * ``attenuation = u^2 + 1e-9`` per term: >= 0, never all zero, and able to *reach* 0 (pure
   inverse-square light has a0 = a1 = 0, which ``exp(u)`` would only approach as u -> -inf,
@@ -40,8 +44,10 @@ FREE_NAMES: tuple[str, ...] = ("theta", "phi", "falloff", "attenuation", "diffus
 _NEEDS_SPOT = {"theta", "phi", "falloff", "direction"}
 _EDGE = 1e-4  # keeps sigmoid arguments of the first guess finite at a closed bound
 _ATT_FLOOR = 1e-9  # attenuation = u^2 + floor: never all zero
-# phi's upper bound: strictly below pi even where float32 rounds sigmoid(u) to 1.
-_PI_MAX = math.pi * (1.0 - 1e-6)
+# Bounds of the half-angle cosines: cos(phi/2) >= _C_EPS keeps phi strictly below pi, and
+# cos(theta/2) <= _C_TOP keeps arccos away from its infinite slope at 1, in float32 too.
+_C_EPS = 1e-6
+_C_TOP = 1.0 - 1e-6
 _ATT_START = 1e-2  # a zero term starts at this fraction of the largest (u = 0 has no gradient)
 
 
@@ -130,11 +136,15 @@ class ParamLayout:
                 continue
             lt = lights[b.light]
             names = self.free[b.light]
+            c_phi = math.cos(float(lt.phi) / 2)
+            c_theta = math.cos(float(lt.theta) / 2)
             if b.name == "phi":
-                u[b.start] = _logit(float(lt.phi) / math.pi if "theta" in names else
-                                    (float(lt.phi) - float(lt.theta)) / (math.pi - float(lt.theta)))
+                if "theta" in names:
+                    u[b.start] = _logit((c_phi - _C_EPS) / (1 - 2 * _C_EPS))
+                else:
+                    u[b.start] = _logit((c_phi - _C_EPS) / max(c_theta - _C_EPS, 1e-12))
             elif b.name == "theta":
-                u[b.start] = _logit(float(lt.theta) / max(float(lt.phi), 1e-9))
+                u[b.start] = _logit((c_theta - c_phi) / max(_C_TOP - c_phi, 1e-12))
             elif b.name == "falloff":
                 u[b.start] = math.log(max(float(lt.falloff), 1e-3))
             elif b.name == "attenuation":
@@ -166,15 +176,17 @@ class ParamLayout:
             vals = {}
             names = self.free[i]
             mine = {b.name: u[b.start:b.start + b.size] for b in self.blocks if b.light == i}
+            c_phi = jnp.cos(light.phi / 2)
             if "phi" in mine:
                 if "theta" in names:
-                    vals["phi"] = _PI_MAX * jax.nn.sigmoid(mine["phi"][0])
+                    c_phi = _C_EPS + (1 - 2 * _C_EPS) * jax.nn.sigmoid(mine["phi"][0])
                 else:
-                    vals["phi"] = light.theta + (_PI_MAX - light.theta) * jax.nn.sigmoid(
-                        mine["phi"][0])
+                    c_theta0 = jnp.cos(light.theta / 2)
+                    c_phi = _C_EPS + (c_theta0 - _C_EPS) * jax.nn.sigmoid(mine["phi"][0])
+                vals["phi"] = 2 * jnp.arccos(c_phi)
             if "theta" in mine:
-                phi = vals.get("phi", light.phi)
-                vals["theta"] = jnp.minimum(phi * jax.nn.sigmoid(mine["theta"][0]), phi)
+                c_theta = c_phi + (_C_TOP - c_phi) * jax.nn.sigmoid(mine["theta"][0])
+                vals["theta"] = jnp.minimum(2 * jnp.arccos(c_theta), vals.get("phi", light.phi))
             if "falloff" in mine:
                 vals["falloff"] = jnp.exp(jnp.clip(mine["falloff"][0], -30.0, 30.0))
             if "attenuation" in mine:
