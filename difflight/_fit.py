@@ -415,11 +415,11 @@ def _solve(problem: _Problem, u0, solver_name: str, max_steps: int, rtol: float,
     dyn0, static_state = eqx.partition(state, eqx.is_array)
 
     def cond(c):
-        step, _, _, done, _ = c
+        step, _, _, done, _, _, _ = c
         return (~done) & (step < max_steps)
 
     def body(c):
-        step, u, dyn, _, hist = c
+        step, u, dyn, _, hist, acc, n_acc = c
         state = eqx.combine(static_state, dyn)
         u_new, state, _ = solver.step(fn, u, None, options, state, tags)
         done, result = solver.terminate(fn, u, None, options, state, tags)
@@ -427,24 +427,40 @@ def _solve(problem: _Problem, u0, solver_name: str, max_steps: int, rtol: float,
         hist = hist.at[step + 1].set(loss)
         stop = _iteration(step + 1, loss, verbose)
         # MINPACK-style ftol: the sum of squares fell by less than ftol (relative) over the
-        # last _FTOL_WINDOW steps, i.e. the solve sits at its precision floor or in a flat
-        # valley (a direction the data cannot determine, reported by the diagnostics).
-        past = hist[jnp.maximum(step + 1 - _FTOL_WINDOW, 0)]
-        # Only once the solve has made progress: LM rejecting its first steps while it
-        # raises the damping is not convergence (it stalls there, loudly, at max_steps).
-        moved = loss < hist[0] * (1.0 - 1e-6)
-        flat = (step + 1 >= _FTOL_WINDOW) & (past - loss <= ftol * past) & use_ftol & moved
+        # last _FTOL_WINDOW accepted steps, i.e. the solve sits at its precision floor or in
+        # a flat valley (a direction the data cannot determine, reported by the diagnostics).
+        # Counted over *accepted* steps only (acc: the losses of the last _FTOL_WINDOW
+        # accepted steps): rejected LM steps while it raises its damping are not convergence.
+        accepted = loss < hist[step]
+        acc = jnp.where(accepted, jnp.roll(acc, 1).at[0].set(loss), acc)
+        n_acc = n_acc + accepted
+        oldest = acc[-1]
+        flat = (accepted & (n_acc >= _FTOL_WINDOW) & (oldest - loss <= ftol * oldest)
+                & use_ftol)
         done = done | flat | stop | (result != optx.RESULTS.successful) | ~jnp.isfinite(loss)
-        return step + 1, u_new, eqx.partition(state, eqx.is_array)[0], done, hist
+        return (step + 1, u_new, eqx.partition(state, eqx.is_array)[0], done, hist, acc,
+                n_acc)
 
-    init = (jnp.asarray(0), u0, dyn0, jnp.asarray(done0), history)
-    steps, u, _, done, history = jax.lax.while_loop(cond, body, init)
+    acc0 = jnp.full((_FTOL_WINDOW,), history[0])
+    init = (jnp.asarray(0), u0, dyn0, jnp.asarray(done0), history, acc0, jnp.asarray(0))
+    steps, u, _, done, history, _, _ = jax.lax.while_loop(cond, body, init)
     return u, steps, done, history
 
 
 # ------------------------------------------------------------------------------------------
 # Public entry point
 # ------------------------------------------------------------------------------------------
+
+def _run(compiled, problem, z0, args, max_steps):
+    """One compiled solve. A runtime error inside it (a domain guard of the renderer firing
+    on a numerically extreme step) ends the solve as non-finite instead of crashing."""
+    try:
+        return jax.block_until_ready(compiled(problem, z0, *args))
+    except (RuntimeError, ValueError) as e:  # JaxRuntimeError, EquinoxRuntimeError
+        print(f"solve stopped: {str(e).strip().splitlines()[0][:200]}", file=sys.stderr)
+        hist = jnp.full((max_steps + 1,), jnp.nan, z0.dtype)
+        return z0 * jnp.nan, jnp.asarray(0), jnp.asarray(True), hist
+
 
 @contextlib.contextmanager
 def _interrupt_handler():
@@ -480,6 +496,25 @@ def _with_censoring(problem: _Problem, u) -> _Problem:
     sigma = math.sqrt(float(np.mean(r[ok] ** 2))) if ok.sum() > 10 else rough
     return dataclasses.replace(problem, tobit=True, u0=u,
                                sigma=jnp.asarray(max(sigma, 1e-6), u.dtype))
+
+
+def _at_bounds(lights, free_per) -> list[str]:
+    """Free parameters that ended on (or numerically at) the edge of their range: a
+    stationary point there is often the data asking for a different model."""
+    out = []
+    for i, (lt, names) in enumerate(zip(lights, free_per)):
+        if not isinstance(lt, SpotLight):
+            continue
+        th, ph = math.degrees(float(lt.theta)), math.degrees(float(lt.phi))
+        if "phi" in names and ph > 179.5:
+            out.append(f"light{i}.phi_deg = {ph:.2f} (180: the beam is wider than a cone)")
+        if "theta" in names and th < 0.05:
+            out.append(f"light{i}.theta_deg = {th:.3f} (0: no inner cone)")
+        if ("theta" in names or "phi" in names) and ph - th < 0.05:
+            out.append(f"light{i}: theta = phi (a hard-edged cone)")
+        if "falloff" in names and not (0.01 < float(lt.falloff) < 50.0):
+            out.append(f"light{i}.falloff = {float(lt.falloff):.3g} (extreme)")
+    return out
 
 
 def _cache(scene: Scene, shading: str):
@@ -579,8 +614,9 @@ def fit(targets, scene, *, model: str = "d3d9",
     first = problem.renders(u0)
     if all(float(jnp.max(img * jnp.asarray(t.mask)[..., None])) <= 1e-6
            for img, t in zip(first, prepared)):
-        raise ValueError("the first-guess light lights none of the fitted pixels (the camera "
-                         "cannot see it): point it at the geometry or move it in front")
+        raise ValueError("the first-guess light lights none of the fitted pixels: it points "
+                         "away, is outside the view, or its cone falls between the vertices "
+                         "of a coarse mesh (more subdivisions or --shading pixel)")
 
     # Jacobi preconditioning: scale each coordinate so the Jacobian's columns have equal norm
     # at the first guess (Marquardt's scaling; optimistix damps with the identity). The norm
@@ -608,7 +644,7 @@ def fit(targets, scene, *, model: str = "d3d9",
     stage_start = None
     with _interrupt_handler():
         for us in starts:
-            u, steps, done, hist = jax.block_until_ready(compiled(problem, us, *args))
+            u, steps, done, hist = _run(compiled, problem, us, args, max_steps)
             final = float(hist[int(steps)])
             if best is None or (math.isfinite(final) and final < best[4]) or not math.isfinite(
                     best[4]):
@@ -625,8 +661,8 @@ def fit(targets, scene, *, model: str = "d3d9",
             t1 = time.perf_counter()
             compiled2 = _solve.lower(problem, jnp.zeros_like(u0), *args).compile()
             t_compile += time.perf_counter() - t1
-            u, steps, done, hist = jax.block_until_ready(
-                compiled2(problem, jnp.zeros_like(u0), *args))
+            u, steps, done, hist = _run(compiled2, problem, jnp.zeros_like(u0), args,
+                                        max_steps)
             h1 = best[3][: best[1] + 1]
             hist2 = np.asarray(hist)[: int(steps) + 1]
             if _Interrupt.requested and not np.isfinite(hist2[-1]):
@@ -734,7 +770,10 @@ def _finish(problem, prepared, layout, u, status, steps, history, solver, model,
     corr = {"names": nat_names,
             "matrix": [[None if not np.isfinite(x) else float(x) for x in row]
                        for row in np.asarray(ident["correlation"])]}
+    at_bound = _at_bounds(lights, free_per) if finite else []
     message = status.message
+    if at_bound:
+        message += "; at a bound: " + "; ".join(at_bound)
     if ident.get("unidentified"):
         message += "; undetermined: " + "; ".join(ident["unidentified"])
     return FitResult(
@@ -743,7 +782,7 @@ def _finish(problem, prepared, layout, u, status, steps, history, solver, model,
         std=std_lists, identifiability={k: ident[k] for k in (
             "rank", "n_free", "condition_number", "unidentified", "singular_values",
             "noise_sigma")} | {"undetermined": [nat_names[j] for j in ident["undetermined"]],
-                               "gauges": list(layout.gauges)},
+                               "gauges": list(layout.gauges), "at_bound": at_bound},
         correlation=corr, metrics=metrics, n_residuals=int(ident["n"]), rss=float(ident["rss"]),
         solver=solver, free=tuple(free_per), gauges=layout.gauges, images=images,
         targets=prepared)

@@ -164,7 +164,7 @@ CASES = [
         d, "dark.toml", "[[lights]]", "[render]")], 2, "no [[lights]]"),
     ("a light the camera cannot see", lambda d: ["t.png", "--scene", _scene(
         d, "away.toml", "direction = [0.0, 1.0, 0.0]", "direction = [0.0, -1.0, 0.0]")], 2,
-     "cannot see it"),
+     "lights none of the fitted pixels"),
     ("unknown model", lambda d: ["t.png", "--scene", "s.toml", "--model", "phong"], 2,
      "invalid choice"),
     ("unknown solver", lambda d: ["t.png", "--scene", "s.toml", "--solver", "newton"], 2,

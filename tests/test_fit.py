@@ -106,7 +106,7 @@ def test_bad_targets():
     with pytest.raises(ValueError, match="camera is 40x40"):
         dl.fit(np.ones((30, 40, 3)) * 0.5, scene)
     away = dl.SpotLight((0.0, -1.2, 0.0), (0.0, -1.0, 0.0))
-    with pytest.raises(ValueError, match="cannot see it"):
+    with pytest.raises(ValueError, match="lights none of the fitted pixels"):
         dl.fit(np.asarray(dl.render(scene)), scene, lights=[away])
 
 
