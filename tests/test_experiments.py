@@ -39,7 +39,7 @@ def test_model_size_quick(tmp_path, capsys):
 
     assert model_size.main(["--quick", "--out-dir", str(tmp_path)]) == 0
     text = (tmp_path / "model_size.md").read_text()
-    assert "BIC prefers" in text and "Coarsest wall" in text
+    assert "BIC prefers" in text and "## Tessellation" in text
 
 
 def test_speed_accuracy_quick(tmp_path, capsys):
