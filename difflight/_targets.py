@@ -1,0 +1,145 @@
+"""Targets for fitting: read and check the images, pair them with scenes, build the masks.
+
+``mask="auto"`` keeps the pixels the geometry covers, drops pixels clipped at white (no
+information) and marks channels at code 0 as *censored* ("at most the black level"), which the
+fitter treats with a censored-Gaussian residual instead of as zeros.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+
+import jax
+import numpy as np
+
+from ._io import read_image_with_info, srgb_to_linear
+from ._renderer import rasterize_scene
+from ._scene import Scene
+
+__all__ = ["Target", "prepare_targets"]
+
+
+@dataclasses.dataclass(frozen=True)
+class Target:
+    """One target image prepared for fitting: linear (H, W, 3), a (H, W) mask of fitted
+    pixels, and where it came from."""
+
+    image: np.ndarray
+    mask: np.ndarray
+    scene: Scene
+    source: str
+    clipped: int
+    censored: np.ndarray  # (H, W, 3) channels at the black level (code 0) on covered pixels
+    black: float  # linear value of half a code step: below it a channel reads as 0
+
+
+def _clip_level(info) -> float | None:
+    return getattr(info, "clip_level", None)
+
+
+def _check_front_facing(scene: Scene, frags, covered: np.ndarray, source: str) -> None:
+    """A camera inside or behind the geometry sees the back of its faces: say so."""
+    if not covered.any():
+        return
+    face = np.asarray(frags.pix_to_face[..., 0])[covered]
+    face = face[face >= 0]
+    mesh = scene.mesh
+    tri = np.asarray(mesh.faces)[face]
+    centre = np.asarray(mesh.vertices)[tri].mean(1)
+    normal = np.asarray(mesh.normals)[tri].mean(1)
+    facing = np.sum(normal * (np.asarray(scene.camera.eye) - centre), -1)
+    if face.size and np.mean(facing < 0) > 0.5:
+        raise ValueError(f"{source}: the camera sees the back of the geometry on "
+                         f"{100 * np.mean(facing < 0):.0f}% of the covered pixels: is it "
+                         "inside or behind the wall? (lights act on the side the normals "
+                         "face)")
+
+
+def prepare_targets(targets, scenes, mask="auto", levels=None) -> list[Target]:
+    """Read (if paths) and check targets, pair them with scenes and build the masks.
+
+    ``mask="auto"`` keeps pixels the geometry covers and drops clipped pixels (any channel at
+    the file's clip level: 8/16-bit images); channels at code 0 are marked *censored* (the
+    fit treats them as "at most the black level", not as 0). ``"none"`` keeps every pixel; a
+    path or an (H, W) array is a user mask (non-zero = fit) combined with the geometry
+    coverage. ``levels=(black, white)`` gives the censoring levels of array targets (linear;
+    files know their own).
+    """
+    if isinstance(targets, (str, os.PathLike, np.ndarray, jax.Array)):
+        targets = [targets]
+    targets = list(targets)
+    if isinstance(scenes, Scene):
+        scenes = [scenes] * len(targets)
+    scenes = list(scenes)
+    if len(scenes) != len(targets):
+        raise ValueError(f"got {len(targets)} targets but {len(scenes)} scenes")
+    out = []
+    for t, scene in zip(targets, scenes):
+        black = None
+        if isinstance(t, (str, os.PathLike)):
+            image, info = read_image_with_info(t)
+            if info.bit_depth < 8:  # fine for a mask, not for a photo of a light
+                raise ValueError(f"{os.fspath(t)}: {info.bit_depth}-bit image; expected 8 or "
+                                 "16 bits per channel")
+            clip = _clip_level(info)
+            if clip is not None:  # half a code step above 0, decoded from sRGB
+                black = float(srgb_to_linear(np.asarray(0.5 / (2**info.bit_depth - 1))))
+            source = os.fspath(t)
+        else:
+            image, clip, source = np.asarray(t, np.float32), None, "<array>"
+            if levels is not None:
+                black, clip = float(levels[0]), float(levels[1])
+            if image.ndim != 3 or image.shape[-1] != 3:
+                raise ValueError(f"target array must be (H, W, 3), got {image.shape}")
+            if not np.all(np.isfinite(image)):
+                raise ValueError("target array has NaN or infinite pixels")
+        h, w = scene.camera.height, scene.camera.width
+        if image.shape[:2] != (h, w):
+            raise ValueError(f"{source}: image is {image.shape[1]}x{image.shape[0]} but the "
+                             f"scene's camera is {w}x{h}")
+        frags = rasterize_scene(scene)
+        covered = np.asarray(frags.background) < 0.5
+        _check_front_facing(scene, frags, covered, source)
+        clipped = np.zeros((h, w), bool)
+        dark = np.zeros((h, w, 3), bool)
+        if clip is not None:
+            clipped = np.any(image >= clip - 1e-6, axis=-1)  # white: no information
+        if black is not None:
+            dark = image <= black  # channels at code 0: censored, "at most black"
+        if isinstance(mask, str) and mask == "auto":
+            m = covered & ~clipped
+        elif isinstance(mask, str) and mask == "none":
+            m = np.ones((h, w), bool)
+        else:
+            if isinstance(mask, (str, os.PathLike)):
+                user = read_image_with_info(mask)[0].max(-1) > 0
+                mname = os.fspath(mask)
+            else:
+                user = np.asarray(mask) > 0
+                mname = "mask"
+            if user.shape != (h, w):
+                raise ValueError(f"{mname}: mask is {user.shape[1]}x{user.shape[0]} but the "
+                                 f"camera is {w}x{h}")
+            m = user & covered
+        if not m.any():
+            why = "every covered pixel is clipped" if clipped.any() else \
+                "no pixel of the image is covered by the scene's geometry"
+            raise ValueError(f"{source}: nothing to fit: {why}")
+        if float(image[m].max()) <= 1e-6:
+            raise ValueError(f"{source}: the image is black where the scene has geometry; "
+                             "there is no light to fit")
+        if float(np.ptp(image[m])) <= 1e-6:
+            raise ValueError(f"{source}: the image is constant over the fitted pixels; it "
+                             "holds no information about the light's shape")
+        censored = dark & m[..., None] if not (isinstance(mask, str) and mask == "none") \
+            else np.zeros_like(dark)
+        out.append(Target(image=image.astype(np.float32), mask=m, scene=scene, source=source,
+                          clipped=int((clipped & covered).sum()), censored=censored,
+                          black=0.0 if black is None else black))
+    return out
+
+
+# ------------------------------------------------------------------------------------------
+# The problem and the jitted solve
+# ------------------------------------------------------------------------------------------
