@@ -32,7 +32,7 @@ from ._diagnostics import identifiability, image_metrics
 from ._lighting import MODELS
 from ._lights import SpotLight
 from ._params import ParamLayout, parse_free
-from ._renderer import rasterize_scene, render
+from ._renderer import render
 from ._scene import Scene
 from ._shading import SHADINGS, vertex_map
 from ._targets import Target, prepare_targets
@@ -392,10 +392,11 @@ def _at_bounds(lights, free_per) -> list[str]:
     return out
 
 
-def _cache(scene: Scene, shading: str):
-    """Fixed-geometry render cache: the VertexMap for Gouraud, else the fragments."""
-    frags = rasterize_scene(scene)
-    return vertex_map(frags, scene.mesh.faces) if shading == "vertex" else frags
+def _cache(target: Target, shading: str):
+    """Fixed-geometry render cache: the VertexMap for Gouraud, else the fragments (which
+    prepare_targets already rasterized)."""
+    frags = target.fragments
+    return vertex_map(frags, target.scene.mesh.faces) if shading == "vertex" else frags
 
 
 def _json_light(light) -> dict:
@@ -478,7 +479,7 @@ def fit(targets, scene, *, model: str = "d3d9",
     u0 = layout.initial(base)
     problem = _Problem(
         u0=u0, scale=jnp.ones_like(u0), scenes=tuple(t.scene for t in prepared),
-        fragments=tuple(_cache(t.scene, shading) for t in prepared),
+        fragments=tuple(_cache(t, shading) for t in prepared),
         targets=tuple(jnp.asarray(t.image) for t in prepared),
         masks=tuple(jnp.asarray(t.mask[..., None] & ~t.censored, jnp.float32)
                     for t in prepared),

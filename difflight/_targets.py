@@ -32,6 +32,7 @@ class Target:
     clipped: int
     censored: np.ndarray  # (H, W, 3) channels at the black level (code 0) on covered pixels
     black: float  # linear value of half a code step: below it a channel reads as 0
+    fragments: object = dataclasses.field(repr=False, default=None)  # the scene's Fragments
 
 
 def _clip_level(info) -> float | None:
@@ -136,7 +137,7 @@ def prepare_targets(targets, scenes, mask="auto", levels=None) -> list[Target]:
             else np.zeros_like(dark)
         out.append(Target(image=image.astype(np.float32), mask=m, scene=scene, source=source,
                           clipped=int((clipped & covered).sum()), censored=censored,
-                          black=0.0 if black is None else black))
+                          black=0.0 if black is None else black, fragments=frags))
     return out
 
 
