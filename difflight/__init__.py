@@ -36,6 +36,7 @@ __version__ = "0.1.0"
 from ._fit import FitResult as FitResult  # noqa: E402
 from ._fit import FitStatus as FitStatus  # noqa: E402
 from ._fit import fit as fit  # noqa: E402
+from ._fit import fit_batch as fit_batch  # noqa: E402
 from ._fit import result_to_json as result_to_json  # noqa: E402
 from ._io import ImageError as ImageError  # noqa: E402
 from ._io import read_image as read_image  # noqa: E402

@@ -120,7 +120,7 @@ def identifiability(J: np.ndarray, gauge: np.ndarray, residual: np.ndarray,
 
 def image_metrics(fit: np.ndarray, target: np.ndarray, mask: np.ndarray) -> dict:
     """RMSE/PSNR (linear), SSIM (sRGB) and mean CIEDE2000 over ``mask`` (H, W) pixels."""
-    import colour
+    from skimage.color import deltaE_ciede2000, rgb2lab
     from skimage.metrics import structural_similarity
 
     from ._io import linear_to_srgb
@@ -137,9 +137,8 @@ def image_metrics(fit: np.ndarray, target: np.ndarray, mask: np.ndarray) -> dict
     win = min(7, *[d if d % 2 else d - 1 for d in a.shape[:2]])
     ssim = float(structural_similarity(a, b, data_range=1.0, channel_axis=-1, win_size=win))
     with np.errstate(all="ignore"):
-        lab_a = colour.XYZ_to_Lab(colour.sRGB_to_XYZ(a[m], apply_cctf_decoding=True))
-        lab_b = colour.XYZ_to_Lab(colour.sRGB_to_XYZ(b[m], apply_cctf_decoding=True))
-        de = colour.delta_E(lab_a, lab_b, method="CIE 2000")
+        # sRGB (D65) -> CIELAB (D65, 2 degree observer) -> CIEDE2000, by scikit-image.
+        de = deltaE_ciede2000(rgb2lab(a[m]), rgb2lab(b[m])) if m.any() else np.zeros(0)
     return {"rmse": rmse, "psnr": psnr, "ssim": ssim,
             "delta_e2000": float(np.mean(de)) if np.size(de) else math.nan}
 

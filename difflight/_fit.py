@@ -26,7 +26,6 @@ import lineax as lx
 import numpy as np
 import optax
 import optimistix as optx
-from jax.experimental import io_callback
 
 from ._diagnostics import identifiability, image_metrics
 from ._lighting import MODELS
@@ -37,11 +36,12 @@ from ._scene import Scene
 from ._shading import SHADINGS, vertex_map
 from ._targets import Target, prepare_targets
 
-__all__ = ["fit", "FitResult", "FitStatus", "SOLVERS", "Target", "prepare_targets"]
+__all__ = ["fit", "fit_batch", "FitResult", "FitStatus", "SOLVERS", "Target", "prepare_targets"]
 
 SOLVERS: tuple[str, ...] = ("lm", "gn", "dogleg", "bfgs", "adam")
 _COLUMN_NORM = 30.0
 _FTOL_WINDOW = 5
+_REJECT_WINDOW = 10
 _RANK_RTOL = 1e-4
 _MIN_R2 = 0.5  # a converged fit explaining less of the target's variance is "poor_fit"
 # The damped Gauss-Newton system [J; sqrt(lambda) I] dz = [r; 0] is solved through its normal
@@ -142,7 +142,7 @@ class _Problem(eqx.Module):
 
     def renders_of(self, lights, gain):
         return [gain * render(s, lights, fragments=f, model=self.model, shading=self.shading,
-                              saturate=self.saturate)
+                              saturate=self.saturate, check_domain=False)
                 for s, f in zip(self.scenes, self.fragments)]
 
     def renders(self, u):
@@ -192,67 +192,58 @@ def _progress(step, loss):
 
 
 class _Interrupt:
-    """Ctrl-C during a solve: the SIGINT handler sets ``requested``; every iteration polls it
-    through an ``io_callback`` and the jitted loop stops at the current (accepted, so best
-    so far) point, which the fit then reports with status "interrupted"."""
+    """Ctrl-C during a solve: the SIGINT handler sets ``requested``; the solve runs in chunks
+    of iterations (see :func:`_run`) and stops after the current chunk, at the current
+    (accepted, so best so far) point, which the fit then reports with status "interrupted"."""
 
     requested = False
 
-    @classmethod
-    def poll(cls, step, loss, verbose):
-        if verbose:
-            _progress(step, loss)
-        return np.asarray(cls.requested)
+
+class _Config(eqx.Module):
+    """Static solve settings (hashable: part of the compiled functions' cache key)."""
+
+    solver: str = eqx.field(static=True)
+    max_steps: int = eqx.field(static=True)
+    rtol: float = eqx.field(static=True)
+    atol: float = eqx.field(static=True)
+    ftol: float = eqx.field(static=True)
+    lr: float = eqx.field(static=True)
 
 
-def _iteration(step, loss, verbose: bool):
-    """Per-iteration host callback: progress line, and whether the user asked to stop."""
-    return io_callback(lambda s, v: _Interrupt.poll(s, v, verbose),
-                       jax.ShapeDtypeStruct((), jnp.bool_), step, loss, ordered=False)
+def _loop(problem: _Problem, z_like, cfg: _Config):
+    """The solver as ``(start(z0) -> carry, step(carry) -> carry)``, built inside a trace.
 
-
-@eqx.filter_jit
-def _solve(problem: _Problem, u0, solver_name: str, max_steps: int, rtol: float, atol: float,
-           ftol: float, lr: float, verbose: bool):
-    """Run the solver to completion in one jit: (u, steps, stopped, history, nonfinite)."""
-    history = jnp.full((max_steps + 1,), jnp.nan, u0.dtype)
+    ``carry = (step, z, solver_state, done, history, extra)``. Both functions are pure, with no
+    host callbacks, so the compiled code goes to JAX's persistent compilation cache.
+    """
 
     def loss_of(z):
         r = problem.residuals(problem.to_u(z))
         return 0.5 * jnp.sum(r * r)
 
-    history = history.at[0].set(loss_of(u0))
-    if verbose:
-        jax.debug.callback(_progress, 0, history[0])
-    # (each iteration reports through _iteration, which also polls for Ctrl-C)
-
-    if solver_name == "adam":
+    if cfg.solver == "adam":
         # lr is in unit-column coordinates (each step changes the image by about lr); the
         # solver coordinates z have columns of norm _COLUMN_NORM.
-        opt = optax.adam(lr / _COLUMN_NORM)
+        opt = optax.adam(cfg.lr / _COLUMN_NORM)
         vg = jax.value_and_grad(loss_of)
 
-        def cond(c):
-            step, _, _, done, _, _ = c
-            return (~done) & (step < max_steps)
+        def start(z0):
+            return opt.init(z0), jnp.asarray(False), ()
 
-        def body(c):
-            step, u, state, _, hist, best = c
-            loss, g = vg(u)
-            upd, state = opt.update(g, state, u)
-            u_new = optax.apply_updates(u, upd)
-            new_loss = loss_of(u_new)
-            hist = hist.at[step + 1].set(new_loss)
-            prev = hist[jnp.maximum(step - 9, 0)]
-            done = (step >= 10) & (jnp.abs(prev - new_loss) <= rtol * jnp.abs(prev) + atol)
-            done = done | _iteration(step + 1, new_loss, verbose)
-            return step + 1, u_new, state, done, hist, best
+        def step(c):
+            i, z, state, _, hist, extra = c
+            _, g = vg(z)
+            upd, state = opt.update(g, state, z)
+            z_new = optax.apply_updates(z, upd)
+            new_loss = loss_of(z_new)
+            hist = hist.at[i + 1].set(new_loss)
+            prev = hist[jnp.maximum(i - 9, 0)]
+            done = (i >= 10) & (jnp.abs(prev - new_loss) <= cfg.rtol * jnp.abs(prev) + cfg.atol)
+            return i + 1, z_new, state, done | ~jnp.isfinite(new_loss), hist, extra
 
-        init = (jnp.asarray(0), u0, opt.init(u0), jnp.asarray(False), history, u0)
-        steps, u, _, done, history, _ = jax.lax.while_loop(cond, body, init)
-        return u, steps, done, history
+        return loss_of, start, step
 
-    solver = _make_solver(solver_name, rtol, atol)
+    solver = _make_solver(cfg.solver, cfg.rtol, cfg.atol)
     options: dict = {}
     tags = frozenset()
 
@@ -276,65 +267,138 @@ def _solve(problem: _Problem, u0, solver_name: str, max_steps: int, rtol: float,
         return r, jac @ dz
 
     # BFGS's line search may sit on one point for several steps: no ftol test there.
-    use_ftol = solver_name != "bfgs"
-    if solver_name == "bfgs":
+    use_ftol = cfg.solver != "bfgs"
+    if cfg.solver == "bfgs":
         fn = lambda z, a: (loss_of(z), None)  # noqa: E731
     else:
         fn = lambda z, a: (residuals_z(z), None)  # noqa: E731
     # As optimistix's own iterate loop: closure-convert fn so the solver state holds the same
-    # static jaxprs on every step, and carry only the state's arrays through the while loop.
-    fn = eqx.filter_closure_convert(fn, u0, None)
+    # static jaxprs on every step, and carry only the state's arrays.
+    fn = eqx.filter_closure_convert(fn, z_like, None)
     f_struct, aux_struct = fn.out_struct
-    state = solver.init(fn, u0, None, options, f_struct, aux_struct, tags)
-    done0, _ = solver.terminate(fn, u0, None, options, state, tags)
-    dyn0, static_state = eqx.partition(state, eqx.is_array)
+    static_state = eqx.partition(
+        solver.init(fn, z_like, None, options, f_struct, aux_struct, tags), eqx.is_array)[1]
 
-    def cond(c):
-        step, _, _, done, _, _, _ = c
-        return (~done) & (step < max_steps)
+    def start(z0):
+        state = solver.init(fn, z0, None, options, f_struct, aux_struct, tags)
+        done0, _ = solver.terminate(fn, z0, None, options, state, tags)
+        acc0 = jnp.full((_FTOL_WINDOW,), loss_of(z0))
+        return (eqx.partition(state, eqx.is_array)[0], jnp.asarray(done0),
+                (acc0, jnp.asarray(0), jnp.asarray(0)))
 
-    def body(c):
-        step, u, dyn, _, hist, acc, n_acc = c
+    def step(c):
+        i, z, dyn, _, hist, (acc, n_acc, n_rej) = c
         state = eqx.combine(static_state, dyn)
-        u_new, state, _ = solver.step(fn, u, None, options, state, tags)
-        done, result = solver.terminate(fn, u, None, options, state, tags)
-        loss = _state_loss(state, lambda: loss_of(u_new))
-        hist = hist.at[step + 1].set(loss)
-        stop = _iteration(step + 1, loss, verbose)
+        z_new, state, _ = solver.step(fn, z, None, options, state, tags)
+        done, result = solver.terminate(fn, z, None, options, state, tags)
+        loss = _state_loss(state, lambda: loss_of(z_new))
+        hist = hist.at[i + 1].set(loss)
         # MINPACK-style ftol: the sum of squares fell by less than ftol (relative) over the
         # last _FTOL_WINDOW accepted steps, i.e. the solve sits at its precision floor or in
         # a flat valley (a direction the data cannot determine, reported by the diagnostics).
         # Counted over *accepted* steps only (acc: the losses of the last _FTOL_WINDOW
         # accepted steps): rejected LM steps while it raises its damping are not convergence.
-        accepted = loss < hist[step]
+        accepted = loss < hist[i]
         acc = jnp.where(accepted, jnp.roll(acc, 1).at[0].set(loss), acc)
         n_acc = n_acc + accepted
         oldest = acc[-1]
-        flat = (accepted & (n_acc >= _FTOL_WINDOW) & (oldest - loss <= ftol * oldest)
+        flat = (accepted & (n_acc >= _FTOL_WINDOW) & (oldest - loss <= cfg.ftol * oldest)
                 & use_ftol)
-        done = done | flat | stop | (result != optx.RESULTS.successful) | ~jnp.isfinite(loss)
-        return (step + 1, u_new, eqx.partition(state, eqx.is_array)[0], done, hist, acc,
-                n_acc)
+        # xtol at the precision floor: after _REJECT_WINDOW rejections in a row the trust
+        # region has shrunk by 0.25^_REJECT_WINDOW ~ 1e-6 and even a step that short along
+        # the gradient does not lower the loss in floating point: a stationary point.
+        # (optimistix tests its own step tolerances on accepted steps only.)
+        n_rej = jnp.where(accepted, 0, n_rej + 1)
+        stuck = (n_rej >= _REJECT_WINDOW) & use_ftol
+        done = done | flat | stuck | (result != optx.RESULTS.successful) | ~jnp.isfinite(loss)
+        return (i + 1, z_new, eqx.partition(state, eqx.is_array)[0], done, hist,
+                (acc, n_acc, n_rej))
 
-    acc0 = jnp.full((_FTOL_WINDOW,), history[0])
-    init = (jnp.asarray(0), u0, dyn0, jnp.asarray(done0), history, acc0, jnp.asarray(0))
-    steps, u, _, done, history, _, _ = jax.lax.while_loop(cond, body, init)
-    return u, steps, done, history
+    return loss_of, start, step
 
 
-# ------------------------------------------------------------------------------------------
-# Public entry point
-# ------------------------------------------------------------------------------------------
+def _start_impl(problem: _Problem, z0, cfg: _Config):
+    """The solve's initial carry (see :func:`_loop`)."""
+    loss_of, start, _ = _loop(problem, z0, cfg)
+    history = jnp.full((cfg.max_steps + 1,), jnp.nan, z0.dtype).at[0].set(loss_of(z0))
+    state, done, extra = start(z0)
+    return jnp.asarray(0), z0, state, done, history, extra
 
-def _run(compiled, problem, z0, args, max_steps):
-    """One compiled solve. A runtime error inside it (a domain guard of the renderer firing
-    on a numerically extreme step) ends the solve as non-finite instead of crashing."""
+
+def _steps_impl(problem: _Problem, carry, until, cfg: _Config):
+    """Iterate until the solver is done, ``max_steps`` or step ``until`` (a traced int, so
+    chunks of any length share one compiled loop)."""
+    _, _, step = _loop(problem, carry[1], cfg)
+    stop_at = jnp.minimum(until, cfg.max_steps)
+    return jax.lax.while_loop(lambda c: (~c[3]) & (c[0] < stop_at), step, carry)
+
+
+_solve_start = eqx.filter_jit(_start_impl)
+_solve_steps = eqx.filter_jit(_steps_impl)
+
+
+class _Compiled(eqx.Module):
+    """The two compiled halves of a solve (``jax.stages.Compiled`` of start and steps)."""
+
+    start: object = eqx.field(static=True)
+    steps: object = eqx.field(static=True)
+
+
+def _compile_solve(problem: _Problem, z0, cfg: _Config, batched: bool = False) -> _Compiled:
+    """Trace and compile both halves ahead of time (timed as the fit's compile time)."""
+    if batched:
+        start, steps = _batched(problem)
+        c_start = start.lower(problem, z0, cfg).compile()
+        carry = c_start(problem, z0, cfg)
+        c_steps = steps.lower(problem, carry, jnp.asarray(1), cfg).compile()
+    else:
+        c_start = _solve_start.lower(problem, z0, cfg).compile()
+        carry = c_start(problem, z0, cfg)
+        c_steps = _solve_steps.lower(problem, carry, jnp.asarray(1), cfg).compile()
+    return _Compiled(start=c_start, steps=c_steps)
+
+
+_CHUNK_SECONDS = 0.1  # target wall time of one chunk: the Ctrl-C latency
+
+
+def _run(compiled: _Compiled, problem, z0, cfg: _Config, verbose: bool):
+    """One compiled solve, run in chunks of iterations so that Ctrl-C (between chunks) and
+    progress lines need no host callback inside the compiled loop. The chunk length doubles
+    while a chunk takes under _CHUNK_SECONDS, so short solves make few calls.
+
+    A runtime error inside it (a numerically extreme step) ends the solve as non-finite
+    instead of crashing. Returns (z, steps, done, history); batched carries give arrays."""
     try:
-        return jax.block_until_ready(compiled(problem, z0, *args))
+        carry = compiled.start(problem, z0, cfg)
+        hist = np.asarray(carry[4])
+        if verbose:
+            for h in np.atleast_2d(hist):
+                _progress(0, h[0])
+        chunk, shown = 1, 0
+        while True:
+            step = int(np.max(np.asarray(carry[0])))
+            if bool(np.all(np.asarray(carry[3]))) or step >= cfg.max_steps:
+                break
+            if _Interrupt.requested:
+                break
+            t0 = time.perf_counter()
+            carry = jax.block_until_ready(compiled.steps(problem, carry, jnp.asarray(
+                step + chunk), cfg))
+            dt = time.perf_counter() - t0
+            if verbose:
+                now = int(np.max(np.asarray(carry[0])))
+                hist = np.atleast_2d(np.asarray(carry[4]))
+                for k in range(shown + 1, now + 1):
+                    _progress(k, np.nanmin(hist[:, k]) if hist.shape[0] > 1 else hist[0, k])
+                shown = now
+            chunk = chunk * 2 if dt < _CHUNK_SECONDS else max(chunk // 2, 1)
+        steps, z, _, done, history, _ = carry
+        return z, steps, np.asarray(done) | _Interrupt.requested, np.asarray(history)
     except (RuntimeError, ValueError) as e:  # JaxRuntimeError, EquinoxRuntimeError
         print(f"solve stopped: {str(e).strip().splitlines()[0][:200]}", file=sys.stderr)
-        hist = jnp.full((max_steps + 1,), jnp.nan, z0.dtype)
-        return z0 * jnp.nan, jnp.asarray(0), jnp.asarray(True), hist
+        hist = np.full(np.shape(z0)[:-1] + (cfg.max_steps + 1,), np.nan)
+        return z0 * jnp.nan, np.zeros(np.shape(z0)[:-1], int), np.ones(np.shape(z0)[:-1],
+                                                                        bool), hist
 
 
 @contextlib.contextmanager
@@ -363,8 +427,9 @@ def _interrupt_handler():
 def _with_censoring(problem: _Problem, u) -> _Problem:
     """The problem with censored residuals switched on, the noise level estimated from the
     plain residuals at ``u`` where the fit is clearly above black, and ``u`` as the start."""
-    r = np.asarray(problem.residuals(u))
-    fit_vals = np.concatenate([np.asarray(x).reshape(-1) for x in problem.renders(u)])
+    r, imgs = _evaluate(problem, u)
+    r = np.asarray(r)
+    fit_vals = np.concatenate([np.asarray(x).reshape(-1) for x in imgs])
     used = np.concatenate([np.asarray(m).reshape(-1) for m in problem.masks]) > 0
     rough = math.sqrt(float(np.mean(r[used] ** 2)))
     ok = used & (fit_vals > 3 * rough)
@@ -416,6 +481,116 @@ def _json_light(light) -> dict:
     return d
 
 
+@eqx.filter_jit
+def _first_look(problem: _Problem, u0):
+    """At the first guess: the brightest fitted pixel of each target's render, and the
+    Jacobian's column norms (one compiled call; cacheable)."""
+    peaks = jnp.stack([jnp.max(img * m) for img, m in zip(problem.renders(u0), problem.masks)])
+    return peaks, jnp.linalg.norm(jax.jacfwd(problem.residuals)(u0), axis=0)
+
+
+@eqx.filter_jit
+def _evaluate(problem: _Problem, u):
+    """(residuals, renders) at ``u``."""
+    imgs = problem.renders(u)
+    return problem.residuals_of(imgs), imgs
+
+
+@eqx.filter_jit
+def _at_solution(problem: _Problem, u):
+    """Renders, natural values, residuals and Jacobian in natural coordinates at ``u``."""
+    layout = problem.layout
+    nat = layout.natural(u, problem.base)
+
+    def residual_nat(v):
+        return problem.residuals_of(problem.renders_of(*layout.from_natural(v, problem.base)))
+
+    return problem.renders(u), nat, residual_nat(nat), jax.jacfwd(residual_nat)(nat)
+
+
+def _setup(targets, scene, *, model, free, shading, mask, lights, exposure, saturate, levels):
+    """Read and check the targets and build the (unpreconditioned) problem of each one:
+    (prepared targets, problems, layout, base lights, free lists). ``problems`` holds one
+    problem per target group (all targets jointly), see :func:`fit` and :func:`fit_batch`."""
+    if model not in MODELS:
+        raise ValueError(f"unknown model {model!r}; expected one of {', '.join(MODELS)}")
+    prepared = prepare_targets(targets, scene, mask, levels)
+    first_scene = prepared[0].scene
+    shading = first_scene.shading if shading is None else shading
+    if shading not in SHADINGS:
+        raise ValueError(f"unknown shading {shading!r}; expected 'vertex' or 'pixel'")
+    base = list(first_scene.lights if lights is None else lights)
+    if not base:
+        raise ValueError("the scene has no [[lights]]: give a first guess of the light to fit")
+    if isinstance(free, str) or (free and isinstance(free[0], str)):
+        free_per = [parse_free(free)] * len(base)
+    else:
+        free_per = [parse_free(f) for f in free]
+        if len(free_per) != len(base):
+            raise ValueError(f"free lists {len(free_per)} lights but there are {len(base)}")
+    layout = ParamLayout.build(base, free_per, exposure)
+    saturate = first_scene.saturate if saturate is None else saturate
+    caches: dict = {}  # targets of one scene share its fragments: one render cache
+
+    def cache_of(t):
+        key = id(t.fragments)
+        if key not in caches:
+            caches[key] = _cache(t, shading)
+        return caches[key]
+
+    def problem_of(group):
+        u0 = layout.initial(base)
+        return _Problem(
+            u0=u0, scale=jnp.ones_like(u0), scenes=tuple(t.scene for t in group),
+            fragments=tuple(cache_of(t) for t in group),
+            targets=tuple(jnp.asarray(t.image) for t in group),
+            masks=tuple(jnp.asarray(t.mask[..., None] & ~t.censored, jnp.float32)
+                        for t in group),
+            censored=tuple(jnp.asarray(t.censored, jnp.float32) for t in group),
+            black=tuple(jnp.asarray(t.black, jnp.float32) for t in group),
+            sigma=jnp.asarray(1.0), base=tuple(base), layout=layout, model=model,
+            shading=shading, saturate=bool(saturate))
+
+    return prepared, problem_of, layout, base, free_per
+
+
+def _precondition(problem: _Problem, sources) -> _Problem:
+    """Jacobi preconditioning: scale each coordinate so the Jacobian's columns have equal norm
+    at the first guess (Marquardt's scaling; optimistix damps with the identity). The norm
+    _COLUMN_NORM sets optimistix LM's initial damping (lambda = 1) to 1 / _COLUMN_NORM^2 of
+    the Gauss-Newton curvature, so the first steps are close to Gauss-Newton steps."""
+    peaks, col = _first_look(problem, problem.u0)
+    if float(jnp.max(peaks)) <= 1e-6:
+        where = "" if len(sources) != 1 else f"{sources[0]}: "
+        raise ValueError(f"{where}the first-guess light lights none of the fitted pixels: it "
+                         "points away, is outside the view, or its cone falls between the "
+                         "vertices of a coarse mesh (more subdivisions or --shading pixel)")
+    fallback = jnp.where(jnp.max(col) > 0, jnp.max(col), 1.0)  # no gradient at all: unit scale
+    col = jnp.where(col > 1e-8 * jnp.max(col), col, fallback) / _COLUMN_NORM
+    return dataclasses.replace(problem, scale=col)
+
+
+def _config(u0, solver, max_steps, rtol, atol, ftol, learning_rate) -> _Config:
+    if solver not in SOLVERS:
+        raise ValueError(f"unknown solver {solver!r}; expected one of {', '.join(SOLVERS)}")
+    if int(max_steps) < 1:
+        raise ValueError("max_steps must be >= 1")
+    if ftol is None:  # a few float32 ulps of the loss, or tighter in float64
+        ftol = 1e-6 if u0.dtype == jnp.float32 else 1e-10
+    return _Config(solver=solver, max_steps=int(max_steps), rtol=float(rtol),
+                   atol=float(atol), ftol=float(ftol), lr=float(learning_rate))
+
+
+def _status_of(final, u, done, first_loss) -> FitStatus:
+    if not (math.isfinite(final) and bool(np.all(np.isfinite(np.asarray(u))))):
+        return FitStatus.NONFINITE
+    if final > first_loss * (1 + 1e-6):
+        return FitStatus.DIVERGED
+    if not done:
+        return FitStatus.MAX_STEPS
+    return FitStatus.CONVERGED
+
+
 def fit(targets, scene, *, model: str = "d3d9",
         free: str | Sequence[str] | Sequence[Sequence[str]] = ("theta", "phi", "falloff",
                                                                "attenuation"),
@@ -451,68 +626,28 @@ def fit(targets, scene, *, model: str = "d3d9",
 
     Returns:
         A :class:`FitResult`. The solve never raises for a failed convergence: look at
-        ``status`` and ``message``.
+        ``status`` and ``message``. ``time_s`` splits the wall time into ``setup`` (reading,
+        rasterizing, preconditioning), ``compile``, ``solve``, ``diagnostics`` and ``total``.
     """
-    if model not in MODELS:
-        raise ValueError(f"unknown model {model!r}; expected one of {', '.join(MODELS)}")
+    t_start = time.perf_counter()
     if solver not in SOLVERS:
         raise ValueError(f"unknown solver {solver!r}; expected one of {', '.join(SOLVERS)}")
     if int(max_steps) < 1:
         raise ValueError("max_steps must be >= 1")
-    t_start = time.perf_counter()
-    prepared = prepare_targets(targets, scene, mask, levels)
-    first_scene = prepared[0].scene
-    shading = first_scene.shading if shading is None else shading
-    if shading not in SHADINGS:
-        raise ValueError(f"unknown shading {shading!r}; expected 'vertex' or 'pixel'")
-    base = list(first_scene.lights if lights is None else lights)
-    if not base:
-        raise ValueError("the scene has no [[lights]]: give a first guess of the light to fit")
-    if isinstance(free, str) or (free and isinstance(free[0], str)):
-        free_per = [parse_free(free)] * len(base)
-    else:
-        free_per = [parse_free(f) for f in free]
-        if len(free_per) != len(base):
-            raise ValueError(f"free lists {len(free_per)} lights but there are {len(base)}")
-    layout = ParamLayout.build(base, free_per, exposure)
-    saturate = first_scene.saturate if saturate is None else saturate
-    u0 = layout.initial(base)
-    problem = _Problem(
-        u0=u0, scale=jnp.ones_like(u0), scenes=tuple(t.scene for t in prepared),
-        fragments=tuple(_cache(t, shading) for t in prepared),
-        targets=tuple(jnp.asarray(t.image) for t in prepared),
-        masks=tuple(jnp.asarray(t.mask[..., None] & ~t.censored, jnp.float32)
-                    for t in prepared),
-        censored=tuple(jnp.asarray(t.censored, jnp.float32) for t in prepared),
-        black=tuple(jnp.asarray(t.black, jnp.float32) for t in prepared),
-        sigma=jnp.asarray(1.0), base=tuple(base), layout=layout, model=model,
-        shading=shading, saturate=bool(saturate))
-    first = problem.renders(u0)
-    if all(float(jnp.max(img * jnp.asarray(t.mask)[..., None])) <= 1e-6
-           for img, t in zip(first, prepared)):
-        raise ValueError("the first-guess light lights none of the fitted pixels: it points "
-                         "away, is outside the view, or its cone falls between the vertices "
-                         "of a coarse mesh (more subdivisions or --shading pixel)")
-
-    # Jacobi preconditioning: scale each coordinate so the Jacobian's columns have equal norm
-    # at the first guess (Marquardt's scaling; optimistix damps with the identity). The norm
-    # _COLUMN_NORM sets optimistix LM's initial damping (lambda = 1) to 1 / _COLUMN_NORM^2 of
-    # the Gauss-Newton curvature, so the first steps are close to Gauss-Newton steps.
-    col = jnp.linalg.norm(jax.jacfwd(problem.residuals)(u0), axis=0)
-    fallback = jnp.where(jnp.max(col) > 0, jnp.max(col), 1.0)  # no gradient at all: unit scale
-    col = jnp.where(col > 1e-8 * jnp.max(col), col, fallback) / _COLUMN_NORM
-    problem = dataclasses.replace(problem, scale=col)
+    prepared, problem_of, layout, base, free_per = _setup(
+        targets, scene, model=model, free=free, shading=shading, mask=mask, lights=lights,
+        exposure=exposure, saturate=saturate, levels=levels)
+    problem = _precondition(problem_of(prepared), [t.source for t in prepared])
+    u0, col = problem.u0, problem.scale
     starts = [jnp.zeros_like(u0)]
     rng = np.random.default_rng(seed)
     for _ in range(max(multistart, 1) - 1):
         starts.append(jnp.asarray(rng.normal(0.0, 0.5, u0.shape), u0.dtype) * col)
+    cfg = _config(u0, solver, max_steps, rtol, atol, ftol, learning_rate)
+    t_setup = time.perf_counter() - t_start
 
-    if ftol is None:  # a few float32 ulps of the loss, or tighter in float64
-        ftol = 1e-6 if u0.dtype == jnp.float32 else 1e-10
-    args = (solver, int(max_steps), float(rtol), float(atol), float(ftol),
-            float(learning_rate), bool(verbose))
     t0 = time.perf_counter()
-    compiled = _solve.lower(problem, u0, *args).compile()
+    compiled = _compile_solve(problem, u0, cfg)
     t_compile = time.perf_counter() - t0
     best = None
     t0 = time.perf_counter()
@@ -520,7 +655,7 @@ def fit(targets, scene, *, model: str = "d3d9",
     stage_start = None
     with _interrupt_handler():
         for us in starts:
-            u, steps, done, hist = _run(compiled, problem, us, args, max_steps)
+            u, steps, done, hist = _run(compiled, problem, us, cfg, verbose)
             final = float(hist[int(steps)])
             if best is None or (math.isfinite(final) and final < best[4]) or not math.isfinite(
                     best[4]):
@@ -535,10 +670,9 @@ def fit(targets, scene, *, model: str = "d3d9",
             stage1 = problem
             problem = _with_censoring(problem, problem.to_u(best[0]))
             t1 = time.perf_counter()
-            compiled2 = _solve.lower(problem, jnp.zeros_like(u0), *args).compile()
+            compiled2 = _compile_solve(problem, jnp.zeros_like(u0), cfg)
             t_compile += time.perf_counter() - t1
-            u, steps, done, hist = _run(compiled2, problem, jnp.zeros_like(u0), args,
-                                        max_steps)
+            u, steps, done, hist = _run(compiled2, problem, jnp.zeros_like(u0), cfg, verbose)
             h1 = best[3][: best[1] + 1]
             hist2 = np.asarray(hist)[: int(steps) + 1]
             if _Interrupt.requested and not np.isfinite(hist2[-1]):
@@ -555,17 +689,135 @@ def fit(targets, scene, *, model: str = "d3d9",
     history = [float(x) for x in hist[: steps + 1]]
     first_loss = history[0] if stage_start is None else stage_start
     if status is not FitStatus.INTERRUPTED:
-        if not (math.isfinite(final) and bool(jnp.all(jnp.isfinite(u)))):
-            status = FitStatus.NONFINITE
-        elif final > first_loss * (1 + 1e-6):
-            status = FitStatus.DIVERGED
-        elif not done:
-            status = FitStatus.MAX_STEPS
+        status = _status_of(final, u, done, first_loss)
+    t0 = time.perf_counter()
     result = _finish(problem, prepared, layout, u, status, steps, history, solver, model,
                      free_per)
-    result.time_s = {"compile": t_compile, "solve": t_solve,
+    result.time_s = {"setup": t_setup, "compile": t_compile, "solve": t_solve,
+                     "diagnostics": time.perf_counter() - t0,
                      "total": time.perf_counter() - t_start}
     return result
+
+
+# Fields of _Problem that differ between the images of a batch (stacked on a leading axis).
+_BATCHED = ("targets", "masks", "censored", "black", "sigma", "scale", "u0")
+
+
+def _fields(problem: _Problem) -> tuple:
+    return tuple(getattr(problem, k) for k in _BATCHED)
+
+
+def _merge(problem: _Problem, fields) -> _Problem:
+    return dataclasses.replace(problem, **dict(zip(_BATCHED, fields)))
+
+
+def _stack(problems: Sequence[_Problem]) -> _Problem:
+    fields = [jax.tree.map(lambda *xs: jnp.stack(xs), *[getattr(p, k) for p in problems])
+              for k in _BATCHED]
+    return _merge(problems[0], fields)
+
+
+def _unstack(problem: _Problem, i: int) -> _Problem:
+    return _merge(problem, jax.tree.map(lambda x: x[i], _fields(problem)))
+
+
+@eqx.filter_jit
+def _solve_start_batch(problem: _Problem, z0, cfg: _Config):
+    return jax.vmap(lambda f, z: _start_impl(_merge(problem, f), z, cfg))(
+        _fields(problem), z0)
+
+
+@eqx.filter_jit
+def _solve_steps_batch(problem: _Problem, carry, until, cfg: _Config):
+    return jax.vmap(lambda f, c: _steps_impl(_merge(problem, f), c, until, cfg))(
+        _fields(problem), carry)
+
+
+def _batched(problem):
+    return _solve_start_batch, _solve_steps_batch
+
+
+def fit_batch(targets: Sequence, scene, *, model: str = "d3d9",
+              free: str | Sequence[str] | Sequence[Sequence[str]] = ("theta", "phi", "falloff",
+                                                                     "attenuation"),
+              solver: str = "lm", shading: str | None = None, mask="auto",
+              max_steps: int = 100, rtol: float = 1e-6, atol: float = 1e-9,
+              ftol: float | None = None, exposure: bool = False, lights: Sequence | None = None,
+              learning_rate: float = 0.05, saturate: bool | None = None,
+              levels: tuple[float, float] | None = None, verbose: bool = False
+              ) -> list[FitResult]:
+    """Fit many images of one scene at once, each on its own: one ``vmap``-ed solve.
+
+    Each target (a path or an (H, W, 3) array, all of the camera's size) gets its own
+    independent fit from the same first guess, exactly as ``fit(target, scene, ...)`` would
+    give (the same residuals, preconditioning and stopping rules); the solves run side by side
+    in one compiled loop, which amortises compilation and per-iteration overheads. The scene's
+    fragments are computed once. Returns one :class:`FitResult` per target, in order; their
+    ``time_s`` share the batch's compile and solve times. Arguments as :func:`fit` (no
+    ``multistart``).
+    """
+    t_start = time.perf_counter()
+    targets = list(targets)
+    if not targets:
+        raise ValueError("fit_batch: no targets")
+    if not isinstance(scene, Scene):
+        raise ValueError("fit_batch: the images of a batch share one scene")
+    if solver not in SOLVERS:
+        raise ValueError(f"unknown solver {solver!r}; expected one of {', '.join(SOLVERS)}")
+    prepared, problem_of, layout, base, free_per = _setup(
+        targets, scene, model=model, free=free, shading=shading, mask=mask, lights=lights,
+        exposure=exposure, saturate=saturate, levels=levels)
+    problems = [_precondition(problem_of([t]), [t.source]) for t in prepared]
+    batch = _stack(problems)
+    z0 = jnp.zeros_like(batch.u0)
+    cfg = _config(batch.u0, solver, max_steps, rtol, atol, ftol, learning_rate)
+    t_setup = time.perf_counter() - t_start
+
+    t0 = time.perf_counter()
+    compiled = _compile_solve(batch, z0, cfg, batched=True)
+    t_compile = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    stage_start: list = [None] * len(prepared)
+    with _interrupt_handler():
+        z, steps, done, hist = _run(compiled, batch, z0, cfg, verbose)
+        z, steps, done, hist = np.asarray(z), np.asarray(steps), np.asarray(done), hist
+        finals = hist[np.arange(len(prepared)), steps]
+        if (not _Interrupt.requested and any(t.censored.any() for t in prepared)
+                and np.all(np.isfinite(finals))):
+            # Stage 2 (as in fit): censored residuals at the black level, for every image.
+            problems = [_with_censoring(_unstack(batch, i), _unstack(batch, i).to_u(
+                jnp.asarray(z[i]))) for i in range(len(prepared))]
+            batch2 = _stack(problems)
+            t1 = time.perf_counter()
+            compiled2 = _compile_solve(batch2, z0, cfg, batched=True)
+            t_compile += time.perf_counter() - t1
+            z2, steps2, done2, hist2 = _run(compiled2, batch2, z0, cfg, verbose)
+            steps2 = np.asarray(steps2)
+            hist = [np.concatenate([hist[i][: steps[i] + 1], hist2[i][1: steps2[i] + 1]])
+                    for i in range(len(prepared))]
+            stage_start = [float(hist2[i][0]) for i in range(len(prepared))]
+            z, steps, done, batch = np.asarray(z2), steps + steps2, np.asarray(done2), batch2
+        else:
+            hist = [hist[i][: steps[i] + 1] for i in range(len(prepared))]
+    t_solve = time.perf_counter() - t0
+    results = []
+    for i, t in enumerate(prepared):
+        problem = _unstack(batch, i)
+        u = problem.to_u(jnp.asarray(z[i]))
+        history = [float(x) for x in hist[i]]
+        first_loss = history[0] if stage_start[i] is None else stage_start[i]
+        status = (FitStatus.INTERRUPTED if _Interrupt.requested else
+                  _status_of(history[-1], u, bool(done[i]), first_loss))
+        t0 = time.perf_counter()
+        res = _finish(problem, [t], layout, u, status, int(steps[i]), history, solver, model,
+                      free_per)
+        res.time_s = {"setup": t_setup, "compile": t_compile, "solve": t_solve,
+                      "diagnostics": time.perf_counter() - t0}
+        results.append(res)
+    total = time.perf_counter() - t_start
+    for res in results:
+        res.time_s["total"] = total
+    return results
 
 
 def _finish(problem, prepared, layout, u, status, steps, history, solver, model, free_per
@@ -573,8 +825,11 @@ def _finish(problem, prepared, layout, u, status, steps, history, solver, model,
     """Diagnostics at the solution (eager: Jacobians, SVD, metrics)."""
     lights, gain = layout.lights(u, problem.base)
     finite = bool(jnp.all(jnp.isfinite(u)))
-    images = [np.asarray(x) for x in problem.renders(u)] if finite else [
-        np.full_like(t.image, np.nan) for t in prepared]
+    if finite:
+        imgs, nat, r, J = _at_solution(problem, u)
+        images = [np.asarray(x) for x in imgs]
+    else:
+        images = [np.full_like(t.image, np.nan) for t in prepared]
     rows = [np.asarray(m).reshape(-1) > 0 for m in problem.masks]
     if problem.tobit:
         rows += [np.asarray(c).reshape(-1) > 0 for c in problem.censored]
@@ -585,14 +840,8 @@ def _finish(problem, prepared, layout, u, status, steps, history, solver, model,
                  for i, k, c in nat_keys]
     std_lists: list[dict] = [{} for _ in problem.base]
     if finite:
-        nat = layout.natural(u, problem.base)
-
-        def residual_nat(v):
-            return problem.residuals_of(problem.renders_of(*layout.from_natural(
-                v, problem.base)))
-
-        r = np.asarray(residual_nat(nat))[keep]
-        J = np.asarray(jax.jacfwd(residual_nat)(nat))[keep]
+        r = np.asarray(r)[keep]
+        J = np.asarray(J)[keep]
         finite = bool(np.all(np.isfinite(J)) and np.all(np.isfinite(r)))
     if finite:
         # Directions weaker than _RANK_RTOL of the strongest count as undetermined, in float32

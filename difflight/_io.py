@@ -1,13 +1,13 @@
 """Image files in and out: EXR, PNG and JPEG as linear RGB ``float32`` arrays of shape (H, W, 3).
 
 EXR holds linear radiance and is read as is. PNG and JPEG hold sRGB-encoded codes (8- or 16-bit)
-that are normalised and decoded to linear with colour-science. The file's content picks the
+that are normalised and decoded to linear with the sRGB curve. The file's content picks the
 decoder, so a JPEG saved as ``.png`` still reads. Anything wrong with a file raises `ImageError`
 with one line naming the file. Writing encodes by extension and is atomic: the image goes to a
 temporary file in the target's folder, which then replaces the target, so a failed write leaves
 neither a half-written file nor a changed target.
 
-The heavy libraries (colour, OpenEXR, scikit-image, Pillow) are imported when first needed.
+The heavy libraries (OpenEXR, scikit-image, Pillow) are imported when first needed.
 """
 
 from __future__ import annotations
@@ -59,19 +59,22 @@ def _float(x: Any) -> np.ndarray:
 
 
 def srgb_to_linear(x: Any) -> np.ndarray:
-    """Decode sRGB values (0..1) to linear with the piecewise sRGB curve; keeps float dtype."""
-    import colour
-
+    """Decode sRGB values (0..1) to linear with the piecewise sRGB curve (IEC 61966-2-1);
+    keeps float dtype. (The two-line standard formula, checked against colour-science's
+    ``cctf_decoding`` in the tests; importing colour-science costs about a second.)"""
     a = _float(x)
-    return np.asarray(colour.cctf_decoding(a, function="sRGB"), dtype=a.dtype)
+    with np.errstate(invalid="ignore"):
+        out = np.where(a <= 0.04045, a / 12.92, ((a + 0.055) / 1.055) ** 2.4)
+    return np.asarray(out, dtype=a.dtype)
 
 
 def linear_to_srgb(x: Any) -> np.ndarray:
     """Encode linear values to sRGB with the piecewise sRGB curve (no clipping)."""
-    import colour
-
     a = _float(x)
-    return np.asarray(colour.cctf_encoding(a, function="sRGB"), dtype=a.dtype)
+    with np.errstate(invalid="ignore"):
+        out = np.where(a <= 0.0031308, a * 12.92,
+                       1.055 * np.abs(a) ** (1 / 2.4) * np.sign(a) - 0.055)
+    return np.asarray(out, dtype=a.dtype)
 
 
 def _format_of(name: str) -> str:

@@ -182,6 +182,7 @@ def shade_vertices(
     eye: Float[ArrayLike, "3"] | None = None,
     saturate: bool = True,
     specular: bool = False,
+    check_domain: bool = True,
 ) -> Float[Array, "V 3"]:
     """Light points (vertices or surface samples) with one or several lights.
 
@@ -197,6 +198,12 @@ def shade_vertices(
             hardware applies to vertex colour outputs of every model). ``False`` returns the
             unclamped linear sum, for HDR work.
         specular: add the Blinn-Phong term ``Cs * sum Ls (N.H)^P Atten Spot``.
+        check_domain: inside a trace, raise (``eqx.error_if``) on out-of-domain light values
+            (theta > phi, negative attenuation, ...). ``False`` skips the guards: such values
+            then give NaN or meaningless colours, never an error. The fitter turns them off
+            (its parameter transforms keep lights in the domain, and a NaN trial step is
+            simply rejected); so does any code that wants a persistent compilation cache
+            entry, since the guards are host callbacks on some backends.
 
     Returns:
         (V, 3) linear RGB colours.
@@ -223,7 +230,8 @@ def shade_vertices(
     colour = material.emissive + material.ambient * ga
     colour = jnp.broadcast_to(colour, positions.shape)
     for light in light_list:
-        light = _check_domain(light, model)
+        if check_domain:
+            light = _check_domain(light, model)
         scale, lambert, spec = _light_terms(light, positions, normals, model, eye_dir, power)
         if model == "paper":
             # Eq. (7), [paper fix 1]: P = normalize(Lpos - V) (the paper writes V - Lpos).

@@ -44,25 +44,28 @@ def rasterize_scene(scene: Scene, *, compact: bool = True) -> Fragments:
 
 @eqx.filter_jit
 def _render(scene: Scene, lights, fragments: Fragments | None, model: str, shading: str,
-            saturate: bool, specular: bool) -> Array:
+            saturate: bool, specular: bool, check_domain: bool) -> Array:
     if isinstance(fragments, VertexMap):
         mesh = scene.mesh
         colours = shade_vertices(mesh.vertices, mesh.normals, mesh.material, lights,
                                  model=model, global_ambient=scene.global_ambient,
-                                 eye=scene.camera.eye, saturate=saturate, specular=specular)
+                                 eye=scene.camera.eye, saturate=saturate, specular=specular,
+                                 check_domain=check_domain)
         bg = jnp.asarray(scene.background, colours.dtype)
         return fragments.apply(colours) + fragments.background[..., None] * bg
     if fragments is None:
         fragments = rasterize(scene.mesh.vertices, scene.mesh.faces, scene.camera, scene.raster)
     colours = shade_fragments(fragments, scene.mesh, lights, model=model, shading=shading,
                               global_ambient=scene.global_ambient, eye=scene.camera.eye,
-                              saturate=saturate, specular=specular)
+                              saturate=saturate, specular=specular,
+                              check_domain=check_domain)
     return blend(fragments, colours, scene.background)
 
 
 def render(scene: Scene, lights=None, *, model: str | None = None, shading: str | None = None,
            fragments: Fragments | VertexMap | None = None, saturate: bool | None = None,
-           specular: bool | None = None) -> Float[Array, "H W 3"]:
+           specular: bool | None = None, check_domain: bool = True
+           ) -> Float[Array, "H W 3"]:
     """Render ``scene`` to an (H, W, 3) linear-radiance image (row 0 at the top).
 
     Arguments:
@@ -96,4 +99,5 @@ def render(scene: Scene, lights=None, *, model: str | None = None, shading: str 
         scene = plan_scene(scene)
     saturate = scene.saturate if saturate is None else saturate
     specular = scene.specular if specular is None else specular
-    return _render(scene, lights, fragments, model, shading, bool(saturate), bool(specular))
+    return _render(scene, lights, fragments, model, shading, bool(saturate), bool(specular),
+                   bool(check_domain))

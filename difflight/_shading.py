@@ -37,12 +37,12 @@ def interpolate(fragments: Fragments, faces: Array, attributes: Float[Array, "V 
 
 def shade_fragments(fragments: Fragments, mesh: Mesh, lights, *, model: str = "d3d9",
                     shading: Shading = "vertex", global_ambient=(0.0, 0.0, 0.0),
-                    eye=None, saturate: bool = True, specular: bool = False
-                    ) -> Float[Array, "H W K 3"]:
+                    eye=None, saturate: bool = True, specular: bool = False,
+                    check_domain: bool = True) -> Float[Array, "H W K 3"]:
     """Colour of every fragment slot, (H, W, K, 3) linear RGB (empty slots are arbitrary and
-    carry zero weight)."""
+    carry zero weight). ``check_domain``: see :func:`~difflight.shade_vertices`."""
     kw = dict(model=model, global_ambient=global_ambient, eye=eye, saturate=saturate,
-              specular=specular)
+              specular=specular, check_domain=check_domain)
     if shading == "vertex":
         colours = shade_vertices(mesh.vertices, mesh.normals, mesh.material, lights, **kw)
         return interpolate(fragments, mesh.faces, colours)

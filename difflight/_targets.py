@@ -76,6 +76,7 @@ def prepare_targets(targets, scenes, mask="auto", levels=None) -> list[Target]:
     if len(scenes) != len(targets):
         raise ValueError(f"got {len(targets)} targets but {len(scenes)} scenes")
     out = []
+    rasterized: dict = {}  # id(scene) -> (fragments, covered): targets of one scene share them
     for t, scene in zip(targets, scenes):
         black = None
         if isinstance(t, (str, os.PathLike)):
@@ -99,9 +100,12 @@ def prepare_targets(targets, scenes, mask="auto", levels=None) -> list[Target]:
         if image.shape[:2] != (h, w):
             raise ValueError(f"{source}: image is {image.shape[1]}x{image.shape[0]} but the "
                              f"scene's camera is {w}x{h}")
-        frags = rasterize_scene(scene)
-        covered = np.asarray(frags.background) < 0.5
-        _check_front_facing(scene, frags, covered, source)
+        if id(scene) not in rasterized:
+            frags = rasterize_scene(scene)
+            covered = np.asarray(frags.background) < 0.5
+            _check_front_facing(scene, frags, covered, source)
+            rasterized[id(scene)] = frags, covered
+        frags, covered = rasterized[id(scene)]
         clipped = np.zeros((h, w), bool)
         dark = np.zeros((h, w, 3), bool)
         if clip is not None:

@@ -225,3 +225,49 @@ def test_cli_wrong_size_and_bad_scene(demo_files, tmp_path, capsys):
                              "--quiet"]) == 2
     err = capsys.readouterr().err.strip()
     assert "bad.toml" in err and len(err.splitlines()) == 1
+
+
+def test_fit_batch_matches_one_fit_per_image():
+    """fit_batch (one vmapped solve) gives each image the fit that fit() gives it alone."""
+    truths = [(22.0, 47.0), (25.0, 50.0), (28.0, 54.0)]
+    scene = _scene(TRUE)
+    targets = []
+    for th, ph in truths:
+        lt = dl.SpotLight(TRUE.position, TRUE.direction, theta=math.radians(th),
+                          phi=math.radians(ph), falloff=1.0, attenuation=(0.2, 0.0, 1.0))
+        targets.append(np.asarray(dl.render(scene, lt)))
+    batch = dl.fit_batch(targets, scene, free="theta,phi", lights=[GUESS])
+    assert len(batch) == len(targets)
+    for (th, ph), b, t in zip(truths, batch, targets):
+        one = dl.fit(t, scene, free="theta,phi", lights=[GUESS])
+        assert b.status is dl.FitStatus.CONVERGED, b.message
+        assert math.degrees(float(b.lights[0].theta)) == pytest.approx(th, abs=1e-3)
+        assert math.degrees(float(b.lights[0].phi)) == pytest.approx(ph, abs=1e-3)
+        assert float(b.lights[0].theta) == pytest.approx(float(one.lights[0].theta), abs=1e-5)
+        assert b.std[0]["theta_deg"] == pytest.approx(one.std[0]["theta_deg"], rel=0.05)
+        assert b.targets[0].image is not None and b.rss >= 0
+
+
+def test_fit_batch_bad_input():
+    with pytest.raises(ValueError, match="no targets"):
+        dl.fit_batch([], _scene(TRUE))
+    img = np.asarray(dl.render(_scene(TRUE)))
+    with pytest.raises(ValueError, match="camera is 40x40"):
+        dl.fit_batch([img, img[:20]], _scene(TRUE), free="theta,phi", lights=[GUESS])
+
+
+def test_fit_batch_censored_stage_matches_fit():
+    """Targets with channels at the black level take the censored second stage in both."""
+    scene = _scene(TRUE)
+    rng = np.random.default_rng(0)
+    clean = np.asarray(dl.render(scene, TRUE))
+    targets = [np.maximum(clean + rng.normal(0.0, 0.004, clean.shape), 0.0).astype(np.float32)
+               for _ in range(2)]
+    levels = (0.001, 10.0)
+    batch = dl.fit_batch(targets, scene, free="theta,phi", lights=[GUESS], levels=levels)
+    for b, t in zip(batch, targets):
+        one = dl.fit(t, scene, free="theta,phi", lights=[GUESS], levels=levels)
+        assert b.targets[0].censored.any()
+        assert b.iterations > 0 and b.status is one.status
+        assert float(b.lights[0].phi) == pytest.approx(float(one.lights[0].phi), abs=1e-4)
+        assert float(b.lights[0].theta) == pytest.approx(float(one.lights[0].theta), abs=1e-4)

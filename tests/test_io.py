@@ -58,6 +58,16 @@ def test_srgb_decode_known_values() -> None:
     assert out[3] == pytest.approx(0.04045 / 12.92, rel=1e-6)
 
 
+def test_srgb_curves_match_colour_science() -> None:
+    """Our two-line sRGB curves against colour-science's, over and beyond [0, 1]."""
+    colour = pytest.importorskip("colour")
+    x = np.linspace(-0.5, 2.0, 20001)
+    np.testing.assert_allclose(linear_to_srgb(x), colour.cctf_encoding(x, function="sRGB"),
+                               rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(srgb_to_linear(x), colour.cctf_decoding(x, function="sRGB"),
+                               rtol=1e-12, atol=1e-12)
+
+
 def test_srgb_encode_inverts_decode_and_keeps_dtype() -> None:
     x = np.linspace(0.0, 1.0, 1001)
     np.testing.assert_allclose(linear_to_srgb(srgb_to_linear(x)), x, atol=1e-12)
@@ -368,3 +378,18 @@ def test_one_bit_png(tmp_path: Path) -> None:
     out, info = read_image_with_info(tmp_path / "mask.png")
     assert info.bit_depth == 1  # the file's own depth; the fitter refuses it for targets
     np.testing.assert_array_equal(out, np.repeat(mask[..., None], 3, -1).astype(np.float32))
+
+
+def test_image_metrics_delta_e_matches_colour_science() -> None:
+    """Mean CIEDE2000 of image_metrics (scikit-image) against colour-science's chain."""
+    colour = pytest.importorskip("colour")
+    from difflight._diagnostics import image_metrics
+
+    rng = np.random.default_rng(3)
+    a = rng.random((24, 20, 3))
+    b = np.clip(a + rng.normal(0.0, 0.05, a.shape), 0.0, 1.0)
+    m = rng.random((24, 20)) > 0.3
+    sa, sb = linear_to_srgb(a)[m], linear_to_srgb(b)[m]
+    lab = [colour.XYZ_to_Lab(colour.sRGB_to_XYZ(x, apply_cctf_decoding=True)) for x in (sb, sa)]
+    ref = float(np.mean(colour.delta_E(lab[0], lab[1], method="CIE 2000")))
+    assert image_metrics(b, a, m)["delta_e2000"] == pytest.approx(ref, rel=1e-3)
