@@ -1,0 +1,34 @@
+"""Mitsuba 3 peer benchmark (experiments/peer_mitsuba.py): a tiny llvm_ad_rgb fit runs, returns
+the documented keys and moves every parameter toward the truth.
+
+Skipped (never failed) where Mitsuba or Dr.Jit's LLVM backend (libLLVM, e.g. Debian's
+``libllvm19``) is missing, which is the case on a fresh CI machine."""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+
+import pytest
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "experiments"))
+import peer_mitsuba  # noqa: E402
+
+KEYS = ("variant", "mitsuba_version", "res", "spp", "iterations", "fit_s", "fit_s_after_warmup",
+        "iter_ms_median", "render_fwd_ms", "render_fwd_bwd_ms", "true", "guess", "fitted",
+        "err_phi_deg", "err_theta_deg", "err_intensity_rel", "differentiable_keys", "notes")
+
+
+def test_quick_fit_moves_toward_the_truth():
+    reason = peer_mitsuba.available()
+    if reason is not None:
+        pytest.skip(f"Mitsuba peer unavailable: {reason}")
+    r = peer_mitsuba.mitsuba_fit(res=32, spp=4, iterations=30, timing_repeats=1)
+    assert all(k in r for k in KEYS)
+    json.dumps(r)  # JSON-serializable
+    assert r["variant"] == "llvm_ad_rgb" and r["res"] == 32 and 1 <= r["iterations"] <= 30
+    assert {"light.cutoff_angle", "light.beam_width"} <= set(r["differentiable_keys"])
+    assert r["err_phi_deg"] < r["guess_err_phi_deg"]
+    assert r["err_theta_deg"] < r["guess_err_theta_deg"]
+    assert r["err_intensity_rel"] < r["guess_err_intensity_rel"]
