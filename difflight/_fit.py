@@ -28,12 +28,12 @@ import optax
 import optimistix as optx
 
 from ._diagnostics import identifiability, image_metrics
-from ._lighting import MODELS
+from ._lighting import MODELS, shade_vertices
 from ._lights import SpotLight
 from ._params import ParamLayout, parse_free
 from ._renderer import render
 from ._scene import Scene
-from ._shading import SHADINGS, vertex_map
+from ._shading import SHADINGS, VertexMap, vertex_map
 from ._targets import Target, prepare_targets
 
 __all__ = ["fit", "fit_batch", "FitResult", "FitStatus", "SOLVERS", "Target", "prepare_targets"]
@@ -164,6 +164,46 @@ class _Problem(eqx.Module):
         """Residuals at unconstrained parameters ``u`` (flat)."""
         return self.residuals_of(self.renders(u))
 
+    def residuals_and_jac(self, u):
+        """(residuals, Jacobian d residuals / d u) at ``u`` in one pass.
+
+        With Gouraud shading over :class:`VertexMap` s the p tangents go through the
+        per-vertex lighting only (V points, cheap), and each map is applied once to the
+        values and the tangents together: one gather of 3 (p + 1) channels per pixel
+        reference instead of p + 1 gathers of 3 (what ``jax.jacfwd`` of :meth:`residuals`
+        does). Exact: ``render`` is linear in the vertex colours for fixed fragments.
+        """
+        if not all(isinstance(f, VertexMap) for f in self.fragments):
+            jac, r = jax.jacfwd(lambda v: (self.residuals(v),) * 2, has_aux=True)(u)
+            return r, jac
+
+        def vertex_values(v):
+            lights, gain = self.layout.lights(v, self.base)
+            return [gain * shade_vertices(
+                sc.mesh.vertices, sc.mesh.normals, sc.mesh.material, lights, model=self.model,
+                global_ambient=sc.global_ambient, eye=sc.camera.eye, saturate=self.saturate,
+                specular=bool(sc.specular), check_domain=False) for sc in self.scenes], gain
+
+        (dqs, dgain), (qs, gain) = jax.jacfwd(lambda v: (vertex_values(v),) * 2,
+                                              has_aux=True)(u)
+        gains = jnp.concatenate([gain[None], dgain])  # (1 + p,)
+        imgs, dimgs = [], []
+        for sc, vm, q, dq in zip(self.scenes, self.fragments, qs, dqs):
+            both = jnp.concatenate([q[..., None], dq], -1)  # (V, 3, 1 + p)
+            h, w = vm.background.shape
+            out = vm.apply(both.reshape(q.shape[0], -1)).reshape(h, w, 3, -1)
+            bg = vm.background[..., None] * jnp.asarray(sc.background, q.dtype)
+            out = out + bg[..., None] * gains
+            imgs.append(out[..., 0])
+            dimgs.append(out[..., 1:])
+        # Each residual depends on one channel of one pixel (residuals_of is elementwise), so
+        # its Jacobian row is its derivative in that channel times the channel's tangents.
+        r, dr = jax.jvp(self.residuals_of, (imgs,), ([jnp.ones_like(x) for x in imgs],))
+        rows = [d.reshape(-1, d.shape[-1]) for d in dimgs]
+        if self.tobit:
+            rows = rows + rows  # the censored rows follow the plain ones, same pixel order
+        return r, dr[:, None] * jnp.concatenate(rows, 0)
+
 
 def _make_solver(name: str, rtol: float, atol: float):
     if name == "lm":
@@ -259,12 +299,8 @@ def _loop(problem: _Problem, z_like, cfg: _Config):
     def _residuals_z_jvp(primals, tangents):
         (z,), (dz,) = primals, tangents
 
-        def f(v):
-            r = problem.residuals(problem.to_u(v))
-            return r, r
-
-        jac, r = jax.jacfwd(f, has_aux=True)(z)  # one pass gives residuals and Jacobian
-        return r, jac @ dz
+        r, jac = problem.residuals_and_jac(problem.to_u(z))  # one pass: both
+        return r, (jac / problem.scale) @ dz
 
     # BFGS's line search may sit on one point for several steps: no ftol test there.
     use_ftol = cfg.solver != "bfgs"
@@ -486,7 +522,7 @@ def _first_look(problem: _Problem, u0):
     """At the first guess: the brightest fitted pixel of each target's render, and the
     Jacobian's column norms (one compiled call; cacheable)."""
     peaks = jnp.stack([jnp.max(img * m) for img, m in zip(problem.renders(u0), problem.masks)])
-    return peaks, jnp.linalg.norm(jax.jacfwd(problem.residuals)(u0), axis=0)
+    return peaks, jnp.linalg.norm(problem.residuals_and_jac(u0)[1], axis=0)
 
 
 @eqx.filter_jit

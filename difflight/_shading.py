@@ -75,7 +75,13 @@ class VertexMap(eqx.Module):
 
     def apply(self, colours: Float[Array, "V C"]) -> Float[Array, "H W C"]:
         """Map per-vertex values (any number of channels) to pixels (without background)."""
-        return jnp.einsum("hwu,hwuc->hwc", self.coef, colours[self.vertex])
+        # A sum of U gathers, not one einsum over a gathered (H, W, U, C) block: XLA on the
+        # CPU fuses the einsum's gather with whatever computed ``colours`` and recomputes it
+        # per pixel reference (60 ms instead of 0.9 ms for the fitter's Jacobian at 256^2).
+        out = self.coef[..., 0, None] * colours[self.vertex[..., 0]]
+        for k in range(1, self.coef.shape[-1]):
+            out = out + self.coef[..., k, None] * colours[self.vertex[..., k]]
+        return out
 
 
 def vertex_map(fragments: Fragments, faces: Int[Array, "F 3"]) -> VertexMap:

@@ -5,6 +5,7 @@ import json
 import math
 import os
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -271,3 +272,34 @@ def test_fit_batch_censored_stage_matches_fit():
         assert b.iterations > 0 and b.status is one.status
         assert float(b.lights[0].phi) == pytest.approx(float(one.lights[0].phi), abs=1e-4)
         assert float(b.lights[0].theta) == pytest.approx(float(one.lights[0].theta), abs=1e-4)
+
+
+@pytest.mark.parametrize("tobit", [False, True])
+def test_fast_jacobian_matches_jacfwd(tobit):
+    """The fitter's one-pass Jacobian (tangents through the vertex lighting, one VertexMap
+    gather) against jax.jacfwd of the residuals, with two targets, a background, specular
+    light, an exposure gain and (tobit) censored rows."""
+    import dataclasses
+
+    from difflight import _fit
+
+    base = _scene(TRUE, res=24, subdiv=8)
+    scene = dataclasses.replace(base, background=jnp.asarray([0.05, 0.1, 0.02]), specular=True)
+    mat = dl.Material(diffuse=(0.7,) * 3, specular=(0.3,) * 3, power=12.0)
+    scene = dataclasses.replace(scene, mesh=dataclasses.replace(scene.mesh, material=mat))
+    other = dataclasses.replace(scene, camera=dl.Camera.look_at(
+        (0.4, -3, 0.3), (0, 0, 0), (0, 0, 1), 39.6, "x", 24, 24), raster=dl.RasterSettings())
+    other = dl.plan_scene(other)
+    imgs = [np.asarray(dl.render(s, TRUE)) for s in (scene, other)]
+    _, problem_of, _, _, _ = _fit._setup(
+        imgs, [scene, other], model="d3d9", free="theta,phi,falloff,attenuation,diffuse,"
+        "position,direction", shading="vertex", mask="auto", lights=[GUESS], exposure=True,
+        saturate=None, levels=(0.002, 10.0) if tobit else None)
+    problem = problem_of(_fit.prepare_targets(imgs, [scene, other], "auto", None))
+    problem = dataclasses.replace(problem, tobit=tobit, sigma=jnp.asarray(0.01))
+    u = problem.u0 + 0.05 * jnp.arange(problem.u0.size) / problem.u0.size
+    r, jac = problem.residuals_and_jac(u)
+    np.testing.assert_allclose(r, problem.residuals(u), rtol=1e-10, atol=1e-12)
+    ref = jax.jacfwd(problem.residuals)(u)
+    assert jac.shape == ref.shape and float(jnp.max(jnp.abs(ref))) > 0
+    np.testing.assert_allclose(jac, ref, rtol=1e-9, atol=1e-11 * float(jnp.max(jnp.abs(ref))))
