@@ -9,6 +9,7 @@ iteration, its loss history and the stopping test) runs inside one ``jit``.
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import dataclasses
 import enum
@@ -380,8 +381,39 @@ class _Compiled(eqx.Module):
     steps: object = eqx.field(static=True)
 
 
+_COMPILED: collections.OrderedDict = collections.OrderedDict()  # LRU of _Compiled
+_COMPILED_MAX = 16
+
+
+def _compile_key(problem: _Problem, z0, cfg: _Config, batched: bool):
+    """What the compiled solve depends on: the problem's structure (static fields included),
+    its arrays' shapes and dtypes, and the settings. None if something is unhashable."""
+    leaves, treedef = jax.tree.flatten((problem, z0))
+    spec = tuple((tuple(x.shape), str(x.dtype)) if hasattr(x, "shape") else x for x in leaves)
+    key = (treedef, spec, cfg, batched)
+    try:
+        hash(key)
+    except TypeError:
+        return None
+    return key
+
+
 def _compile_solve(problem: _Problem, z0, cfg: _Config, batched: bool = False) -> _Compiled:
-    """Trace and compile both halves ahead of time (timed as the fit's compile time)."""
+    """Trace and compile both halves ahead of time (timed as the fit's compile time); a
+    later fit of the same structure in this process reuses them (no tracing)."""
+    key = _compile_key(problem, z0, cfg, batched)
+    if key is not None and key in _COMPILED:
+        _COMPILED.move_to_end(key)
+        return _COMPILED[key]
+    compiled = _trace_and_compile(problem, z0, cfg, batched)
+    if key is not None:
+        _COMPILED[key] = compiled
+        while len(_COMPILED) > _COMPILED_MAX:
+            _COMPILED.popitem(last=False)
+    return compiled
+
+
+def _trace_and_compile(problem: _Problem, z0, cfg: _Config, batched: bool) -> _Compiled:
     if batched:
         start, steps = _batched(problem)
         c_start = start.lower(problem, z0, cfg).compile()
