@@ -161,6 +161,53 @@ def pixel_face_geometry(p: Array, tri: Array, tri_depth: Array, ndc_scale: float
     return persp, dist, depth, inside
 
 
+def _face_table(tri: Array, tri_depth: Array) -> Array:
+    """Per-face constants of the candidate test, (F, 27): for the barycentrics the three edge
+    functions ``b_i(p) = A_i x + B_i y + C_i`` (divided by the signed area), the inverse vertex
+    depths, and per edge its start, direction and inverse squared length. Computed once per
+    face, so the per-(pixel, face) test needs multiply-adds and one division."""
+    v0, v1, v2 = tri[:, 0], tri[:, 1], tri[:, 2]
+    area = _cross2(v1 - v0, v2 - v0)
+    inv_area = 1.0 / jnp.where(jnp.abs(area) > 1e-12, area, 1.0)
+    rows = []
+    for a, b in ((v1, v2), (v2, v0), (v0, v1)):  # b_0 from edge v1 v2, and so on
+        rows += [(a[:, 1] - b[:, 1]) * inv_area, (b[:, 0] - a[:, 0]) * inv_area,
+                 (a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]) * inv_area]
+    rows += [1.0 / tri_depth[:, 0], 1.0 / tri_depth[:, 1], 1.0 / tri_depth[:, 2]]
+    for a, b in ((v0, v1), (v1, v2), (v2, v0)):
+        ab = b - a
+        rows += [a[:, 0], a[:, 1], ab[:, 0], ab[:, 1],
+                 1.0 / jnp.maximum(jnp.sum(ab * ab, -1), 1e-30)]
+    degenerate = jnp.abs(area) <= 1e-12
+    table = jnp.stack(rows, -1)
+    # A degenerate face is never inside (b_0 = -1 everywhere) and far from every pixel.
+    return jnp.where(degenerate[:, None], jnp.asarray(
+        [0.0, 0.0, -1.0] + [0.0] * 9 + [1e30, 1e30, 0.0, 0.0, 1.0] * 3, tri.dtype), table)
+
+
+def _candidate_test(p: Array, t: Array, ndc_scale: float, max_d2: float):
+    """Pixel ``p`` (..., 2) against face tables ``t`` (..., 27): (inverse depth at the pixel,
+    from the clipped perspective-correct barycentrics as in :func:`pixel_face_geometry`;
+    coverage not negligible; inside). Same decisions as :func:`pixel_face_geometry`, which
+    then recomputes the kept faces differentiably."""
+    x, y = p[..., 0], p[..., 1]
+    b = [t[..., 3 * i] * x + t[..., 3 * i + 1] * y + t[..., 3 * i + 2] for i in range(3)]
+    inside = (b[0] >= 0) & (b[1] >= 0) & (b[2] >= 0)
+    c = [jnp.clip(bi, 0.0, 1.0) for bi in b]
+    s = jnp.maximum(c[0] + c[1] + c[2], 1e-12)
+    inv_depth = (c[0] * t[..., 9] + c[1] * t[..., 10] + c[2] * t[..., 11]) / s
+    d2 = None
+    for e in range(3):
+        ax, ay, abx, aby, inv_len2 = (t[..., 12 + 5 * e + k] for k in range(5))
+        px, py = x - ax, y - ay
+        u = jnp.clip((px * abx + py * aby) * inv_len2, 0.0, 1.0)
+        dx, dy = px - u * abx, py - u * aby
+        de = dx * dx + dy * dy
+        d2 = de if d2 is None else jnp.minimum(d2, de)
+    covered = inside | (d2 * ndc_scale**2 < max_d2)
+    return inv_depth, covered, inside
+
+
 # ----------------------------------------------------------------------------------------
 # Binning
 # ----------------------------------------------------------------------------------------
@@ -319,19 +366,17 @@ def _rasterize(verts, faces, camera: Camera, settings: RasterSettings) -> Fragme
     cand_ok = cand_ok.reshape(ny, nx, 1, 1, C)
     pix = _pixel_centres(camera, settings, dtype)  # (ny, nx, T, T, 2)
     safe_cand = jnp.maximum(cand, 0)
-    _, dist_c, depth_c, inside_c = pixel_face_geometry(
-        pix[..., None, :], tri_ng[safe_cand], depth_ng[safe_cand], ndc_scale)
-    if settings.hard:
-        ok = cand_ok & inside_c
-    else:
-        ok = cand_ok & (dist_c > -_CUTOFF * settings.sigma)
-    ok = ok & (depth_c > camera.near) & (depth_c < camera.far)
-    key = jnp.where(ok, depth_c, jnp.inf)
+    table = _face_table(tri_ng, depth_ng)[safe_cand]  # (ny, nx, 1, 1, C, 27)
+    inv_depth, covered, inside_c = _candidate_test(pix[..., None, :], table, ndc_scale,
+                                                   _CUTOFF * settings.sigma)
+    ok = cand_ok & (inside_c if settings.hard else covered)
+    ok = ok & (inv_depth < 1.0 / camera.near) & (inv_depth > 1.0 / camera.far)
+    # Nearest first: the largest inverse depth (monotone in depth, no division per pair).
     k_eff = min(K, C)
-    neg, idx = jax.lax.top_k(-key, k_eff)  # nearest first
+    neg, idx = jax.lax.top_k(jnp.where(ok, inv_depth, -jnp.inf), k_eff)
     chosen_ok = jnp.isfinite(neg)
     chosen = jnp.where(chosen_ok, jnp.take_along_axis(
-        jnp.broadcast_to(safe_cand, key.shape), idx, -1), -1)
+        jnp.broadcast_to(safe_cand, ok.shape), idx, -1), -1)
 
     # --- step 4: differentiable geometry and aggregation for the kept faces ---
     safe = jnp.maximum(chosen, 0)
