@@ -1,0 +1,33 @@
+"""experiments/bench.py end to end in --quick mode: it exits 0 and writes bench.md and a
+bench.json holding every section it ran (numbers are not checked: timings vary)."""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "experiments"))
+
+SECTIONS = ("render", "fit", "scaling", "memory", "floor", "peers")
+
+
+def test_bench_quick(tmp_path, capsys):
+    import bench
+
+    assert bench.main(["--quick", "--out-dir", str(tmp_path), "--sections",
+                       ",".join(SECTIONS)]) == 0
+    doc = json.loads((tmp_path / "bench.json").read_text())
+    assert doc["errors"] == {}
+    for key in SECTIONS + ("machine", "config", "section_wall_s", "peak_rss_mb_after"):
+        assert key in doc, key
+    assert doc["render"]["rows"] and doc["fit"]["rows"]
+    assert {"cached_fwd", "cached_bwd", "recompute_fwd", "recompute_bwd", "K", "U"} <= set(
+        doc["render"]["rows"][0])
+    assert doc["fit"]["rows"][0]["runs"][0]["status"]
+    assert doc["scaling"]["slopes"] and doc["memory"]["render"] and doc["floor"]["machine"]
+    assert "dense" in doc["peers"] and "mitsuba" in doc["peers"]
+    text = (tmp_path / "bench.md").read_text()
+    for title in ("## Render", "## Fit", "## Scaling", "## Memory", "## Floor", "## Peers",
+                  "## Targets"):
+        assert title in text, title
