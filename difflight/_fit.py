@@ -35,7 +35,7 @@ from ._params import ParamLayout, parse_free
 from ._renderer import render
 from ._scene import Scene
 from ._shading import SHADINGS, VertexMap, vertex_map
-from ._targets import Target, prepare_targets
+from ._targets import Target, prepare_targets, scene_extra
 
 __all__ = ["fit", "fit_batch", "FitResult", "FitStatus", "SOLVERS", "Target", "prepare_targets"]
 
@@ -165,8 +165,9 @@ class _Problem(eqx.Module):
         """Residuals at unconstrained parameters ``u`` (flat)."""
         return self.residuals_of(self.renders(u))
 
-    def residuals_and_jac(self, u):
-        """(residuals, Jacobian d residuals / d u) at ``u`` in one pass.
+    def residuals_and_jac(self, u, lights_of=None):
+        """(residuals, Jacobian d residuals / d u) at ``u`` in one pass; ``lights_of(u) ->
+        (lights, gain)`` defaults to the layout's transforms from unconstrained coordinates.
 
         With Gouraud shading over :class:`VertexMap` s the p tangents go through the
         per-vertex lighting only (V points, cheap), and each map is applied once to the
@@ -174,12 +175,18 @@ class _Problem(eqx.Module):
         reference instead of p + 1 gathers of 3 (what ``jax.jacfwd`` of :meth:`residuals`
         does). Exact: ``render`` is linear in the vertex colours for fixed fragments.
         """
+        if lights_of is None:
+            lights_of = lambda v: self.layout.lights(v, self.base)  # noqa: E731
         if not all(isinstance(f, VertexMap) for f in self.fragments):
-            jac, r = jax.jacfwd(lambda v: (self.residuals(v),) * 2, has_aux=True)(u)
+            def res(v):
+                r = self.residuals_of(self.renders_of(*lights_of(v)))
+                return r, r
+
+            jac, r = jax.jacfwd(res, has_aux=True)(u)
             return r, jac
 
         def vertex_values(v):
-            lights, gain = self.layout.lights(v, self.base)
+            lights, gain = lights_of(v)
             return [gain * shade_vertices(
                 sc.mesh.vertices, sc.mesh.normals, sc.mesh.material, lights, model=self.model,
                 global_ambient=sc.global_ambient, eye=sc.camera.eye, saturate=self.saturate,
@@ -374,11 +381,14 @@ _solve_start = eqx.filter_jit(_start_impl)
 _solve_steps = eqx.filter_jit(_steps_impl)
 
 
-class _Compiled(eqx.Module):
-    """The two compiled halves of a solve (``jax.stages.Compiled`` of start and steps)."""
+@dataclasses.dataclass
+class _Compiled:
+    """The two compiled halves of a solve (``jax.stages.Compiled`` of start and steps), and
+    the seconds per iteration its last solve took (sizes the chunks of the next one)."""
 
-    start: object = eqx.field(static=True)
-    steps: object = eqx.field(static=True)
+    start: object
+    steps: object
+    step_s: float | None = None
 
 
 _COMPILED: collections.OrderedDict = collections.OrderedDict()  # LRU of _Compiled
@@ -427,12 +437,15 @@ def _trace_and_compile(problem: _Problem, z0, cfg: _Config, batched: bool) -> _C
 
 
 _CHUNK_SECONDS = 0.1  # target wall time of one chunk: the Ctrl-C latency
+_FIRST_CHUNK = 4  # iterations in the first chunk when nothing is known of their cost
 
 
 def _run(compiled: _Compiled, problem, z0, cfg: _Config, verbose: bool):
     """One compiled solve, run in chunks of iterations so that Ctrl-C (between chunks) and
-    progress lines need no host callback inside the compiled loop. The chunk length doubles
-    while a chunk takes under _CHUNK_SECONDS, so short solves make few calls.
+    progress lines need no host callback inside the compiled loop. Each call costs a few
+    milliseconds of its own (the loop state, Jacobian included, goes in and out), so chunks
+    are sized to take about _CHUNK_SECONDS: from the previous solve's seconds per iteration,
+    else _FIRST_CHUNK iterations, doubling while a chunk takes less.
 
     A runtime error inside it (a numerically extreme step) ends the solve as non-finite
     instead of crashing. Returns (z, steps, done, history); batched carries give arrays."""
@@ -442,7 +455,10 @@ def _run(compiled: _Compiled, problem, z0, cfg: _Config, verbose: bool):
         if verbose:
             for h in np.atleast_2d(hist):
                 _progress(0, h[0])
-        chunk, shown = 1, 0
+        chunk, shown = _FIRST_CHUNK, 0
+        if compiled.step_s:
+            chunk = max(1, int(_CHUNK_SECONDS / compiled.step_s))
+        t_loop, step0 = time.perf_counter(), 0
         while True:
             step = int(np.max(np.asarray(carry[0])))
             if bool(np.all(np.asarray(carry[3]))) or step >= cfg.max_steps:
@@ -461,6 +477,9 @@ def _run(compiled: _Compiled, problem, z0, cfg: _Config, verbose: bool):
                 shown = now
             chunk = chunk * 2 if dt < _CHUNK_SECONDS else max(chunk // 2, 1)
         steps, z, _, done, history, _ = carry
+        n = int(np.max(np.asarray(steps))) - step0
+        if n > 0:
+            compiled.step_s = (time.perf_counter() - t_loop) / n
         return z, steps, np.asarray(done) | _Interrupt.requested, np.asarray(history)
     except (RuntimeError, ValueError) as e:  # JaxRuntimeError, EquinoxRuntimeError
         print(f"solve stopped: {str(e).strip().splitlines()[0][:200]}", file=sys.stderr)
@@ -529,7 +548,10 @@ def _cache(target: Target, shading: str):
     """Fixed-geometry render cache: the VertexMap for Gouraud, else the fragments (which
     prepare_targets already rasterized)."""
     frags = target.fragments
-    return vertex_map(frags, target.scene.mesh.faces) if shading == "vertex" else frags
+    if shading != "vertex":
+        return frags
+    return scene_extra(target.scene, "vertex_map",
+                       lambda: vertex_map(frags, target.scene.mesh.faces))
 
 
 def _json_light(light) -> dict:
@@ -569,11 +591,8 @@ def _at_solution(problem: _Problem, u):
     """Renders, natural values, residuals and Jacobian in natural coordinates at ``u``."""
     layout = problem.layout
     nat = layout.natural(u, problem.base)
-
-    def residual_nat(v):
-        return problem.residuals_of(problem.renders_of(*layout.from_natural(v, problem.base)))
-
-    return problem.renders(u), nat, residual_nat(nat), jax.jacfwd(residual_nat)(nat)
+    r, jac = problem.residuals_and_jac(nat, lambda v: layout.from_natural(v, problem.base))
+    return problem.renders(u), nat, r, jac
 
 
 def _setup(targets, scene, *, model, free, shading, mask, lights, exposure, saturate, levels):

@@ -97,16 +97,23 @@ def vertex_map(fragments: Fragments, faces: Int[Array, "F 3"]) -> VertexMap:
     coef = np.take_along_axis(coef, order, 1)
     first = np.ones_like(verts, bool)
     first[:, 1:] = verts[:, 1:] != verts[:, :-1]
-    group = np.cumsum(first, 1) - 1
-    rows = np.repeat(np.arange(h * w), 3 * k)
-    merged = np.zeros((h * w, 3 * k), coef.dtype)
-    np.add.at(merged, (rows, group.ravel()), coef.ravel())
-    ids = np.zeros((h * w, 3 * k), np.int32)
-    ids[rows, group.ravel()] = verts.ravel()
-    u = max(int((merged != 0).sum(1).max()), 1)
-    keep = np.argsort(merged == 0, axis=1, kind="stable")[:, :u]  # nonzero entries first
-    ids = np.take_along_axis(ids, keep, 1)
-    merged = np.take_along_axis(merged, keep, 1)
+    # Slot of each reference's vertex in the row's list of distinct vertices, then the sum of
+    # the references of each (one bincount over the flat slots; float64 accumulation).
+    slot = (np.arange(h * w)[:, None] * (3 * k) + np.cumsum(first, 1) - 1).ravel()
+    merged = np.bincount(slot, weights=coef.ravel().astype(np.float64),
+                         minlength=h * w * 3 * k).reshape(h * w, 3 * k)
+    ids = np.zeros(h * w * 3 * k, np.int32)
+    ids[slot] = verts.ravel()
+    ids = ids.reshape(h * w, 3 * k)
+    nonzero = merged != 0
+    u = max(int(nonzero.sum(1).max()), 1)
+    r, c = np.nonzero(nonzero)  # row-major: each row's nonzero entries in vertex order
+    col = (np.cumsum(nonzero, 1) - 1)[r, c]
+    out_ids = np.zeros((h * w, u), np.int32)
+    out_coef = np.zeros((h * w, u), np.float64)
+    out_ids[r, col] = ids[r, c]
+    out_coef[r, col] = merged[r, c]
+    ids, merged = out_ids, out_coef
     return VertexMap(vertex=jnp.asarray(ids.reshape(h, w, u)),
                      coef=jnp.asarray(merged.reshape(h, w, u), fragments.weights.dtype),
                      background=fragments.background)

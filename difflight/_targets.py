@@ -7,8 +7,10 @@ fitter treats with a censored-Gaussian residual instead of as zeros.
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import os
+import weakref
 
 import jax
 import numpy as np
@@ -39,6 +41,42 @@ def _clip_level(info) -> float | None:
     return getattr(info, "clip_level", None)
 
 
+# Fragments of recently fitted scenes, by identity: a Scene is immutable, so the same object
+# has the same geometry, camera and raster settings (model selection, multistart and repeated
+# fits of one scene rasterize it once). (weak reference to the scene, fragments, extras)
+_FRAGMENTS: collections.OrderedDict = collections.OrderedDict()
+_FRAGMENTS_MAX = 4
+
+
+def _cached(scene: Scene):
+    entry = _FRAGMENTS.get(id(scene))
+    if entry is not None and entry[0]() is scene:
+        _FRAGMENTS.move_to_end(id(scene))
+        return entry
+    return None
+
+
+def scene_fragments(scene: Scene):
+    """``rasterize_scene(scene)``, computed once per scene object (the last few are kept)."""
+    entry = _cached(scene)
+    if entry is None:
+        entry = (weakref.ref(scene), rasterize_scene(scene), {})
+        _FRAGMENTS[id(scene)] = entry
+        while len(_FRAGMENTS) > _FRAGMENTS_MAX:
+            _FRAGMENTS.popitem(last=False)
+    return entry[1]
+
+
+def scene_extra(scene: Scene, key: str, make):
+    """A value derived from the scene's fragments (its VertexMap, say), kept with them."""
+    entry = _cached(scene)
+    if entry is None:
+        return make()
+    if key not in entry[2]:
+        entry[2][key] = make()
+    return entry[2][key]
+
+
 def _check_front_facing(scene: Scene, frags, covered: np.ndarray, source: str) -> None:
     """A camera inside or behind the geometry sees the back of its faces: say so."""
     if not covered.any():
@@ -46,10 +84,10 @@ def _check_front_facing(scene: Scene, frags, covered: np.ndarray, source: str) -
     face = np.asarray(frags.pix_to_face[..., 0])[covered]
     face = face[face >= 0]
     mesh = scene.mesh
-    tri = np.asarray(mesh.faces)[face]
+    tri = np.asarray(mesh.faces)  # facing per face once, then per covered pixel
     centre = np.asarray(mesh.vertices)[tri].mean(1)
     normal = np.asarray(mesh.normals)[tri].mean(1)
-    facing = np.sum(normal * (np.asarray(scene.camera.eye) - centre), -1)
+    facing = np.sum(normal * (np.asarray(scene.camera.eye) - centre), -1)[face]
     if face.size and np.mean(facing < 0) > 0.5:
         raise ValueError(f"{source}: the camera sees the back of the geometry on "
                          f"{100 * np.mean(facing < 0):.0f}% of the covered pixels: is it "
@@ -101,7 +139,7 @@ def prepare_targets(targets, scenes, mask="auto", levels=None) -> list[Target]:
             raise ValueError(f"{source}: image is {image.shape[1]}x{image.shape[0]} but the "
                              f"scene's camera is {w}x{h}")
         if id(scene) not in rasterized:
-            frags = rasterize_scene(scene)
+            frags = scene_fragments(scene)
             covered = np.asarray(frags.background) < 0.5
             _check_front_facing(scene, frags, covered, source)
             rasterized[id(scene)] = frags, covered

@@ -47,7 +47,6 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import inspect
 import json
 import math
 import os
@@ -699,13 +698,9 @@ def mitsuba_peer(res: int, quick: bool) -> dict:
         return {"status": f"skipped: available() raised {e!r}"}
     if reason is not None:
         return {"status": f"skipped: {reason}"}
-    kw: dict = {"res": res}
-    if quick:  # a smoke test: few iterations where the function takes such arguments
-        params = inspect.signature(peer_mitsuba.mitsuba_fit).parameters
-        kw.update({k: v for k, v in (("quick", True), ("iterations", 30),
-                                     ("timing_repeats", 2)) if k in params})
     t0 = time.perf_counter()
-    out = dict(peer_mitsuba.mitsuba_fit(**kw))
+    # In a child process: Dr.Jit's libLLVM beside XLA's in this one crashes XLA's compiler.
+    out = dict(peer_mitsuba.mitsuba_fit_in_child(res=res, quick=quick))
     out["call_wall_s"] = time.perf_counter() - t0
     out["status"] = "ok"
     return out

@@ -471,6 +471,27 @@ def summary(r: dict) -> str:
     ])
 
 
+def mitsuba_fit_in_child(res: int = 256, quick: bool = False, timeout: float = 900) -> dict:
+    """:func:`mitsuba_fit` in a child process (this script with ``--json``).
+
+    Call this, not :func:`mitsuba_fit`, from a process that also runs JAX: Dr.Jit loads its own
+    libLLVM, and with two LLVMs in one process XLA's CPU compiler was seen to segfault on its
+    next compilation (the test suite crashed in a later test's render)."""
+    import subprocess
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as d:
+        out = os.path.join(d, "mitsuba.json")
+        cmd = [sys.executable, os.path.abspath(__file__), "--json", out]
+        cmd += ["--quick"] if quick else ["--res", str(res)]
+        p = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
+        if p.returncode != 0 or not os.path.exists(out):
+            tail = (p.stderr or p.stdout).strip().splitlines()[-1:] or ["no output"]
+            raise RuntimeError(f"peer_mitsuba child failed ({p.returncode}): {tail[0]}")
+        with open(out) as fh:
+            return json.load(fh)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--res", type=int, default=256)

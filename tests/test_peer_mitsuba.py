@@ -24,7 +24,8 @@ def test_quick_fit_moves_toward_the_truth():
     reason = peer_mitsuba.available()
     if reason is not None:
         pytest.skip(f"Mitsuba peer unavailable: {reason}")
-    r = peer_mitsuba.mitsuba_fit(res=32, spp=4, iterations=30, timing_repeats=1)
+    # In a child process: Dr.Jit's libLLVM next to XLA's in this one crashes XLA's compiler.
+    r = peer_mitsuba.mitsuba_fit_in_child(quick=True)
     assert all(k in r for k in KEYS)
     json.dumps(r)  # JSON-serializable
     assert r["variant"] == "llvm_ad_rgb" and r["res"] == 32 and 1 <= r["iterations"] <= 30
