@@ -831,8 +831,8 @@ def fit_batch(targets: Sequence, scene, *, model: str = "d3d9",
               max_steps: int = 100, rtol: float = 1e-6, atol: float = 1e-9,
               ftol: float | None = None, exposure: bool = False, lights: Sequence | None = None,
               learning_rate: float = 0.05, saturate: bool | None = None,
-              levels: tuple[float, float] | None = None, verbose: bool = False
-              ) -> list[FitResult]:
+              levels: tuple[float, float] | None = None, verbose: bool = False,
+              vectorize: bool | None = None) -> list[FitResult]:
     """Fit many images of one scene at once, each on its own: one ``vmap``-ed solve.
 
     Each target (a path or an (H, W, 3) array, all of the camera's size) gets its own
@@ -842,7 +842,26 @@ def fit_batch(targets: Sequence, scene, *, model: str = "d3d9",
     fragments are computed once. Returns one :class:`FitResult` per target, in order; their
     ``time_s`` share the batch's compile and solve times. Arguments as :func:`fit` (no
     ``multistart``).
+
+    ``vectorize``: ``True`` runs the one vmapped solve; ``False`` fits the images one after
+    another (sharing the fragments and the compiled solve); ``None`` (default) vectorizes on
+    an accelerator and not on the CPU. Measured (``experiments/results/bench*.md``): on an
+    H200 the vmapped solve gave 1.85x the images per second at batch 8 and 2.0x at 32 (256^2);
+    on a 2-core CPU, which one fit already keeps busy, it gave 0.23-0.85x (every member waits
+    for the slowest, and XLA's batched gathers are slower there).
     """
+    if vectorize is None:
+        vectorize = jax.default_backend() != "cpu"
+    if not vectorize:
+        targets = list(targets)
+        if not targets:
+            raise ValueError("fit_batch: no targets")
+        if not isinstance(scene, Scene):
+            raise ValueError("fit_batch: the images of a batch share one scene")
+        return [fit(t, scene, model=model, free=free, solver=solver, shading=shading, mask=mask,
+                    max_steps=max_steps, rtol=rtol, atol=atol, ftol=ftol, exposure=exposure,
+                    lights=lights, learning_rate=learning_rate, saturate=saturate,
+                    levels=levels, verbose=verbose) for t in targets]
     t_start = time.perf_counter()
     targets = list(targets)
     if not targets:

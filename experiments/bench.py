@@ -658,7 +658,8 @@ def section_batch(b: Bench, md: list[str]) -> dict:
             walls = []
             for _ in range(2):
                 t0 = time.perf_counter()
-                results = dl.fit_batch(targets[:size], scene, free=FREE, lights=[guess])
+                results = dl.fit_batch(targets[:size], scene, free=FREE, lights=[guess],
+                                       vectorize=True)
                 walls.append(time.perf_counter() - t0)
             sums = [fit_summary(r, th, ph) for r, th, ph in zip(results, thetas, phis)]
             rate = size / walls[1]

@@ -48,3 +48,15 @@ def test_speed_accuracy_quick(tmp_path, capsys):
     assert speed_accuracy.main(["--quick", "--out-dir", str(tmp_path)]) == 0
     assert (tmp_path / "speed_accuracy.png").stat().st_size > 1000
     assert "Pareto" in (tmp_path / "speed_accuracy.md").read_text()
+
+
+def test_gpu_check_quick(tmp_path, capsys):
+    """float32 on the default device (the CPU here) against float64: values, gradients, fit."""
+    import json
+
+    import gpu_check
+
+    assert gpu_check.main(["--quick", "--json", str(tmp_path / "check.json")]) == 0
+    (row,) = json.loads((tmp_path / "check.json").read_text())
+    assert row["recompute_grad_rel"] < 1e-4 and row["cached_grad_rel"] < 1e-4
+    assert abs(row["fit_dtheta_deg"]) < 1e-3 and abs(row["fit_dphi_deg"]) < 1e-3

@@ -237,7 +237,7 @@ def test_fit_batch_matches_one_fit_per_image():
         lt = dl.SpotLight(TRUE.position, TRUE.direction, theta=math.radians(th),
                           phi=math.radians(ph), falloff=1.0, attenuation=(0.2, 0.0, 1.0))
         targets.append(np.asarray(dl.render(scene, lt)))
-    batch = dl.fit_batch(targets, scene, free="theta,phi", lights=[GUESS])
+    batch = dl.fit_batch(targets, scene, free="theta,phi", lights=[GUESS], vectorize=True)
     assert len(batch) == len(targets)
     for (th, ph), b, t in zip(truths, batch, targets):
         one = dl.fit(t, scene, free="theta,phi", lights=[GUESS])
@@ -255,6 +255,9 @@ def test_fit_batch_bad_input():
     img = np.asarray(dl.render(_scene(TRUE)))
     with pytest.raises(ValueError, match="camera is 40x40"):
         dl.fit_batch([img, img[:20]], _scene(TRUE), free="theta,phi", lights=[GUESS])
+    seq = dl.fit_batch([img, img], _scene(TRUE), free="theta,phi", lights=[GUESS],
+                       vectorize=False)
+    assert [r.status for r in seq] == [dl.FitStatus.CONVERGED] * 2
 
 
 def test_fit_batch_censored_stage_matches_fit():
@@ -265,7 +268,8 @@ def test_fit_batch_censored_stage_matches_fit():
     targets = [np.maximum(clean + rng.normal(0.0, 0.004, clean.shape), 0.0).astype(np.float32)
                for _ in range(2)]
     levels = (0.001, 10.0)
-    batch = dl.fit_batch(targets, scene, free="theta,phi", lights=[GUESS], levels=levels)
+    batch = dl.fit_batch(targets, scene, free="theta,phi", lights=[GUESS], levels=levels,
+                         vectorize=True)
     for b, t in zip(batch, targets):
         one = dl.fit(t, scene, free="theta,phi", lights=[GUESS], levels=levels)
         assert b.targets[0].censored.any()
