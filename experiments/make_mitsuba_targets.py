@@ -175,6 +175,20 @@ def _emitter(mi, light: Light) -> dict:
                                                        target=(pos + d).tolist(), up=helper)}
 
 
+def sensor_dict(mi, res: int, spp: int, sampler: str) -> dict:
+    """Mitsuba's perspective sensor for CAMERA: box filter, RGB film of res x res."""
+    return {
+        "type": "perspective", "fov": CAMERA["fov_deg"], "fov_axis": CAMERA["fov_axis"],
+        "near_clip": 0.01, "far_clip": 100.0,
+        "to_world": mi.ScalarTransform4f().look_at(origin=list(CAMERA["eye"]),
+                                                   target=list(CAMERA["target"]),
+                                                   up=list(CAMERA["up"])),
+        "sampler": {"type": sampler, "sample_count": spp},
+        "film": {"type": "hdrfilm", "width": res, "height": res, "pixel_format": "rgb",
+                 "rfilter": {"type": "box"}},
+    }
+
+
 def mitsuba_scene_dict(quads, light: Light, res: int, spp: int, max_depth: int) -> dict:
     """The Mitsuba scene: perspective sensor matching ``difflight.Camera.look_at`` (Mitsuba's
     ``look_at`` + ``fov_axis='x'`` gives the same image orientation: x right, row 0 at the top;
@@ -185,16 +199,7 @@ def mitsuba_scene_dict(quads, light: Light, res: int, spp: int, max_depth: int) 
     scene = {
         "type": "scene",
         "integrator": {"type": "path", "max_depth": max_depth},
-        "sensor": {
-            "type": "perspective", "fov": CAMERA["fov_deg"], "fov_axis": CAMERA["fov_axis"],
-            "near_clip": 0.01, "far_clip": 100.0,
-            "to_world": mi.ScalarTransform4f().look_at(origin=list(CAMERA["eye"]),
-                                                       target=list(CAMERA["target"]),
-                                                       up=list(CAMERA["up"])),
-            "sampler": {"type": sampler, "sample_count": spp},
-            "film": {"type": "hdrfilm", "width": res, "height": res, "pixel_format": "rgb",
-                     "rfilter": {"type": "box"}},
-        },
+        "sensor": sensor_dict(mi, res, spp, sampler),
         "light": _emitter(mi, light),
     }
     for i, q in enumerate(quads):

@@ -218,22 +218,12 @@ def scene_dict(mi, res: int, spp: int, cutoff_angle: float, beam_width: float,
                intensity: float) -> dict:
     """Mitsuba dictionary of the bench scene (conventions of ``make_mitsuba_targets``)."""
     mmt = _mmt()
-    cam = mmt.CAMERA
     light = mmt.Light("spot", POSITION, DIRECTION, cutoff_angle, beam_width, intensity)
     wall = mmt.WALL
     return {
         "type": "scene",
         "integrator": {"type": "direct"},
-        "sensor": {
-            "type": "perspective", "fov": cam["fov_deg"], "fov_axis": cam["fov_axis"],
-            "near_clip": 0.01, "far_clip": 100.0,
-            "to_world": mi.ScalarTransform4f().look_at(origin=list(cam["eye"]),
-                                                       target=list(cam["target"]),
-                                                       up=list(cam["up"])),
-            "sampler": {"type": "independent", "sample_count": spp},
-            "film": {"type": "hdrfilm", "width": res, "height": res, "pixel_format": "rgb",
-                     "rfilter": {"type": "box"}},
-        },
+        "sensor": mmt.sensor_dict(mi, res, spp, "independent"),
         "light": mmt._emitter(mi, light),
         "wall": {"type": "rectangle", "to_world": mi.ScalarTransform4f(mmt.quad_to_world(wall)),
                  "bsdf": {"type": "diffuse",
