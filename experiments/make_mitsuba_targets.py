@@ -131,6 +131,19 @@ CHECK_LIGHT = Light("point", (0.6, -1.0, 0.3), intensity=1.0)
 
 
 def _mitsuba():
+    """Mitsuba's ``scalar_rgb`` variant, imported without Dr.Jit's LLVM backend where this is
+    the first import: the scalar variant needs no JIT, and with Dr.Jit's libLLVM loaded beside
+    XLA's, XLA's CPU compiler segfaulted on a later compilation in the same process."""
+    if "drjit" not in sys.modules and not os.environ.get("DIFFLIGHT_MITSUBA_CHILD"):
+        saved = os.environ.get("DRJIT_LIBLLVM_PATH")
+        os.environ["DRJIT_LIBLLVM_PATH"] = os.devnull  # not a library: LLVM backend off
+        try:
+            import mitsuba as mi
+        finally:
+            if saved is None:
+                del os.environ["DRJIT_LIBLLVM_PATH"]
+            else:
+                os.environ["DRJIT_LIBLLVM_PATH"] = saved
     import mitsuba as mi
 
     if mi.variant() != "scalar_rgb":

@@ -136,8 +136,12 @@ _set_libllvm_path()  # at import time: must precede the first `import drjit` / `
 
 # Result of the crash probe of ``available``: False = not run yet, None = passed, str = reason.
 _PROBED: str | None | bool = False
+# Set in the child processes that run Mitsuba: only there may drjit load its libLLVM.
+_CHILD_ENV = "DIFFLIGHT_MITSUBA_CHILD"
 _PROBE_CODE = ("import sys; sys.path.insert(0, {here!r}); import peer_mitsuba as p; "
-               "p._PROBED = None; p.mitsuba_fit(res=4, spp=1, iterations=2, timing_repeats=1)")
+               "r = p._backend_reason(); "
+               "r is None and p.mitsuba_fit(res=4, spp=1, iterations=2, timing_repeats=1); "
+               "print('REASON:' + (r or ''))")
 
 
 def _backend_reason() -> str | None:
@@ -161,43 +165,52 @@ def _backend_reason() -> str | None:
 
 
 def _probe_reason() -> str | None:
-    """Run a 4x4, 2-iteration fit in a SUBPROCESS. An old libLLVM can abort the whole process
-    while compiling a kernel (LLVM 15 and 16 did on ``dr.clip``: ``LLVM ERROR: Cannot select
-    ... fminimum``; the fit avoids that op now, but other ops or versions may do the same), which
-    would take the caller (e.g. pytest) down with it."""
-    import drjit as dr
+    """Check the backend and run a 4x4, 2-iteration fit in a SUBPROCESS, for two reasons:
+    an old libLLVM can abort the whole process while compiling a kernel (LLVM 15 and 16 did on
+    ``dr.clip``: ``LLVM ERROR: Cannot select ... fminimum``; the fit avoids that op now), and
+    with Dr.Jit's libLLVM loaded beside XLA's, XLA's CPU compiler segfaulted on a later
+    compilation (seen in the test suite). Nothing of drjit is loaded into the caller."""
+    import importlib.util
 
+    if importlib.util.find_spec("mitsuba") is None or importlib.util.find_spec(
+            "drjit") is None:
+        return "mitsuba/drjit not installed (`pip install mitsuba`)"
     try:
         proc = subprocess.run([sys.executable, "-c", _PROBE_CODE.format(here=HERE)],
-                              capture_output=True, text=True, timeout=300, env=dict(os.environ))
+                              capture_output=True, text=True, timeout=300,
+                              env={**os.environ, _CHILD_ENV: "1"})
     except subprocess.TimeoutExpired:
         return "probe fit in a subprocess timed out (300 s)"
-    if proc.returncode == 0:
-        return None
+    reason = next((ln[len("REASON:"):] for ln in proc.stdout.splitlines()
+                   if ln.startswith("REASON:")), None)
+    if proc.returncode == 0 and reason is not None:
+        return reason or None
     lines = [ln for ln in (proc.stderr + proc.stdout).splitlines() if ln.strip()]
     err = next((ln for ln in lines if "LLVM ERROR" in ln), lines[-1] if lines else "")
-    version = ".".join(map(str, dr.detail.llvm_version()))
-    return (f"a tiny {VARIANT} fit fails with libLLVM {version} "
-            f"({os.environ.get('DRJIT_LIBLLVM_PATH') or 'found by Dr.Jit'}), exit "
+    return (f"a tiny {VARIANT} fit fails with libLLVM "
+            f"{os.environ.get('DRJIT_LIBLLVM_PATH') or 'found by Dr.Jit'}, exit "
             f"{proc.returncode}: {err.strip()[:160]}; LLVM 19 works (`apt-get install -y "
             f"libllvm19`, DRJIT_LIBLLVM_PATH=/usr/lib/x86_64-linux-gnu/libLLVM-19.so)")
 
 
 def available() -> str | None:
-    """None if Mitsuba's ``llvm_ad_rgb`` variant can be set (it is then set) and a tiny fit runs,
-    else a one-line reason why not. The tiny fit runs once per process, in a subprocess
-    (about 2 s)."""
+    """None if Mitsuba's ``llvm_ad_rgb`` variant works here, else a one-line reason why not.
+    Outside the Mitsuba child processes the check (and a tiny fit) runs once per process in a
+    subprocess (about 2 s); inside them it sets the variant."""
     global _PROBED
-    reason = _backend_reason()
-    if reason is not None:
-        return reason
+    if os.environ.get(_CHILD_ENV):
+        return _backend_reason()
     if _PROBED is False:
         _PROBED = _probe_reason()
     return _PROBED
 
 
 def _mitsuba():
+    """Mitsuba with the variant set, in THIS process (the one that runs the fit: a child of
+    a JAX process, see :func:`mitsuba_fit_in_child`, or this script run on its own)."""
     reason = available()
+    if reason is None:
+        reason = _backend_reason()
     if reason is not None:
         raise RuntimeError(reason)
     import drjit as dr
@@ -474,7 +487,8 @@ def mitsuba_fit_in_child(res: int = 256, quick: bool = False, timeout: float = 9
         out = os.path.join(d, "mitsuba.json")
         cmd = [sys.executable, os.path.abspath(__file__), "--json", out]
         cmd += ["--quick"] if quick else ["--res", str(res)]
-        p = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
+        p = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout,
+                           env={**os.environ, _CHILD_ENV: "1"})
         if p.returncode != 0 or not os.path.exists(out):
             tail = (p.stderr or p.stdout).strip().splitlines()[-1:] or ["no output"]
             raise RuntimeError(f"peer_mitsuba child failed ({p.returncode}): {tail[0]}")
