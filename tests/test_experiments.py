@@ -60,3 +60,21 @@ def test_gpu_check_quick(tmp_path, capsys):
     (row,) = json.loads((tmp_path / "check.json").read_text())
     assert row["recompute_grad_rel"] < 1e-4 and row["cached_grad_rel"] < 1e-4
     assert abs(row["fit_dtheta_deg"]) < 1e-3 and abs(row["fit_dphi_deg"]) < 1e-3
+
+
+def test_no_second_llvm_in_the_test_process():
+    """After the Mitsuba tests (alphabetically earlier) this process must not hold Dr.Jit's
+    libLLVM: beside XLA's, it made XLA's CPU compiler segfault in later tests."""
+    import importlib.util
+
+    import pytest
+
+    if importlib.util.find_spec("mitsuba") is None:
+        pytest.skip("mitsuba is not installed")
+    sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "experiments"))
+    import make_mitsuba_targets
+
+    make_mitsuba_targets._mitsuba()
+    with open("/proc/self/maps") as f:
+        libs = sorted({ln.split()[-1] for ln in f if "libLLVM" in ln})
+    assert not libs, f"libLLVM loaded in the test process: {libs}"

@@ -4,6 +4,7 @@ lights the same pixels in both, up to the constant albedo/pi vs diffuse*Ld scale
 
 Skipped when Mitsuba is not installed (it is a target generator, not a dependency)."""
 
+import importlib.util
 import json
 import math
 import os
@@ -12,10 +13,15 @@ import sys
 import numpy as np
 import pytest
 
-mi = pytest.importorskip("mitsuba")
+if importlib.util.find_spec("mitsuba") is None:
+    pytest.skip("mitsuba is not installed", allow_module_level=True)
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "experiments"))
 import make_mitsuba_targets as mmt  # noqa: E402
+
+# Through the target maker, which imports Mitsuba with Dr.Jit's LLVM backend off: Dr.Jit's
+# libLLVM beside XLA's in this process made XLA's CPU compiler segfault in later tests.
+mi = mmt._mitsuba()
 
 import difflight as dl  # noqa: E402
 
