@@ -425,7 +425,7 @@ def _compile_solve(problem: _Problem, z0, cfg: _Config, batched: bool = False) -
 
 def _trace_and_compile(problem: _Problem, z0, cfg: _Config, batched: bool) -> _Compiled:
     if batched:
-        start, steps = _batched(problem)
+        start, steps = _solve_start_batch, _solve_steps_batch
         c_start = start.lower(problem, z0, cfg).compile()
         carry = c_start(problem, z0, cfg)
         c_steps = steps.lower(problem, carry, jnp.asarray(1), cfg).compile()
@@ -657,11 +657,15 @@ def _precondition(problem: _Problem, sources) -> _Problem:
     return dataclasses.replace(problem, scale=col)
 
 
-def _config(u0, solver, max_steps, rtol, atol, ftol, learning_rate) -> _Config:
+def _check_solver_args(solver: str, max_steps: int) -> None:
+    """Checked before any target is read."""
     if solver not in SOLVERS:
         raise ValueError(f"unknown solver {solver!r}; expected one of {', '.join(SOLVERS)}")
     if int(max_steps) < 1:
         raise ValueError("max_steps must be >= 1")
+
+
+def _config(u0, solver, max_steps, rtol, atol, ftol, learning_rate) -> _Config:
     if ftol is None:  # a few float32 ulps of the loss, or tighter in float64
         ftol = 1e-6 if u0.dtype == jnp.float32 else 1e-10
     return _Config(solver=solver, max_steps=int(max_steps), rtol=float(rtol),
@@ -717,10 +721,7 @@ def fit(targets, scene, *, model: str = "d3d9",
         rasterizing, preconditioning), ``compile``, ``solve``, ``diagnostics`` and ``total``.
     """
     t_start = time.perf_counter()
-    if solver not in SOLVERS:
-        raise ValueError(f"unknown solver {solver!r}; expected one of {', '.join(SOLVERS)}")
-    if int(max_steps) < 1:
-        raise ValueError("max_steps must be >= 1")
+    _check_solver_args(solver, max_steps)
     prepared, problem_of, layout, base, free_per = _setup(
         targets, scene, model=model, free=free, shading=shading, mask=mask, lights=lights,
         exposure=exposure, saturate=saturate, levels=levels)
@@ -820,10 +821,6 @@ def _solve_steps_batch(problem: _Problem, carry, until, cfg: _Config):
         _fields(problem), carry)
 
 
-def _batched(problem):
-    return _solve_start_batch, _solve_steps_batch
-
-
 def fit_batch(targets: Sequence, scene, *, model: str = "d3d9",
               free: str | Sequence[str] | Sequence[Sequence[str]] = ("theta", "phi", "falloff",
                                                                      "attenuation"),
@@ -850,26 +847,20 @@ def fit_batch(targets: Sequence, scene, *, model: str = "d3d9",
     on a 2-core CPU, which one fit already keeps busy, it gave 0.23-0.85x (every member waits
     for the slowest, and XLA's batched gathers are slower there).
     """
-    if vectorize is None:
-        vectorize = jax.default_backend() != "cpu"
-    if not vectorize:
-        targets = list(targets)
-        if not targets:
-            raise ValueError("fit_batch: no targets")
-        if not isinstance(scene, Scene):
-            raise ValueError("fit_batch: the images of a batch share one scene")
-        return [fit(t, scene, model=model, free=free, solver=solver, shading=shading, mask=mask,
-                    max_steps=max_steps, rtol=rtol, atol=atol, ftol=ftol, exposure=exposure,
-                    lights=lights, learning_rate=learning_rate, saturate=saturate,
-                    levels=levels, verbose=verbose) for t in targets]
     t_start = time.perf_counter()
     targets = list(targets)
     if not targets:
         raise ValueError("fit_batch: no targets")
     if not isinstance(scene, Scene):
         raise ValueError("fit_batch: the images of a batch share one scene")
-    if solver not in SOLVERS:
-        raise ValueError(f"unknown solver {solver!r}; expected one of {', '.join(SOLVERS)}")
+    _check_solver_args(solver, max_steps)
+    if vectorize is None:
+        vectorize = jax.default_backend() != "cpu"
+    if not vectorize:
+        return [fit(t, scene, model=model, free=free, solver=solver, shading=shading, mask=mask,
+                    max_steps=max_steps, rtol=rtol, atol=atol, ftol=ftol, exposure=exposure,
+                    lights=lights, learning_rate=learning_rate, saturate=saturate,
+                    levels=levels, verbose=verbose) for t in targets]
     prepared, problem_of, layout, base, free_per = _setup(
         targets, scene, model=model, free=free, shading=shading, mask=mask, lights=lights,
         exposure=exposure, saturate=saturate, levels=levels)

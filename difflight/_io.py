@@ -63,17 +63,14 @@ def srgb_to_linear(x: Any) -> np.ndarray:
     keeps float dtype. (The two-line standard formula, checked against colour-science's
     ``cctf_decoding`` in the tests; importing colour-science costs about a second.)"""
     a = _float(x)
-    with np.errstate(invalid="ignore"):
-        out = np.where(a <= 0.04045, a / 12.92, ((a + 0.055) / 1.055) ** 2.4)
+    out = np.where(a <= 0.04045, a / 12.92, ((np.maximum(a, 0.04045) + 0.055) / 1.055) ** 2.4)
     return np.asarray(out, dtype=a.dtype)
 
 
 def linear_to_srgb(x: Any) -> np.ndarray:
     """Encode linear values to sRGB with the piecewise sRGB curve (no clipping)."""
     a = _float(x)
-    with np.errstate(invalid="ignore"):
-        out = np.where(a <= 0.0031308, a * 12.92,
-                       1.055 * np.abs(a) ** (1 / 2.4) * np.sign(a) - 0.055)
+    out = np.where(a <= 0.0031308, a * 12.92, 1.055 * np.maximum(a, 0.0031308) ** (1 / 2.4) - 0.055)
     return np.asarray(out, dtype=a.dtype)
 
 
