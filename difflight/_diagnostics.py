@@ -10,12 +10,13 @@
   the parameters they involve are reported as undetermined (no standard deviation), with a
   sentence naming the reason where it is a known degeneracy (lighting reference section 4).
 * Metrics: RMSE and PSNR in linear radiance over the fitted pixels, SSIM (scikit-image) on the
-  sRGB-encoded images, mean CIEDE2000 (colour-science) over the fitted pixels.
+  sRGB-encoded images, mean CIEDE2000 (scikit-image) over the fitted pixels.
 * BIC: ``n ln(RSS / n) + k ln(n)`` with ``k`` the number of identifiable parameters.
 """
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -23,6 +24,7 @@ import numpy as np
 __all__ = ["identifiability", "image_metrics", "bic"]
 
 _INVOLVED = 0.01  # relative image effect above which a null direction involves a parameter
+_GRAM_RTOL = 1e-6  # below this singular-value ratio the Gram matrix is too coarse: SVD of J
 
 
 def _explain(names: list[str], model: str, zero: bool) -> str:
@@ -61,9 +63,14 @@ def identifiability(J: np.ndarray, gauge: np.ndarray, residual: np.ndarray,
     where image or model sit at the black level are censored (noise clipped at 0 has a third
     of the variance), so pooling them would understate the noise.
     """
-    J = np.asarray(J, np.float64)
-    n, q = J.shape
-    col = np.linalg.norm(J, axis=0)
+    # Everything below works on the q x q Gram matrix in float64 (J is tall: n ~ 10^5 rows,
+    # q ~ 5 columns; 2.4 ms against 11 ms for the SVD of J at 256^2). Its eigenvalues
+    # resolve singular values down to ~1e-8 of the largest, far below _RANK_RTOL; closer to
+    # singular, the SVD of J itself gives the reported condition number exactly.
+    Jt = np.ascontiguousarray(np.asarray(J).T, np.float64)  # (q, n)
+    q, n = Jt.shape
+    gram = np.einsum("in,jn->ij", Jt, Jt)
+    col = np.sqrt(np.maximum(np.diag(gram), 0.0))
     zero = col <= 1e-12 * max(col.max(), 1e-300)
     live = np.flatnonzero(~zero)
     undetermined: set[int] = set(np.flatnonzero(zero).tolist())
@@ -77,10 +84,13 @@ def identifiability(J: np.ndarray, gauge: np.ndarray, residual: np.ndarray,
         B = ug[:, m:]
     else:
         B = np.eye(len(live))
-    Jb = J[:, live] @ B
-    cb = np.linalg.norm(Jb, axis=0)
+    gram_b = B.T @ gram[np.ix_(live, live)] @ B
+    cb = np.sqrt(np.maximum(np.diag(gram_b), 0.0))
     cb = np.where(cb > 0, cb, 1.0)
-    _, s, Vt = np.linalg.svd(Jb / cb, full_matrices=False)
+    lam, V = np.linalg.eigh(gram_b / np.outer(cb, cb))
+    s, Vt = np.sqrt(np.maximum(lam[::-1], 0.0)), V[:, ::-1].T  # descending, as the SVD's
+    if s.size and s.min() <= _GRAM_RTOL * s.max():
+        _, s, Vt = np.linalg.svd((Jt[live].T @ B) / cb, full_matrices=False)
     s_max = s.max() if s.size else 0.0
     keep = s > rtol * s_max
     rank = int(keep.sum())
@@ -116,6 +126,25 @@ def identifiability(J: np.ndarray, gauge: np.ndarray, residual: np.ndarray,
             "singular_values": s.tolist(), "unidentified": messages,
             "undetermined": sorted(undetermined), "std": std, "cov": cov,
             "correlation": corr, "noise_sigma": math.sqrt(sigma2), "rss": rss, "n": n}
+
+
+@functools.cache
+def _blas_controller():
+    from skimage.color import rgb2lab  # noqa: F401 - load the BLAS it uses before looking
+    from threadpoolctl import ThreadpoolController
+
+    return ThreadpoolController()
+
+
+def single_threaded_blas():
+    """Context: numpy's BLAS on one thread (the diagnostics' matrices are small or tall).
+
+    OpenBLAS's worker threads spin for a while after each threaded call; on a 2-core
+    machine they took half the cores from the XLA threads of the next solve (a 256^2 solve
+    right after a fit's diagnostics took 96 ms instead of 59 ms, measured). The threads are
+    restored on exit.
+    """
+    return _blas_controller().limit(limits=1, user_api="blas")
 
 
 def image_metrics(fit: np.ndarray, target: np.ndarray, mask: np.ndarray) -> dict:

@@ -28,7 +28,7 @@ import numpy as np
 import optax
 import optimistix as optx
 
-from ._diagnostics import identifiability, image_metrics
+from ._diagnostics import identifiability, image_metrics, single_threaded_blas
 from ._lighting import MODELS, shade_vertices
 from ._lights import SpotLight
 from ._params import ParamLayout, parse_free
@@ -43,6 +43,10 @@ SOLVERS: tuple[str, ...] = ("lm", "gn", "dogleg", "bfgs", "adam")
 _COLUMN_NORM = 30.0
 _FTOL_WINDOW = 5
 _REJECT_WINDOW = 10
+# Stationarity stop (LM, GN, Dogleg): the Gauss-Newton step left is shorter than this many
+# standard errors of the parameters, or within _FLOOR_FACTOR of the float rounding floor.
+_STATIONARY_STD = 0.01
+_STATIONARY_ULPS = 4.0
 _RANK_RTOL = 1e-4
 _MIN_R2 = 0.5  # a converged fit explaining less of the target's variance is "poor_fit"
 # The damped Gauss-Newton system [J; sqrt(lambda) I] dz = [r; 0] is solved through its normal
@@ -330,6 +334,25 @@ def _loop(problem: _Problem, z_like, cfg: _Config):
         return (eqx.partition(state, eqx.is_array)[0], jnp.asarray(done0),
                 (acc0, jnp.asarray(0), jnp.asarray(0)))
 
+    eps = jnp.finfo(z_like.dtype).eps
+
+    def stationary(f_info, z):
+        # The Gauss-Newton step left at the accepted point z: shorter than _STATIONARY_STD
+        # standard errors of the parameters (what the data can tell), or than a few float
+        # ulps of the parameters in every coordinate (what float arithmetic can tell).
+        pred, x = _gauss_newton_step(f_info)
+        loss = 0.5 * jnp.sum(f_info.residual**2)
+        # Float resolution of u = u0 + z / scale, in z units. The transforms make every
+        # coordinate of u order one (angles through sigmoids, log intensities, metres,
+        # direction offsets), so a step below eps max(|u|, 1) moves the image by rounding.
+        u = problem.to_u(z)
+        ulp = eps * (jnp.abs(z) + problem.scale * (jnp.abs(problem.u0)
+                                                   + jnp.maximum(jnp.abs(u), 1.0)))
+        return ((pred <= _STATIONARY_STD**2 * loss / f_info.residual.size)
+                | jnp.all(jnp.abs(x) <= _STATIONARY_ULPS * ulp))
+
+    use_stationary = cfg.solver in ("lm", "gn", "dogleg")
+
     def step(c):
         i, z, dyn, _, hist, (acc, n_acc, n_rej) = c
         state = eqx.combine(static_state, dyn)
@@ -354,11 +377,29 @@ def _loop(problem: _Problem, z_like, cfg: _Config):
         # (optimistix tests its own step tolerances on accepted steps only.)
         n_rej = jnp.where(accepted, 0, n_rej + 1)
         stuck = (n_rej >= _REJECT_WINDOW) & use_ftol
+        if use_stationary:
+            flat = flat | (accepted & jax.lax.cond(accepted, lambda: stationary(state.f_info, z_new),
+                                                   lambda: jnp.asarray(False)))
         done = done | flat | stuck | (result != optx.RESULTS.successful) | ~jnp.isfinite(loss)
         return (i + 1, z_new, eqx.partition(state, eqx.is_array)[0], done, hist,
                 (acc, n_acc, n_rej))
 
     return loss_of, start, step
+
+
+def _gauss_newton_step(f_info) -> tuple[jax.Array, jax.Array]:
+    """``0.5 g^T (J^T J)^-1 g`` with ``g = J^T r``: the reduction of the loss the undamped
+    Gauss-Newton step predicts at ``f_info``'s point, i.e. half the squared projection of
+    the residuals onto the Jacobian's columns (a relative ridge of 1e-6 keeps directions
+    the data does not determine from dividing by rounding). Computed from ``J^T r``, not from
+    a difference of losses, so it is accurate far below the loss's own float precision."""
+    jac = f_info.jac.as_matrix()  # (n, p): the Jacobian the step just materialised
+    g = jac.T @ f_info.residual
+    a = jac.T @ jac
+    ridge = 1e-6 * jnp.max(jnp.diag(a)) + jnp.finfo(a.dtype).tiny
+    x = jax.scipy.linalg.solve(a + ridge * jnp.eye(a.shape[0], dtype=a.dtype), g,
+                               assume_a="pos")
+    return 0.5 * jnp.dot(g, x), x
 
 
 def _start_impl(problem: _Problem, z0, cfg: _Config):
@@ -551,7 +592,7 @@ def _cache(target: Target, shading: str):
     if shading != "vertex":
         return frags
     return scene_extra(target.scene, "vertex_map",
-                       lambda: vertex_map(frags, target.scene.mesh.faces))
+                       lambda: vertex_map(frags, target.scene.mesh.faces, transpose=False))
 
 
 def _json_light(light) -> dict:
@@ -917,9 +958,15 @@ def fit_batch(targets: Sequence, scene, *, model: str = "d3d9",
     return results
 
 
-def _finish(problem, prepared, layout, u, status, steps, history, solver, model, free_per
-            ) -> FitResult:
-    """Diagnostics at the solution (eager: Jacobians, SVD, metrics)."""
+def _finish(*args) -> FitResult:
+    """Diagnostics at the solution (eager: Jacobians, Gram matrix, metrics), with numpy's
+    BLAS on one thread (see :func:`~difflight._diagnostics.single_threaded_blas`)."""
+    with single_threaded_blas():
+        return _diagnose(*args)
+
+
+def _diagnose(problem, prepared, layout, u, status, steps, history, solver, model, free_per
+              ) -> FitResult:
     lights, gain = layout.lights(u, problem.base)
     finite = bool(jnp.all(jnp.isfinite(u)))
     if finite:

@@ -9,12 +9,15 @@ and normal (renormalised) at every fragment and light each one; the material is 
 
 from __future__ import annotations
 
+import functools
+import math
 from typing import Literal
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.custom_derivatives import SymbolicZero
 from jaxtyping import Array, Float, Int
 
 from ._lighting import shade_vertices
@@ -59,6 +62,48 @@ def shade_fragments(fragments: Fragments, mesh: Mesh, lights, *, model: str = "d
     raise ValueError(f"unknown shading {shading!r}; expected 'vertex' or 'pixel'")
 
 
+def _gather(vertex, coef, colours):
+    """``sum_u coef[..., u] * colours[vertex[..., u]]``: the map applied by gathering.
+
+    A sum of U gathers, not one einsum over a gathered (H, W, U, C) block: XLA on the CPU
+    fuses the einsum's gather with whatever computed ``colours`` and recomputes it per pixel
+    reference (60 ms instead of 0.9 ms for the fitter's Jacobian at 256^2)."""
+    out = coef[..., 0, None] * colours[vertex[..., 0]]
+    for k in range(1, coef.shape[-1]):
+        out = out + coef[..., k, None] * colours[vertex[..., k]]
+    return out
+
+
+def _push(t_vertex, t_pixel, t_coef, colours, pixels: int):
+    """The same map written from the vertex side (rows of one vertex's pixel references,
+    see :func:`vertex_map`): each row's value pushed into its pixels. Its transpose, which
+    reverse mode derives, gathers per row and scatters one sum per row into the vertices:
+    a few rows per vertex collide instead of every pixel reference of a vertex (GPU atomic
+    contention when few vertices cover many pixels)."""
+    vals = t_coef[..., None] * colours[t_vertex][:, None, :]  # (R, L, C)
+    out = jnp.zeros((pixels, colours.shape[-1]), colours.dtype)
+    return out.at[t_pixel.reshape(-1)].add(vals.reshape(-1, colours.shape[-1]), mode="drop")
+
+
+@jax.custom_jvp
+def _apply_transposed(colours, vertex, coef, t_vertex, t_pixel, t_coef):
+    return _gather(vertex, coef, colours)
+
+
+@functools.partial(_apply_transposed.defjvp, symbolic_zeros=True)
+def _apply_transposed_jvp(primals, tangents):
+    colours, vertex, coef, t_vertex, t_pixel, t_coef = primals
+    d_colours, _, d_coef, _, _, _ = tangents
+    out = _gather(vertex, coef, colours)
+    d_out = jnp.zeros_like(out)
+    if not isinstance(d_colours, SymbolicZero):  # linear in the colours: the pushed form
+        h, w = vertex.shape[:2]
+        d_out = d_out + _push(t_vertex, t_pixel, t_coef, d_colours, h * w).reshape(out.shape)
+    if not isinstance(d_coef, SymbolicZero):  # elementwise in coef: its transpose is cheap
+        d_out = d_out + _gather(vertex, d_coef, colours)
+    return out, d_out
+
+
 class VertexMap(eqx.Module):
     """Gouraud rendering of fixed geometry as a sparse linear map from vertex colours.
 
@@ -67,25 +112,44 @@ class VertexMap(eqx.Module):
     of a pixel merged into its U distinct vertices (adjacent faces share vertices, so U is
     about 2.5x smaller than 3 K). Exact, and the cheapest form of a render with fixed
     geometry and camera (:func:`vertex_map`).
+
+    With ``transpose`` (the default of :func:`vertex_map`) it also holds the same references
+    grouped by vertex, in rows of ``L`` (``t_vertex`` (R,), ``t_pixel`` (R, L) flat pixel
+    index or H W for padding, ``t_coef`` (R, L)). The forward pass is the same gather either
+    way; reverse-mode derivatives with respect to the colours then gather per vertex row
+    instead of scattering every pixel reference into its vertex.
     """
 
     vertex: Int[Array, "H W U"]
     coef: Float[Array, "H W U"]
     background: Float[Array, "H W"]
+    t_vertex: Int[Array, " R"] | None = None
+    t_pixel: Int[Array, "R L"] | None = None
+    t_coef: Float[Array, "R L"] | None = None
 
     def apply(self, colours: Float[Array, "V C"]) -> Float[Array, "H W C"]:
         """Map per-vertex values (any number of channels) to pixels (without background)."""
-        # A sum of U gathers, not one einsum over a gathered (H, W, U, C) block: XLA on the
-        # CPU fuses the einsum's gather with whatever computed ``colours`` and recomputes it
-        # per pixel reference (60 ms instead of 0.9 ms for the fitter's Jacobian at 256^2).
-        out = self.coef[..., 0, None] * colours[self.vertex[..., 0]]
-        for k in range(1, self.coef.shape[-1]):
-            out = out + self.coef[..., k, None] * colours[self.vertex[..., k]]
-        return out
+        if self.t_vertex is None:
+            return _gather(self.vertex, self.coef, colours)
+        return _apply_transposed(colours, self.vertex, self.coef, self.t_vertex,
+                                 self.t_pixel, self.t_coef)
 
 
-def vertex_map(fragments: Fragments, faces: Int[Array, "F 3"]) -> VertexMap:
-    """Build the :class:`VertexMap` of fixed fragments (eager, numpy)."""
+def _row_length(refs: int, vertices: int) -> int:
+    """References per vertex row: about the mean per referenced vertex (a power of two,
+    8 to 64), so padding stays under about half and few rows share a vertex."""
+    mean = refs / max(vertices, 1)
+    return int(min(64, max(8, 2 ** round(math.log2(max(mean, 1.0))))))
+
+
+def vertex_map(fragments: Fragments, faces: Int[Array, "F 3"], *,
+               transpose: bool = True) -> VertexMap:
+    """Build the :class:`VertexMap` of fixed fragments (eager, numpy).
+
+    ``transpose``: also group the references by vertex, for fast reverse-mode gradients
+    with respect to the lights (``jax.grad`` of a loss of the image); the fitter, which
+    differentiates in forward mode, builds it without.
+    """
     h, w, k = fragments.pix_to_face.shape
     face = np.asarray(fragments.pix_to_face).reshape(h * w, k)
     verts = np.asarray(faces)[np.maximum(face, 0)].reshape(h * w, 3 * k)
@@ -113,7 +177,34 @@ def vertex_map(fragments: Fragments, faces: Int[Array, "F 3"]) -> VertexMap:
     out_coef = np.zeros((h * w, u), np.float64)
     out_ids[r, col] = ids[r, c]
     out_coef[r, col] = merged[r, c]
-    ids, merged = out_ids, out_coef
-    return VertexMap(vertex=jnp.asarray(ids.reshape(h, w, u)),
-                     coef=jnp.asarray(merged.reshape(h, w, u), fragments.weights.dtype),
-                     background=fragments.background)
+    dtype = fragments.weights.dtype
+    extra = {}
+    if transpose:
+        extra = _transposed(r, ids[r, c], merged[r, c], h * w, dtype)
+    return VertexMap(vertex=jnp.asarray(out_ids.reshape(h, w, u)),
+                     coef=jnp.asarray(out_coef.reshape(h, w, u), dtype),
+                     background=fragments.background, **extra)
+
+
+def _transposed(pixel: np.ndarray, vert: np.ndarray, coef: np.ndarray, pixels: int,
+                dtype) -> dict:
+    """The references (pixel, vertex, coef) grouped by vertex in padded rows of L."""
+    order = np.argsort(vert, kind="stable")
+    pixel, vert, coef = pixel[order], vert[order], coef[order]
+    counts = np.bincount(vert)
+    used = np.flatnonzero(counts)
+    length = _row_length(vert.size, used.size)
+    rows_per = -(-counts // length)  # ceil
+    row_start = np.concatenate([[0], np.cumsum(rows_per)[:-1]])
+    ref_start = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    pos = np.arange(vert.size) - ref_start[vert]  # rank of each reference within its vertex
+    row = row_start[vert] + pos // length
+    n_rows = max(int(rows_per.sum()), 1)
+    t_pixel = np.full((n_rows, length), pixels, np.int32)  # padding: out of range, dropped
+    t_coef = np.zeros((n_rows, length), np.float64)
+    t_pixel[row, pos % length] = pixel
+    t_coef[row, pos % length] = coef
+    t_vertex = np.zeros(n_rows, np.int32)
+    t_vertex[row] = vert
+    return {"t_vertex": jnp.asarray(t_vertex), "t_pixel": jnp.asarray(t_pixel),
+            "t_coef": jnp.asarray(t_coef, dtype)}

@@ -257,8 +257,13 @@ class Bench:
             t2 = time.perf_counter()
             vmap_ = jax.block_until_ready(dl.vertex_map(frags, scene.mesh.faces))
             t3 = time.perf_counter()
+            plain = jax.block_until_ready(dl.vertex_map(frags, scene.mesh.faces,
+                                                        transpose=False))
+            t4 = time.perf_counter()
             self.cases[key] = {
-                "scene": scene, "vmap": vmap_, "K": int(frags.pix_to_face.shape[-1]),
+                "scene": scene, "vmap": vmap_, "vmap_plain": plain,
+                "vertex_map_plain_s": t4 - t3, "L": int(vmap_.t_pixel.shape[-1]),
+                "rows": int(vmap_.t_pixel.shape[0]), "K": int(frags.pix_to_face.shape[-1]),
                 "U": int(vmap_.coef.shape[-1]), "V": int(scene.mesh.vertices.shape[0]),
                 "faces": int(scene.mesh.faces.shape[0]), "plan_s": t1 - t0,
                 "rasterize_s": t2 - t1, "vertex_map_s": t3 - t2}
@@ -278,16 +283,23 @@ class Bench:
         row = self.renders.get(key) or {"res": res, "pixels": res * res, "faces": c["faces"],
                                         "K": c["K"], "U": c["U"], "V": c["V"]}
         reps = self.cfg["repeats"]
-        for name in ("cached_fwd", "cached_bwd", "recompute_fwd", "recompute_bwd"):
+        for name in ("cached_fwd", "cached_bwd", "cached_bwd_plain", "recompute_fwd",
+                     "recompute_bwd"):
             if row.get(name) is not None or (name.startswith("recompute") and not recompute):
                 row.setdefault(name, None)
                 continue
-            args = (p0, scene, vmap_) if name.startswith("cached") else (p0, scene)
-            compiled, t_c, mem = compile_fn(fns[name], *args)
+            args = ((p0, scene, c["vmap_plain"]) if name == "cached_bwd_plain" else
+                    (p0, scene, vmap_) if name.startswith("cached") else (p0, scene))
+            compiled, t_c, mem = compile_fn(fns[name.removesuffix("_plain")], *args)
             row[name] = time_call(compiled, *args, repeats=reps)
             row[name]["compile_s"] = t_c
             row[name]["memory"] = mem
             del compiled
+        if row.get("empty_call") is None:
+            # The same arguments into a function that returns one scalar: what a call costs
+            # before any rendering (argument flattening, dispatch, synchronisation).
+            compiled, _, _ = compile_fn(lambda p, s, v: p[2], p0, scene, vmap_)
+            row["empty_call"] = time_call(compiled, p0, scene, vmap_, repeats=reps)
         self.renders[key] = row
         return row
 
@@ -369,11 +381,16 @@ def fit_once(target, scene, guess) -> dict:
 
 def section_render(b: Bench, md: list[str]) -> dict:
     t = Table(md, "Render (median ms)",
-              ["pixels", "faces", "K", "U", "cached fwd", "cached fwd+bwd", "recompute fwd",
-               "recompute fwd+bwd", "recompute / cached (fwd+bwd)"],
+              ["pixels", "faces", "K", "U", "cached fwd", "cached fwd+bwd",
+               "cached fwd+bwd, plain map", "recompute fwd", "recompute fwd+bwd",
+               "recompute / cached (fwd+bwd)", "empty call"],
               "cached: VertexMap of fragments rasterized once (the fitter's path); recompute: "
               "`dl.render(scene, light)` rasterizing in every call. fwd+bwd: gradient of "
               "mean(img^2) w.r.t. position, direction, theta, phi, falloff, attenuation. "
+              "plain map: `vertex_map(..., transpose=False)`, whose backward scatters every "
+              "pixel reference into its vertex (the default map gathers per vertex row). "
+              "empty call: the cached path's arguments into a jitted function returning one "
+              "scalar (dispatch and synchronisation alone). "
               "'(1 call)': the first call took > 5 s, recorded from that call alone.")
     rows = []
     for res, n in b.cfg["cases"]:
@@ -381,8 +398,9 @@ def section_render(b: Bench, md: list[str]) -> dict:
         rows.append(r)
         ratio = r["recompute_bwd"]["ms"] / r["cached_bwd"]["ms"]
         t.row([f"{res}x{res}", r["faces"], r["K"], r["U"], ms_cell(r["cached_fwd"]),
-               ms_cell(r["cached_bwd"]), ms_cell(r["recompute_fwd"]),
-               ms_cell(r["recompute_bwd"]), f"x{ratio:.0f}"])
+               ms_cell(r["cached_bwd"]), ms_cell(r.get("cached_bwd_plain")),
+               ms_cell(r["recompute_fwd"]), ms_cell(r["recompute_bwd"]), f"x{ratio:.0f}",
+               ms_cell(r.get("empty_call"))])
     return {"rows": rows}
 
 

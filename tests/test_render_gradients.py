@@ -142,3 +142,50 @@ def test_uncached_path_gradients(setup):
     # The same arithmetic up to the order of the sums (compact() drops and reorders slots):
     # agreement to float64 round-off.
     np.testing.assert_allclose(grad, cached, rtol=1e-10, atol=1e-10)
+
+
+@pytest.mark.parametrize("transpose", [True, False])
+def test_vertex_map_gradients(setup, transpose):
+    """The VertexMap path (the fitter's cache), with and without its vertex-grouped transpose
+    (which only changes how reverse mode computes the colours' cotangent), against finite
+    differences; and the same image as the fragments."""
+    scene, frags, weights = setup
+    vm = dl.vertex_map(frags, scene.mesh.faces, transpose=transpose)
+    assert (vm.t_vertex is not None) == transpose
+    p0 = jnp.asarray(P0)
+    np.testing.assert_allclose(dl.render(scene, light_from(p0), fragments=vm, saturate=False),
+                               dl.render(scene, light_from(p0), fragments=frags,
+                                         saturate=False), rtol=1e-12, atol=1e-14)
+    grad, fd = _grad_and_fd(p0, scene, vm, weights, model="d3d9", shading="vertex")
+    _assert_grads_match(grad, fd, "d3d9", f"d3d9/vertex map/transpose={transpose}")
+
+
+def test_vertex_map_transpose_in_every_mode(setup):
+    """Forward mode, reverse mode, vmap of grad and the gradient with respect to the map's
+    own coefficients agree between the transposed and the plain VertexMap."""
+    import dataclasses
+
+    scene, frags, weights = setup
+    plain = dl.vertex_map(frags, scene.mesh.faces, transpose=False)
+    fast = dl.vertex_map(frags, scene.mesh.faces)
+    # Some vertex has more references than a row holds: rows of one vertex are summed.
+    assert np.bincount(np.asarray(fast.t_vertex)).max() > 1
+
+    def image(p, vm):
+        return dl.render(scene, light_from(p), fragments=vm, saturate=False)
+
+    p0 = jnp.asarray(P0)
+    jr = jax.jacrev(image)(p0, fast)
+    for other in (jax.jacfwd(image)(p0, fast), jax.jacrev(image)(p0, plain)):
+        np.testing.assert_allclose(other, jr, rtol=1e-10, atol=1e-12 * float(jnp.abs(jr).max()))
+    batch = jnp.stack([p0, p0 * 1.01])
+    loss = lambda p, vm: jnp.sum(image(p, vm) * weights)  # noqa: E731
+    np.testing.assert_allclose(jax.vmap(jax.grad(loss), (0, None))(batch, fast),
+                               jax.vmap(jax.grad(loss), (0, None))(batch, plain), rtol=1e-10)
+
+    def coef_loss(coef, vm):
+        return loss(p0, dataclasses.replace(vm, coef=coef))
+
+    g_fast = jax.grad(coef_loss)(fast.coef, fast)
+    assert float(jnp.abs(g_fast).max()) > 0
+    np.testing.assert_allclose(g_fast, jax.grad(coef_loss)(plain.coef, plain), rtol=1e-12)
