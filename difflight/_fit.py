@@ -377,9 +377,9 @@ def _loop(problem: _Problem, z_like, cfg: _Config):
         # (optimistix tests its own step tolerances on accepted steps only.)
         n_rej = jnp.where(accepted, 0, n_rej + 1)
         stuck = (n_rej >= _REJECT_WINDOW) & use_ftol
-        if use_stationary:
-            flat = flat | (accepted & jax.lax.cond(accepted, lambda: stationary(state.f_info, z_new),
-                                                   lambda: jnp.asarray(False)))
+        if use_stationary:  # at accepted points only (a rejected one was tested already)
+            flat = flat | (accepted & jax.lax.cond(
+                accepted, lambda: stationary(state.f_info, z_new), lambda: jnp.asarray(False)))
         done = done | flat | stuck | (result != optx.RESULTS.successful) | ~jnp.isfinite(loss)
         return (i + 1, z_new, eqx.partition(state, eqx.is_array)[0], done, hist,
                 (acc, n_acc, n_rej))
