@@ -113,11 +113,11 @@ class VertexMap(eqx.Module):
     about 2.5x smaller than 3 K). Exact, and the cheapest form of a render with fixed
     geometry and camera (:func:`vertex_map`).
 
-    With ``transpose`` (the default of :func:`vertex_map`) it also holds the same references
-    grouped by vertex, in rows of ``L`` (``t_vertex`` (R,), ``t_pixel`` (R, L) flat pixel
-    index or H W for padding, ``t_coef`` (R, L)). The forward pass is the same gather either
-    way; reverse-mode derivatives with respect to the colours then gather per vertex row
-    instead of scattering every pixel reference into its vertex.
+    With ``transpose`` (:func:`vertex_map`'s default on accelerators) it also holds the
+    same references grouped by vertex, in rows of ``L`` (``t_vertex`` (R,), ``t_pixel``
+    (R, L) flat pixel index or H W for padding, ``t_coef`` (R, L)). The forward pass is the
+    same gather either way; reverse-mode derivatives with respect to the colours then gather
+    per vertex row instead of scattering every pixel reference into its vertex.
     """
 
     vertex: Int[Array, "H W U"]
@@ -143,13 +143,18 @@ def _row_length(refs: int, vertices: int) -> int:
 
 
 def vertex_map(fragments: Fragments, faces: Int[Array, "F 3"], *,
-               transpose: bool = True) -> VertexMap:
+               transpose: bool | None = None) -> VertexMap:
     """Build the :class:`VertexMap` of fixed fragments (eager, numpy).
 
-    ``transpose``: also group the references by vertex, for fast reverse-mode gradients
-    with respect to the lights (``jax.grad`` of a loss of the image); the fitter, which
-    differentiates in forward mode, builds it without.
+    ``transpose``: also group the references by vertex, so that reverse-mode gradients with
+    respect to the lights (``jax.grad`` of a loss of the image) gather per vertex row
+    instead of scattering every pixel reference into its vertex. Default: on accelerators
+    only, where the scatter's atomic adds collide (on the CPU the plain scatter was faster,
+    measured in ``experiments/bench.py``). The fitter differentiates in forward mode and
+    builds the map without.
     """
+    if transpose is None:
+        transpose = jax.default_backend() != "cpu"
     h, w, k = fragments.pix_to_face.shape
     face = np.asarray(fragments.pix_to_face).reshape(h * w, k)
     verts = np.asarray(faces)[np.maximum(face, 0)].reshape(h * w, 3 * k)

@@ -257,13 +257,14 @@ class Bench:
             t2 = time.perf_counter()
             vmap_ = jax.block_until_ready(dl.vertex_map(frags, scene.mesh.faces))
             t3 = time.perf_counter()
-            plain = jax.block_until_ready(dl.vertex_map(frags, scene.mesh.faces,
-                                                        transpose=False))
+            # The other form of the map (plain <-> vertex-grouped transpose), timed against
+            # the backend's default in the render table.
+            other = jax.block_until_ready(dl.vertex_map(
+                frags, scene.mesh.faces, transpose=vmap_.t_vertex is None))
             t4 = time.perf_counter()
             self.cases[key] = {
-                "scene": scene, "vmap": vmap_, "vmap_plain": plain,
-                "vertex_map_plain_s": t4 - t3, "L": int(vmap_.t_pixel.shape[-1]),
-                "rows": int(vmap_.t_pixel.shape[0]), "K": int(frags.pix_to_face.shape[-1]),
+                "scene": scene, "vmap": vmap_, "vmap_other": other,
+                "vertex_map_other_s": t4 - t3, "K": int(frags.pix_to_face.shape[-1]),
                 "U": int(vmap_.coef.shape[-1]), "V": int(scene.mesh.vertices.shape[0]),
                 "faces": int(scene.mesh.faces.shape[0]), "plan_s": t1 - t0,
                 "rasterize_s": t2 - t1, "vertex_map_s": t3 - t2}
@@ -283,14 +284,14 @@ class Bench:
         row = self.renders.get(key) or {"res": res, "pixels": res * res, "faces": c["faces"],
                                         "K": c["K"], "U": c["U"], "V": c["V"]}
         reps = self.cfg["repeats"]
-        for name in ("cached_fwd", "cached_bwd", "cached_bwd_plain", "recompute_fwd",
+        for name in ("cached_fwd", "cached_bwd", "cached_bwd_other", "recompute_fwd",
                      "recompute_bwd"):
             if row.get(name) is not None or (name.startswith("recompute") and not recompute):
                 row.setdefault(name, None)
                 continue
-            args = ((p0, scene, c["vmap_plain"]) if name == "cached_bwd_plain" else
+            args = ((p0, scene, c["vmap_other"]) if name == "cached_bwd_other" else
                     (p0, scene, vmap_) if name.startswith("cached") else (p0, scene))
-            compiled, t_c, mem = compile_fn(fns[name.removesuffix("_plain")], *args)
+            compiled, t_c, mem = compile_fn(fns[name.removesuffix("_other")], *args)
             row[name] = time_call(compiled, *args, repeats=reps)
             row[name]["compile_s"] = t_c
             row[name]["memory"] = mem
@@ -380,15 +381,19 @@ def fit_once(target, scene, guess) -> dict:
 # ------------------------------------------------------------------------------------------
 
 def section_render(b: Bench, md: list[str]) -> dict:
+    transposed = jax.default_backend() != "cpu"  # vertex_map's default
+    default_name, other_name = ("transposed", "plain") if transposed else ("plain", "transposed")
     t = Table(md, "Render (median ms)",
               ["pixels", "faces", "K", "U", "cached fwd", "cached fwd+bwd",
-               "cached fwd+bwd, plain map", "recompute fwd", "recompute fwd+bwd",
+               f"cached fwd+bwd, {other_name} map", "recompute fwd", "recompute fwd+bwd",
                "recompute / cached (fwd+bwd)", "empty call"],
               "cached: VertexMap of fragments rasterized once (the fitter's path); recompute: "
               "`dl.render(scene, light)` rasterizing in every call. fwd+bwd: gradient of "
               "mean(img^2) w.r.t. position, direction, theta, phi, falloff, attenuation. "
-              "plain map: `vertex_map(..., transpose=False)`, whose backward scatters every "
-              "pixel reference into its vertex (the default map gathers per vertex row). "
+              f"The default VertexMap on this backend is the {default_name} one; "
+              f"'{other_name} map': `vertex_map(..., transpose={other_name == 'transposed'})`. "
+              "The plain map's backward scatters every pixel reference into its vertex; the "
+              "transposed one gathers per vertex row and scatters one sum per row. "
               "empty call: the cached path's arguments into a jitted function returning one "
               "scalar (dispatch and synchronisation alone). "
               "'(1 call)': the first call took > 5 s, recorded from that call alone.")
@@ -398,10 +403,10 @@ def section_render(b: Bench, md: list[str]) -> dict:
         rows.append(r)
         ratio = r["recompute_bwd"]["ms"] / r["cached_bwd"]["ms"]
         t.row([f"{res}x{res}", r["faces"], r["K"], r["U"], ms_cell(r["cached_fwd"]),
-               ms_cell(r["cached_bwd"]), ms_cell(r.get("cached_bwd_plain")),
+               ms_cell(r["cached_bwd"]), ms_cell(r.get("cached_bwd_other")),
                ms_cell(r["recompute_fwd"]), ms_cell(r["recompute_bwd"]), f"x{ratio:.0f}",
                ms_cell(r.get("empty_call"))])
-    return {"rows": rows}
+    return {"rows": rows, "default_map": default_name, "other_map": other_name}
 
 
 def section_fit(b: Bench, md: list[str]) -> dict:

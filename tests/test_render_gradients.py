@@ -167,7 +167,7 @@ def test_vertex_map_transpose_in_every_mode(setup):
 
     scene, frags, weights = setup
     plain = dl.vertex_map(frags, scene.mesh.faces, transpose=False)
-    fast = dl.vertex_map(frags, scene.mesh.faces)
+    fast = dl.vertex_map(frags, scene.mesh.faces, transpose=True)
     # Some vertex has more references than a row holds: rows of one vertex are summed.
     assert np.bincount(np.asarray(fast.t_vertex)).max() > 1
 
