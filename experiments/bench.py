@@ -597,7 +597,7 @@ def fit_memory(b: Bench, res: int, n: int) -> dict:
     """Memory of one fit at (res, n): RSS (peak and current) before and after its first call.
 
     Extend with XLA's view once the solver's entry point settles, e.g.
-    ``difflight._fit._compile_solve(problem, z0, cfg)`` / ``eqx.filter_jit(...).lower(...)``
+    ``difflight._solve._compile_solve(problem, z0, cfg)`` / ``eqx.filter_jit(...).lower(...)``
     then ``.compile().memory_analysis()`` (temp, argument, output, code bytes)."""
     f = b.fit(res, n)
     a = f["runs"][0]

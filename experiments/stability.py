@@ -47,7 +47,7 @@ TRUE = dict(theta=25.0, phi=50.0, falloff=1.3, attenuation=(0.3, 0.2, 1.0))  # d
 START = dict(falloff=1.0, attenuation=(0.5, 0.1, 0.5))
 TOL_SUCCESS = 0.1  # degrees, convergence maps
 TOL_SILENT = 1.0  # degrees, failure cases
-STALL = 5  # difflight's ftol window (_fit._FTOL_WINDOW)
+STALL = 5  # difflight's ftol window (_solve._FTOL_WINDOW)
 PROBLEMS: dict = {}  # failure case name -> (target, scene, guess, truth, fit kwargs)
 
 
