@@ -466,8 +466,12 @@ def run_child(cmd: list[str], env=None) -> dict:
             "wait4_maxrss_mb": wait4_kb / 1024, "stderr_tail": tail if p.returncode else ""}
 
 
-def first_fit(res: int, subdiv: int) -> dict:
-    """First fit in a fresh process (the CLI), empty and then warm persistent cache."""
+WARM_RUNS = 3
+
+
+def first_fit(res: int, subdiv: int, quick: bool = False) -> dict:
+    """First fit in a fresh process (the CLI), empty and then warm persistent cache
+    (WARM_RUNS times; "warm" is the median run)."""
     out: dict = {"res": res, "subdivisions": subdiv, "free": FREE}
     with tempfile.TemporaryDirectory() as d:
         demo = open(os.path.join(HERE, "..", "data", "demo_scene.toml")).read()
@@ -489,8 +493,9 @@ def first_fit(res: int, subdiv: int) -> dict:
         out["render_child"] = r
         if r["rc"]:
             raise RuntimeError(f"difflight render failed: {r['stderr_tail']}")
-        for label in ("cold", "warm"):
-            result = os.path.join(d, f"{label}.json")
+        labels = ["cold"] + [f"warm {i + 1}" for i in range(WARM_RUNS if not quick else 1)]
+        for label in labels:
+            result = os.path.join(d, f"{label.replace(' ', '_')}.json")
             r = run_child([sys.executable, "-m", "difflight._cli", "fit", target, "--scene",
                            scene_guess, "--free", FREE, "--out", result, "--quiet",
                            "--force"], env=env)
@@ -500,14 +505,18 @@ def first_fit(res: int, subdiv: int) -> dict:
             r["time_s"] = doc.get("time_s", {})
             r["status"] = doc.get("status")
             r["iterations"] = doc.get("iterations")
-            out[label] = r
+            r["label"] = label
+            out.setdefault("runs", []).append(r)
+    out["cold"] = out["runs"][0]
+    warm = sorted(out["runs"][1:], key=lambda r: r["wall_s"])
+    out["warm"] = warm[len(warm) // 2]  # the median run (this machine is shared and noisy)
     return out
 
 
 def section_first_fit(b: Bench, md: list[str]) -> dict:
     res, sub = b.cfg["first_fit_res"], b.cfg["first_fit_subdiv"]
-    ff = first_fit(res, sub)
-    found = {k for lab in ("cold", "warm") for k in ff[lab]["time_s"]} - {"total"}
+    ff = first_fit(res, sub, quick=b.cfg.get("quick", False))
+    found = {k for r in ff["runs"] for k in r["time_s"]} - {"total"}
     order = ("setup", "compile", "solve", "diagnostics")
     keys = [k for k in order if k in found] + sorted(found - set(order))
     t = Table(md, "First fit in a fresh process",
@@ -515,14 +524,14 @@ def section_first_fit(b: Bench, md: list[str]) -> dict:
               + ["startup + I/O s", "peak RSS MB", "status", "iterations"],
               f"`python -m difflight._cli fit target.exr --scene guess.toml --free {FREE}` on "
               f"the demo scene at {res}x{res} ({sub}x{sub} cells), each in its own process; "
-              "'cold': empty DIFFLIGHT_CACHE_DIR, 'warm': the same folder again. startup + I/O = "
+              "'cold': empty DIFFLIGHT_CACHE_DIR, 'warm': the same folder again (the target "
+              "uses the median warm run). startup + I/O = "
               "process wall - fit total (imports, reading, writing). Peak RSS of the child: "
               "GNU time's %M where present, else os.wait4 (an upper bound: the child inherits "
               "this process's high-water mark).")
-    for lab in ("cold", "warm"):
-        r = ff[lab]
+    for r in ff["runs"]:
         tot = r["time_s"].get("total")
-        t.row([lab, f"{r['wall_s']:.2f}", num(tot, ".2f")]
+        t.row([r["label"], f"{r['wall_s']:.2f}", num(tot, ".2f")]
               + [num(r["time_s"].get(k), ".2f") for k in keys]
               + [num(r["wall_s"] - tot if tot is not None else None, ".2f"),
                  f"{r['peak_rss_mb']:.0f}", r["status"], r["iterations"]])
