@@ -120,28 +120,30 @@ def attenuation_factor(distance: Array, attenuation: Array, light_range: Array,
     return att
 
 
+_DOMAIN_MESSAGES = ("light direction must be finite and nonzero",
+                    "light attenuation must be >= 0 and not all zero, and range > 0",
+                    "spot light needs 0 <= theta <= phi < pi and falloff >= 0")
+
+
 def _check_domain(light: SpotLight | PointLight | DirectionalLight, model: Model):
-    """Guards for traced light values (concrete ones were checked at construction)."""
+    """Guards for traced light values (concrete ones were checked at construction): one
+    ``eqx.branched_error_if`` per light, naming the first violated condition (one
+    conditional in the compiled code rather than one per condition; on a GPU each is a
+    synchronisation point)."""
+    bad = [jnp.asarray(False)] * 3
     if isinstance(light, (DirectionalLight, SpotLight)):
         d = light.direction
-        bad_dir = ~jnp.all(jnp.isfinite(d)) | (jnp.sum(d * d, -1) < 1e-24)
-        d = eqx.error_if(d, bad_dir, "light direction must be finite and nonzero")
-        light = eqx.tree_at(lambda lt: lt.direction, light, d)
-    if isinstance(light, DirectionalLight):
-        return light
-    bad_att = (jnp.any(light.attenuation < 0) | jnp.all(light.attenuation == 0)
-               | ~(light.range > 0))
-    att = eqx.error_if(light.attenuation, bad_att,
-                       "light attenuation must be >= 0 and not all zero, and range > 0")
-    light = eqx.tree_at(lambda lt: lt.attenuation, light, att)
+        bad[0] = ~jnp.all(jnp.isfinite(d)) | (jnp.sum(d * d, -1) < 1e-24)
+    if not isinstance(light, DirectionalLight):
+        bad[1] = (jnp.any(light.attenuation < 0) | jnp.all(light.attenuation == 0)
+                  | ~(light.range > 0))
     if isinstance(light, SpotLight):
-        bad = (light.theta > light.phi) | (light.theta < 0) | (light.phi >= jnp.pi)
-        bad = bad | (light.falloff < 0) | ~jnp.isfinite(light.theta) | ~jnp.isfinite(light.phi)
-        bad = bad | ~jnp.isfinite(light.falloff)
-        theta = eqx.error_if(light.theta, bad,
-                             "spot light needs 0 <= theta <= phi < pi and falloff >= 0")
-        light = eqx.tree_at(lambda lt: lt.theta, light, theta)
-    return light
+        b = (light.theta > light.phi) | (light.theta < 0) | (light.phi >= jnp.pi)
+        b = b | (light.falloff < 0) | ~jnp.isfinite(light.theta) | ~jnp.isfinite(light.phi)
+        bad[2] = b | ~jnp.isfinite(light.falloff)
+    bad = jnp.stack(bad)
+    # The guarded values are the light's arrays: the check runs before any use of them.
+    return eqx.branched_error_if(light, jnp.any(bad), jnp.argmax(bad), _DOMAIN_MESSAGES)
 
 
 def _light_terms(light, positions: Array, normals: Array, model: Model, eye_dir: Array | None,

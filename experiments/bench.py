@@ -284,8 +284,8 @@ class Bench:
         row = self.renders.get(key) or {"res": res, "pixels": res * res, "faces": c["faces"],
                                         "K": c["K"], "U": c["U"], "V": c["V"]}
         reps = self.cfg["repeats"]
-        for name in ("cached_fwd", "cached_bwd", "cached_bwd_other", "recompute_fwd",
-                     "recompute_bwd"):
+        for name in ("cached_fwd", "cached_bwd", "cached_bwd_other", "cached_bwd_unchecked",
+                     "recompute_fwd", "recompute_bwd"):
             if row.get(name) is not None or (name.startswith("recompute") and not recompute):
                 row.setdefault(name, None)
                 continue
@@ -327,6 +327,10 @@ def render_functions() -> dict:
     def cached(p, scene, vmap_):
         return dl.render(scene, with_params(scene.lights[0], p), fragments=vmap_)
 
+    def unchecked(p, scene, vmap_):
+        return dl.render(scene, with_params(scene.lights[0], p), fragments=vmap_,
+                         check_domain=False)
+
     def recompute(p, scene):
         return dl.render(scene, with_params(scene.lights[0], p))
 
@@ -335,6 +339,7 @@ def render_functions() -> dict:
 
     return {"cached_fwd": cached,
             "cached_bwd": jax.grad(lambda p, s, v: loss(cached(p, s, v))),
+            "cached_bwd_unchecked": jax.grad(lambda p, s, v: loss(unchecked(p, s, v))),
             "recompute_fwd": recompute,
             "recompute_bwd": jax.grad(lambda p, s: loss(recompute(p, s)))}
 
@@ -385,7 +390,8 @@ def section_render(b: Bench, md: list[str]) -> dict:
     default_name, other_name = ("transposed", "plain") if transposed else ("plain", "transposed")
     t = Table(md, "Render (median ms)",
               ["pixels", "faces", "K", "U", "cached fwd", "cached fwd+bwd",
-               f"cached fwd+bwd, {other_name} map", "recompute fwd", "recompute fwd+bwd",
+               f"cached fwd+bwd, {other_name} map", "cached fwd+bwd, unchecked",
+               "recompute fwd", "recompute fwd+bwd",
                "recompute / cached (fwd+bwd)", "empty call"],
               "cached: VertexMap of fragments rasterized once (the fitter's path); recompute: "
               "`dl.render(scene, light)` rasterizing in every call. fwd+bwd: gradient of "
@@ -394,8 +400,9 @@ def section_render(b: Bench, md: list[str]) -> dict:
               f"'{other_name} map': `vertex_map(..., transpose={other_name == 'transposed'})`. "
               "The plain map's backward scatters every pixel reference into its vertex; the "
               "transposed one gathers per vertex row and scatters one sum per row. "
-              "empty call: the cached path's arguments into a jitted function returning one "
-              "scalar (dispatch and synchronisation alone). "
+              "unchecked: `render(..., check_domain=False)` (no guards on the light's "
+              "values; what the fitter uses). empty call: the cached path's arguments into a "
+              "jitted function returning one scalar (dispatch and synchronisation alone). "
               "'(1 call)': the first call took > 5 s, recorded from that call alone.")
     rows = []
     for res, n in b.cfg["cases"]:
@@ -404,6 +411,7 @@ def section_render(b: Bench, md: list[str]) -> dict:
         ratio = r["recompute_bwd"]["ms"] / r["cached_bwd"]["ms"]
         t.row([f"{res}x{res}", r["faces"], r["K"], r["U"], ms_cell(r["cached_fwd"]),
                ms_cell(r["cached_bwd"]), ms_cell(r.get("cached_bwd_other")),
+               ms_cell(r.get("cached_bwd_unchecked")),
                ms_cell(r["recompute_fwd"]), ms_cell(r["recompute_bwd"]), f"x{ratio:.0f}",
                ms_cell(r.get("empty_call"))])
     return {"rows": rows, "default_map": default_name, "other_map": other_name}
