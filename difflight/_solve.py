@@ -23,7 +23,6 @@ import jax
 import jax.numpy as jnp
 import lineax as lx
 import numpy as np
-import optax
 import optimistix as optx
 
 from ._problem import _fields, _merge, _Problem
@@ -104,6 +103,8 @@ def _loop(problem: _Problem, z_like, cfg: _Config):
     if cfg.solver == "adam":
         # lr is in unit-column coordinates (each step changes the image by about lr); the
         # solver coordinates z have columns of norm _COLUMN_NORM.
+        import optax  # only here: importing it costs ~0.17 s of every fresh process
+
         opt = optax.adam(cfg.lr / _COLUMN_NORM)
         vg = jax.value_and_grad(loss_of)
 
