@@ -295,8 +295,10 @@ def fit(targets, scene, *, model: str = "d3d9",
         multistart: number of starts (the first guess plus perturbed cone angles); the best
             final loss wins.
         rtol, atol: optimistix's step tolerances; ftol: also stop when the loss fell by less
-            than this fraction over the last 5 steps (default 1e-6 in float32, 1e-10 in
-            float64).
+            than this fraction over the last 5 accepted steps (default 1e-6 in float32, 1e-10
+            in float64). LM, GN and Dogleg also stop at a stationary point: when the
+            Gauss-Newton step left is under 0.01 standard errors of the parameters or under
+            16 float ulps of every coordinate.
         verbose: print iteration and loss on stderr while solving.
 
     Returns:
