@@ -165,12 +165,11 @@ def _loop(problem: _Problem, z_like, cfg: _Config):
 
     eps = jnp.finfo(z_like.dtype).eps
 
-    def stationary(f_info, z):
+    def stationary(f_info, z, loss):
         # The Gauss-Newton step left at the accepted point z: shorter than _STATIONARY_STD
         # standard errors of the parameters (what the data can tell), or than a few float
         # ulps of the parameters in every coordinate (what float arithmetic can tell).
         pred, x = _gauss_newton_step(f_info)
-        loss = 0.5 * jnp.sum(f_info.residual**2)
         # Float resolution of u = u0 + z / scale, in z units. The transforms make every
         # coordinate of u order one (angles through sigmoids, log intensities, metres,
         # direction offsets), so a step below eps max(|u|, 1) moves the image by rounding.
@@ -208,7 +207,8 @@ def _loop(problem: _Problem, z_like, cfg: _Config):
         stuck = (n_rej >= _REJECT_WINDOW) & use_ftol
         if use_stationary:  # at accepted points only (a rejected one was tested already)
             flat = flat | (accepted & jax.lax.cond(
-                accepted, lambda: stationary(state.f_info, z_new), lambda: jnp.asarray(False)))
+                accepted, lambda: stationary(state.f_info, z_new, loss),
+                lambda: jnp.asarray(False)))
         done = done | flat | stuck | (result != optx.RESULTS.successful) | ~jnp.isfinite(loss)
         return (i + 1, z_new, eqx.partition(state, eqx.is_array)[0], done, hist,
                 (acc, n_acc, n_rej))

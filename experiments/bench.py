@@ -386,7 +386,7 @@ def fit_once(target, scene, guess) -> dict:
 # ------------------------------------------------------------------------------------------
 
 def section_render(b: Bench, md: list[str]) -> dict:
-    transposed = jax.default_backend() != "cpu"  # vertex_map's default
+    transposed = b.case(*b.cfg["cases"][0])["vmap"].t_vertex is not None  # vertex_map's default
     default_name, other_name = ("transposed", "plain") if transposed else ("plain", "transposed")
     t = Table(md, "Render (median ms)",
               ["pixels", "faces", "K", "U", "cached fwd", "cached fwd+bwd",
