@@ -12,6 +12,7 @@ from ._lights import PointLight as PointLight
 from ._lights import SpotLight as SpotLight
 from ._meshes import Mesh as Mesh
 from ._meshes import box as box
+from ._meshes import edge_partners as edge_partners
 from ._meshes import load_mesh as load_mesh
 from ._meshes import merge_meshes as merge_meshes
 from ._meshes import quad as quad

@@ -13,22 +13,61 @@ import os
 from collections.abc import Sequence
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int
 
 from ._lights import Material
 
-__all__ = ["Mesh", "quad", "box", "load_mesh", "merge_meshes"]
+__all__ = ["Mesh", "quad", "box", "load_mesh", "merge_meshes", "edge_partners"]
+
+
+def edge_partners(verts: Array, faces: Array) -> Array:
+    """For every face edge ``e`` = (v_e, v_e+1), (F, 3): the flat index ``3 f' + e'`` of the
+    same edge in the one other face that has it, or -1 (an open edge, or an edge of three or
+    more faces). Vertices are welded by position first (to 1e-5 of the mesh's extent), so
+    meshes with split vertices (flat normals, per-side boxes, OBJ files) still join. Discrete:
+    no gradient."""
+    v = jax.lax.stop_gradient(verts)
+    lo = jnp.min(v, 0)
+    tol = 1e-5 * jnp.max(jnp.max(v, 0) - lo) + 1e-30
+    q = jnp.round((v - lo) / tol).astype(jnp.int32)
+    order = jnp.lexsort((q[:, 2], q[:, 1], q[:, 0]))
+    qs = q[order]
+    new = jnp.concatenate([jnp.ones(1, bool), jnp.any(qs[1:] != qs[:-1], -1)])
+    canon = jnp.zeros(v.shape[0], jnp.int32).at[order].set(
+        (jnp.cumsum(new) - 1).astype(jnp.int32))
+    a = canon[faces]
+    b = jnp.roll(a, -1, axis=1)
+    lo_e, hi_e = jnp.minimum(a, b).reshape(-1), jnp.maximum(a, b).reshape(-1)
+    idx = jnp.arange(lo_e.shape[0], dtype=jnp.int32)
+    lo_s, hi_s, idx_s = jax.lax.sort((lo_e, hi_e, idx), num_keys=2)
+    same = (lo_s[1:] == lo_s[:-1]) & (hi_s[1:] == hi_s[:-1]) & (lo_s[1:] != hi_s[1:])
+    no = jnp.zeros(1, bool)
+    pair = same & ~jnp.concatenate([no, same[:-1]]) & ~jnp.concatenate([same[1:], no])
+    partner = jnp.full(lo_e.shape, -1, jnp.int32)
+    partner = partner.at[idx_s[:-1]].max(jnp.where(pair, idx_s[1:], -1))
+    partner = partner.at[idx_s[1:]].max(jnp.where(pair, idx_s[:-1], -1))
+    return partner.reshape(faces.shape)
+
+
+_edge_partners = jax.jit(edge_partners)
 
 
 class Mesh(eqx.Module):
-    """A triangle mesh with per-vertex normals and materials (see the module docstring)."""
+    """A triangle mesh with per-vertex normals and materials (see the module docstring).
+
+    ``partners`` (F, 3): :func:`edge_partners` of the mesh as built, the topology that keeps
+    shading from blending across shared edges; ``None`` (a mesh assembled by hand) lets the
+    rasterizer weld the vertices by position in every call.
+    """
 
     vertices: Float[Array, "V 3"]
     normals: Float[Array, "V 3"]
     faces: Int[Array, "F 3"]
     material: Material
+    partners: Int[Array, "F 3"] | None = None
 
     def __check_init__(self):
         v, f = self.vertices, self.faces
@@ -38,6 +77,9 @@ class Mesh(eqx.Module):
             raise ValueError(f"mesh normals must have shape {v.shape}, got {self.normals.shape}")
         if f.ndim != 2 or f.shape[1] != 3 or f.shape[0] == 0:
             raise ValueError(f"mesh faces must have shape (F, 3) with F >= 1, got {f.shape}")
+        if self.partners is not None and self.partners.shape != f.shape:
+            raise ValueError(f"mesh partners must have shape {f.shape}, got "
+                             f"{self.partners.shape}")
 
     @property
     def num_vertices(self) -> int:
@@ -61,9 +103,10 @@ def _make(vertices: np.ndarray, normals: np.ndarray, faces: np.ndarray,
           material: Material | None) -> Mesh:
     material = Material() if material is None else material
     dtype = jnp.result_type(float)
-    return Mesh(vertices=jnp.asarray(vertices, dtype), normals=jnp.asarray(normals, dtype),
-                faces=jnp.asarray(faces, jnp.int32),
-                material=_per_vertex_material(material, len(vertices)))
+    verts, faces = jnp.asarray(vertices, dtype), jnp.asarray(faces, jnp.int32)
+    return Mesh(vertices=verts, normals=jnp.asarray(normals, dtype), faces=faces,
+                material=_per_vertex_material(material, len(vertices)),
+                partners=_edge_partners(verts, faces))
 
 
 def _unit(v, name: str) -> np.ndarray:
@@ -136,7 +179,10 @@ def box(center=(0.0, 0.0, 0.0), size=(1.0, 1.0, 1.0), subdivisions: int = 1,
             if inward:
                 nrm, faces = -nrm, faces[:, ::-1]
             sides.append((verts, nrm, faces))
-    return merge_meshes([_make(v, nn, f, material) for v, nn, f in sides])
+    merged = merge_meshes([_make(v, nn, f, material) for v, nn, f in sides])
+    # One surface: the sides join at the box's edges (their vertices are split, not shared).
+    return eqx.tree_at(lambda m: m.partners, merged,
+                       _edge_partners(merged.vertices, merged.faces))
 
 
 def load_mesh(path: str | os.PathLike, material: Material | None = None) -> Mesh:
@@ -175,5 +221,11 @@ def merge_meshes(meshes: Sequence[Mesh]) -> Mesh:
                         emissive=cat(lambda m: m.material.emissive),
                         specular=cat(lambda m: m.material.specular),
                         power=cat(lambda m: m.material.power))
+    # Separate meshes are separate surfaces: partners stay within each mesh.
+    partners = None
+    if all(m.partners is not None for m in meshes):
+        face_offsets = np.cumsum([0] + [m.num_faces for m in meshes[:-1]])
+        partners = jnp.concatenate([jnp.where(m.partners >= 0, m.partners + 3 * int(o), -1)
+                                    for m, o in zip(meshes, face_offsets)])
     return Mesh(vertices=cat(lambda m: m.vertices), normals=cat(lambda m: m.normals),
-                faces=faces, material=material)
+                faces=faces, material=material, partners=partners)

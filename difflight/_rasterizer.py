@@ -38,12 +38,16 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float, Int
 
 from ._camera import Camera
+from ._meshes import edge_partners
 
 __all__ = ["RasterSettings", "Fragments", "rasterize", "plan_raster", "RasterOverflowWarning"]
 
 # D_j below this is treated as zero coverage: d^2 > ln(1/1e-4 - 1) sigma (reference section 5).
 _COVERAGE_EPS = 1e-4
 _CUTOFF = math.log(1.0 / _COVERAGE_EPS - 1.0)
+# Squared pixel distance standing for "no boundary edge near": sigmoid(_FAR / sigma) is 1 with
+# zero gradient, and _FAR * ndc_scale^2 / sigma stays finite in float32.
+_FAR = 1e20
 
 
 class RasterOverflowWarning(UserWarning):
@@ -135,10 +139,15 @@ def _segment_dist2(p: Array, a: Array, b: Array) -> Array:
     return jnp.sum(d * d, -1)
 
 
-def pixel_face_geometry(p: Array, tri: Array, tri_depth: Array, ndc_scale: float):
+def pixel_face_geometry(p: Array, tri: Array, tri_depth: Array, ndc_scale: float,
+                        boundary: Array | None = None):
     """Pixel ``p`` (..., 2) against screen triangles ``tri`` (..., 3, 2) with vertex depths
     (..., 3). Returns (perspective-correct barycentrics (..., 3), signed squared distance in
-    NDC units (...), depth at the pixel (...), inside (...) bool)."""
+    NDC units (...), depth at the pixel (...), inside (...) bool).
+
+    ``boundary`` (..., 3) bool, per edge in the order (v0 v1), (v1 v2), (v2 v0): the edges
+    that count for the distance (silhouette and open edges, see :func:`edge_boundary`); the
+    distance to a surface without such edges is ``_FAR`` (full coverage). ``None``: all."""
     v0, v1, v2 = tri[..., 0, :], tri[..., 1, :], tri[..., 2, :]
     area = _cross2(v1 - v0, v2 - v0)
     safe_area = jnp.where(jnp.abs(area) > 1e-12, area, 1.0)
@@ -155,17 +164,20 @@ def pixel_face_geometry(p: Array, tri: Array, tri_depth: Array, ndc_scale: float
     inv_depth = jnp.sum(bw, -1)
     persp = bw / inv_depth[..., None]
     depth = 1.0 / inv_depth
-    d2 = jnp.minimum(jnp.minimum(_segment_dist2(p, v0, v1), _segment_dist2(p, v1, v2)),
-                     _segment_dist2(p, v2, v0)) * ndc_scale**2
+    seg = [_segment_dist2(p, v0, v1), _segment_dist2(p, v1, v2), _segment_dist2(p, v2, v0)]
+    if boundary is not None:
+        seg = [jnp.where(boundary[..., e], seg[e], _FAR) for e in range(3)]
+    d2 = jnp.minimum(jnp.minimum(seg[0], seg[1]), seg[2]) * ndc_scale**2
     dist = jnp.where(inside, d2, -d2)
     return persp, dist, depth, inside
 
 
-def _face_table(tri: Array, tri_depth: Array) -> Array:
-    """Per-face constants of the candidate test, (F, 27): for the barycentrics the three edge
+def _face_table(tri: Array, tri_depth: Array, boundary: Array) -> Array:
+    """Per-face constants of the candidate test, (F, 30): for the barycentrics the three edge
     functions ``b_i(p) = A_i x + B_i y + C_i`` (divided by the signed area), the inverse vertex
-    depths, and per edge its start, direction and inverse squared length. Computed once per
-    face, so the per-(pixel, face) test needs multiply-adds and one division."""
+    depths, per edge its start, direction and inverse squared length, and per edge 1 for a
+    boundary edge, 0 for an interior one. Computed once per face, so the per-(pixel, face)
+    test needs multiply-adds and one division."""
     v0, v1, v2 = tri[:, 0], tri[:, 1], tri[:, 2]
     area = _cross2(v1 - v0, v2 - v0)
     inv_area = 1.0 / jnp.where(jnp.abs(area) > 1e-12, area, 1.0)
@@ -178,33 +190,39 @@ def _face_table(tri: Array, tri_depth: Array) -> Array:
         ab = b - a
         rows += [a[:, 0], a[:, 1], ab[:, 0], ab[:, 1],
                  1.0 / jnp.maximum(jnp.sum(ab * ab, -1), 1e-30)]
+    rows += [boundary[:, e].astype(tri.dtype) for e in range(3)]
     degenerate = jnp.abs(area) <= 1e-12
     table = jnp.stack(rows, -1)
     # A degenerate face is never inside (b_0 = -1 everywhere) and far from every pixel.
     return jnp.where(degenerate[:, None], jnp.asarray(
-        [0.0, 0.0, -1.0] + [0.0] * 9 + [1e30, 1e30, 0.0, 0.0, 1.0] * 3, tri.dtype), table)
+        [0.0, 0.0, -1.0] + [0.0] * 9 + [1e15, 1e15, 0.0, 0.0, 1.0] * 3 + [1.0] * 3,
+        tri.dtype), table)
 
 
 def _candidate_test(p: Array, t: Array, ndc_scale: float, max_d2: float):
-    """Pixel ``p`` (..., 2) against face tables ``t`` (..., 27): (inverse depth at the pixel,
+    """Pixel ``p`` (..., 2) against face tables ``t`` (..., 30): (inverse depth at the pixel,
     from the clipped perspective-correct barycentrics as in :func:`pixel_face_geometry`;
     coverage not negligible; inside). Same decisions as :func:`pixel_face_geometry`, which
-    then recomputes the kept faces differentiably."""
+    then recomputes the kept faces differentiably: a face covers the pixels on its side of
+    each interior edge (a hard cut) that lie inside it or near one of its boundary edges."""
     x, y = p[..., 0], p[..., 1]
     b = [t[..., 3 * i] * x + t[..., 3 * i + 1] * y + t[..., 3 * i + 2] for i in range(3)]
     inside = (b[0] >= 0) & (b[1] >= 0) & (b[2] >= 0)
     c = [jnp.clip(bi, 0.0, 1.0) for bi in b]
     s = jnp.maximum(c[0] + c[1] + c[2], 1e-12)
     inv_depth = (c[0] * t[..., 9] + c[1] * t[..., 10] + c[2] * t[..., 11]) / s
-    d2 = None
+    d2, own_side = None, None
     for e in range(3):
         ax, ay, abx, aby, inv_len2 = (t[..., 12 + 5 * e + k] for k in range(5))
         px, py = x - ax, y - ay
         u = jnp.clip((px * abx + py * aby) * inv_len2, 0.0, 1.0)
         dx, dy = px - u * abx, py - u * aby
-        de = dx * dx + dy * dy
+        on_boundary = t[..., 27 + e] > 0
+        de = jnp.where(on_boundary, dx * dx + dy * dy, _FAR)
         d2 = de if d2 is None else jnp.minimum(d2, de)
-    covered = inside | (d2 * ndc_scale**2 < max_d2)
+        side = on_boundary | (b[(e + 2) % 3] >= 0)  # segment e is opposite vertex e + 2
+        own_side = side if own_side is None else own_side & side
+    covered = own_side & (inside | (d2 * ndc_scale**2 < max_d2))
     return inv_depth, covered, inside
 
 
@@ -220,6 +238,26 @@ def _face_screen(verts: Array, faces: Array, camera: Camera):
     alive = (jnp.all(tri_depth > camera.near, -1) & jnp.any(tri_depth < camera.far, -1)
              & (jnp.abs(area) > 1e-12))
     return tri, tri_depth, alive
+
+
+# ----------------------------------------------------------------------------------------
+# Surfaces: which edges are shared (no blending across them) and which are boundaries
+# ----------------------------------------------------------------------------------------
+
+def edge_boundary(tri: Array, alive: Array, partners: Array) -> Array:
+    """(F, 3) bool: edge ``e`` of a face is a boundary, where soft coverage applies, unless
+    its partner face is rasterized and lies on the other side of the edge on screen (the
+    surface continues across it). Open edges, silhouettes (the partner folds back behind
+    the edge: a contour) and edges next to culled faces are boundaries."""
+    f, e = partners // 3, partners % 3
+    has = partners >= 0
+    f, e = jnp.maximum(f, 0), jnp.maximum(e, 0)
+    a, b = tri, jnp.roll(tri, -1, axis=1)  # (F, 3, 2) edge e from a[e] to b[e]
+    own = jnp.roll(tri, -2, axis=1)  # the vertex opposite edge e: v_e+2
+    other = tri[f, (e + 2) % 3]  # the partner face's vertex opposite the shared edge
+    side_own = _cross2(b - a, own - a)
+    side_other = _cross2(b - a, other - a)
+    return ~(has & alive[f] & (side_own * side_other < 0))
 
 
 def _tile_ranges(tri, alive, camera: Camera, settings: RasterSettings):
@@ -343,7 +381,8 @@ def _aggregate(dist, depth, valid, camera: Camera, settings: RasterSettings):
 
 
 @eqx.filter_jit
-def _rasterize(verts, faces, camera: Camera, settings: RasterSettings) -> Fragments:
+def _rasterize(verts, faces, camera: Camera, settings: RasterSettings, partners=None
+               ) -> Fragments:
     T, K, C = settings.tile_size, settings.faces_per_pixel, settings.max_faces_per_tile
     nx, ny = _grid_tiles(camera, settings)
     ndc_scale = 2.0 / min(camera.width, camera.height)
@@ -366,7 +405,12 @@ def _rasterize(verts, faces, camera: Camera, settings: RasterSettings) -> Fragme
     cand_ok = cand_ok.reshape(ny, nx, 1, 1, C)
     pix = _pixel_centres(camera, settings, dtype)  # (ny, nx, T, T, 2)
     safe_cand = jnp.maximum(cand, 0)
-    table = _face_table(tri_ng, depth_ng)[safe_cand]  # (ny, nx, 1, 1, C, 27)
+    if settings.hard:  # the inside test alone partitions the surface
+        boundary = jnp.ones(faces.shape, bool)
+    else:
+        partners = edge_partners(verts, faces) if partners is None else partners
+        boundary = edge_boundary(tri_ng, alive, partners)
+    table = _face_table(tri_ng, depth_ng, boundary)[safe_cand]  # (ny, nx, 1, 1, C, 30)
     inv_depth, covered, inside_c = _candidate_test(pix[..., None, :], table, ndc_scale,
                                                    _CUTOFF * settings.sigma)
     ok = cand_ok & (inside_c if settings.hard else covered)
@@ -381,7 +425,7 @@ def _rasterize(verts, faces, camera: Camera, settings: RasterSettings) -> Fragme
     # --- step 4: differentiable geometry and aggregation for the kept faces ---
     safe = jnp.maximum(chosen, 0)
     bary, dist, depth, _ = pixel_face_geometry(pix[..., None, :], tri[safe], tri_depth[safe],
-                                               ndc_scale)
+                                               ndc_scale, boundary[safe])
     w, bg = _aggregate(dist, depth, chosen_ok, camera, settings)
 
     def to_image(x):  # (ny, nx, T, T, ...) -> (H, W, ...)
@@ -407,7 +451,8 @@ def _rasterize(verts, faces, camera: Camera, settings: RasterSettings) -> Fragme
 
 
 def rasterize(verts: Float[Array, "V 3"], faces: Int[Array, "F 3"], camera: Camera,
-              settings: RasterSettings | None = None) -> Fragments:
+              settings: RasterSettings | None = None, *,
+              partners: Int[Array, "F 3"] | None = None) -> Fragments:
     """Rasterize a triangle mesh; see the module docstring.
 
     Arguments:
@@ -416,6 +461,11 @@ def rasterize(verts: Float[Array, "V 3"], faces: Int[Array, "F 3"], camera: Came
         camera: the :class:`Camera`.
         settings: :class:`RasterSettings`; capacities left ``None`` are planned from the
             geometry (outside jit only).
+        partners: the mesh's :func:`~difflight.edge_partners` (``Mesh.partners``): which
+            faces share an edge, so that shading never blends across it. ``None`` welds
+            ``verts`` by position in every call; pass the mesh's own when differentiating
+            with respect to vertex positions, so that the surface's topology stays fixed
+            (moving one of two coincident vertices would otherwise tear the surface there).
 
     Returns:
         :class:`Fragments` for an (H, W) = (camera.height, camera.width) image. Outside jit a
@@ -431,7 +481,12 @@ def rasterize(verts: Float[Array, "V 3"], faces: Int[Array, "F 3"], camera: Came
         raise ValueError(f"rasterize: faces must have shape (F, 3) with F >= 1, got "
                          f"{faces.shape}")
     settings = plan_raster(verts, faces, camera, settings)
-    frags = _rasterize(verts, faces, camera, settings)
+    if partners is not None:
+        partners = jnp.asarray(partners, jnp.int32)
+        if partners.shape != faces.shape:
+            raise ValueError(f"rasterize: partners must have the shape of faces {faces.shape}, "
+                             f"got {partners.shape}")
+    frags = _rasterize(verts, faces, camera, settings, partners)
     if not isinstance(frags.overflow, jax.core.Tracer):
         n = int(frags.overflow)
         if n > 0:

@@ -38,7 +38,8 @@ def plan_scene(scene: Scene, settings: RasterSettings | None = None) -> Scene:
 
 def rasterize_scene(scene: Scene, *, compact: bool = True) -> Fragments:
     """Fragments of ``scene`` for reuse across renders with new lights (eager)."""
-    frags = rasterize(scene.mesh.vertices, scene.mesh.faces, scene.camera, scene.raster)
+    frags = rasterize(scene.mesh.vertices, scene.mesh.faces, scene.camera, scene.raster,
+                      partners=scene.mesh.partners)
     return frags.compact(0.0) if compact else frags
 
 
@@ -54,7 +55,8 @@ def _render(scene: Scene, lights, fragments: Fragments | None, model: str, shadi
         bg = jnp.asarray(scene.background, colours.dtype)
         return fragments.apply(colours) + fragments.background[..., None] * bg
     if fragments is None:
-        fragments = rasterize(scene.mesh.vertices, scene.mesh.faces, scene.camera, scene.raster)
+        fragments = rasterize(scene.mesh.vertices, scene.mesh.faces, scene.camera, scene.raster,
+                              partners=scene.mesh.partners)
     colours = shade_fragments(fragments, scene.mesh, lights, model=model, shading=shading,
                               global_ambient=scene.global_ambient, eye=scene.camera.eye,
                               saturate=saturate, specular=specular,

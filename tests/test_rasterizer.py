@@ -7,7 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from naive_raster import naive_render_colours
+from naive_raster import interior_edges, naive_render_colours
 
 import difflight as dl
 
@@ -24,8 +24,8 @@ def _scene_geometry():
     return mesh, cam
 
 
-def _tiled_colours(verts, faces, cam, colours, settings):
-    frags = dl.rasterize(verts, faces, cam, settings)
+def _tiled_colours(verts, faces, cam, colours, settings, partners=None):
+    frags = dl.rasterize(verts, faces, cam, settings, partners=partners)
     return dl.blend(frags, dl.interpolate(frags, faces, colours), jnp.array([0.1, 0.2, 0.3]))
 
 
@@ -69,9 +69,12 @@ def test_gradients_wrt_vertices_match_dense(geometry):
     def loss_tiled(v):
         return jnp.sum(weights * _tiled_colours(v, mesh.faces, cam, colours, settings))
 
+    interior = interior_edges(mesh.vertices, mesh.faces, cam)  # discrete, no gradient
+    assert interior.sum() > 0.5 * interior.size  # the wall's and the box's shared edges
+
     def loss_dense(v):
         img = naive_render_colours(v, mesh.faces, cam, colours, (0.1, 0.2, 0.3), sigma=sigma,
-                                   gamma=gamma)
+                                   gamma=gamma, interior=interior)
         return jnp.sum(weights * img)
 
     g_tiled = jax.jit(jax.grad(loss_tiled))(mesh.vertices)
@@ -87,8 +90,9 @@ def test_vertex_gradient_matches_finite_differences(geometry):
                               dl.RasterSettings(sigma=3e-4, gamma=1e-2, faces_per_pixel=24))
     weights = jnp.asarray(np.random.default_rng(2).normal(size=(cam.height, cam.width, 3)))
 
-    def loss(v):
-        return jnp.sum(weights * _tiled_colours(v, mesh.faces, cam, colours, settings))
+    def loss(v):  # the mesh's own topology, so that a moved vertex does not tear it
+        return jnp.sum(weights * _tiled_colours(v, mesh.faces, cam, colours, settings,
+                                                mesh.partners))
 
     g = jax.grad(loss)(mesh.vertices)
     # Central differences on a few box vertices (silhouette) along x; h small enough that
