@@ -165,10 +165,16 @@ def pixel_face_geometry(p: Array, tri: Array, tri_depth: Array, ndc_scale: float
     persp = bw / inv_depth[..., None]
     depth = 1.0 / inv_depth
     seg = [_segment_dist2(p, v0, v1), _segment_dist2(p, v1, v2), _segment_dist2(p, v2, v0)]
+    inside_boundary = inside
     if boundary is not None:
         seg = [jnp.where(boundary[..., e], seg[e], _FAR) for e in range(3)]
+        # The sign comes from the boundary edges alone: which side of an interior edge a
+        # pixel belongs to is the candidate test's decision (a pixel on a shared edge may
+        # round to outside both faces here).
+        inside_boundary = (jnp.all(~boundary | (bary[..., (2, 0, 1)] >= 0), -1)
+                           & (jnp.abs(area) > 1e-12))
     d2 = jnp.minimum(jnp.minimum(seg[0], seg[1]), seg[2]) * ndc_scale**2
-    dist = jnp.where(inside, d2, -d2)
+    dist = jnp.where(inside_boundary, d2, -d2)
     return persp, dist, depth, inside
 
 
