@@ -42,6 +42,16 @@ class Camera(eqx.Module):
         if not (0 < self.near < self.far):
             raise ValueError(f"camera needs 0 < near < far, got near={self.near}, far={self.far}")
 
+    def subsampled(self, samples: int) -> Camera:
+        """The same view with ``samples`` x ``samples`` pixels per pixel: the sub-pixel
+        centres ``j + (s + 0.5) / samples`` of this camera's pixel ``j`` become pixel
+        centres (a stratified grid)."""
+        if samples == 1:
+            return self
+        return Camera(eye=self.eye, rotation=self.rotation, focal=self.focal * samples,
+                      width=self.width * samples, height=self.height * samples,
+                      near=self.near, far=self.far)
+
     @classmethod
     def look_at(
         cls,

@@ -150,7 +150,8 @@ def _cache(target: Target, shading: str):
     if shading != "vertex":
         return frags
     return scene_extra(target.scene, "vertex_map",
-                       lambda: vertex_map(frags, target.scene.mesh.faces, transpose=False))
+                       lambda: vertex_map(frags, target.scene.mesh.faces, transpose=False,
+                                          samples=target.scene.raster.samples))
 
 
 def _json_light(light) -> dict:

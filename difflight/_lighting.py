@@ -148,6 +148,7 @@ def _check_domain(light: SpotLight | PointLight | DirectionalLight, model: Model
 
 def _light_terms(light, positions: Array, normals: Array, model: Model, eye_dir: Array | None,
                  power: Array):
+    # eye_dir: (V, 3) or (3,) unit vector from the point to the viewer (None: no specular).
     """Per-point (att*spot, N.L clamped, specular term) for one light, each shaped (V, 1)."""
     if isinstance(light, DirectionalLight):
         to_light = jnp.broadcast_to(-_normalize(light.direction), positions.shape)
@@ -166,7 +167,8 @@ def _light_terms(light, positions: Array, normals: Array, model: Model, eye_dir:
     lambert = jnp.maximum(n_dot_l, 0.0)
     spec = None
     if eye_dir is not None:
-        # Blinn-Phong with a local viewer (D3DRS_LOCALVIEWER = TRUE), only where N.L > 0.
+        # Blinn-Phong, only where N.L > 0; the viewer vector is the point's own
+        # (D3DRS_LOCALVIEWER = TRUE) or the camera's fixed one (FALSE).
         half = _normalize(to_light + eye_dir)
         n_dot_h = jnp.maximum(jnp.sum(normals * half, axis=-1, keepdims=True), 0.0)
         spec = jnp.where(n_dot_l > 0, _safe_pow(n_dot_h, power[..., None]), 0.0)
@@ -185,6 +187,9 @@ def shade_vertices(
     saturate: bool = True,
     specular: bool = False,
     check_domain: bool = True,
+    normalize_normals: bool = True,
+    local_viewer: bool = True,
+    view_direction: Float[ArrayLike, "3"] | None = None,
 ) -> Float[Array, "V 3"]:
     """Light points (vertices or surface samples) with one or several lights.
 
@@ -195,11 +200,21 @@ def shade_vertices(
         lights: a light or a sequence of lights of mixed types; their contributions sum.
         model: ``"d3d9"``, ``"paper"``, ``"opengl"`` or ``"gltf"`` (see the module docstring).
         global_ambient: (3,) ``D3DRS_AMBIENT`` in linear RGB.
-        eye: (3,) camera position; required when ``specular=True``.
+        eye: (3,) camera position; required when ``specular=True`` with ``local_viewer``.
         saturate: clamp the result to [0, 1] per channel (D3D9's final saturate, which the
-            hardware applies to vertex colour outputs of every model). ``False`` returns the
-            unclamped linear sum, for HDR work.
+            hardware applies to vertex colour outputs of every model): the diffuse part
+            (emissive, ambient and diffuse terms) and the specular part are clamped
+            separately, then their sum, ``saturate(saturate(D) + saturate(S))``, as D3D9
+            outputs them in two colour registers. ``False`` returns the unclamped linear sum
+            ``D + S``, for HDR work.
         specular: add the Blinn-Phong term ``Cs * sum Ls (N.H)^P Atten Spot``.
+        normalize_normals: ``D3DRS_NORMALIZENORMALS``. ``False`` uses the normals as given
+            (D3D9's default; lengths other than 1 then scale N.L and N.H).
+        local_viewer: ``D3DRS_LOCALVIEWER``. ``True`` (D3D9's default): the half vector uses
+            the direction from each point to ``eye``; ``False``: the fixed direction
+            ``-view_direction`` (a viewer infinitely far away).
+        view_direction: (3,) the camera's unit forward axis; required when ``specular=True``
+            and ``local_viewer=False``.
         check_domain: inside a trace, raise (``eqx.error_if``) on out-of-domain light values
             (theta > phi, negative attenuation, ...). ``False`` skips the guards: such values
             then give NaN or meaningless colours, never an error. The fitter turns them off
@@ -222,15 +237,24 @@ def shade_vertices(
     if normals.shape != positions.shape:
         raise ValueError(f"normals must have the shape of positions {positions.shape}, "
                          f"got {normals.shape}")
-    if specular and eye is None:
-        raise ValueError("specular=True needs the eye position (eye=...)")
-    normals = _normalize(normals)
+    eye_dir = None
+    if specular and local_viewer:
+        if eye is None:
+            raise ValueError("specular=True needs the eye position (eye=...)")
+        eye_dir = _normalize(jnp.asarray(eye, positions.dtype) - positions)
+    elif specular:
+        if view_direction is None:
+            raise ValueError("specular=True with local_viewer=False needs the camera's "
+                             "forward axis (view_direction=...)")
+        eye_dir = -_normalize(jnp.asarray(view_direction, positions.dtype))
+    if normalize_normals:
+        normals = _normalize(normals)
     ga = jnp.asarray(global_ambient, positions.dtype)
-    eye_dir = _normalize(jnp.asarray(eye, positions.dtype) - positions) if specular else None
     power = jnp.broadcast_to(material.power, positions.shape[:-1])
 
     colour = material.emissive + material.ambient * ga
     colour = jnp.broadcast_to(colour, positions.shape)
+    highlight = jnp.zeros_like(colour)
     for light in light_list:
         if check_domain:
             light = _check_domain(light, model)
@@ -245,10 +269,10 @@ def shade_vertices(
             colour = colour + (material.ambient * light.ambient
                                + material.diffuse * light.diffuse * lambert) * scale
         if spec is not None:
-            colour = colour + material.specular * light.specular * spec * scale
-    if saturate:
-        colour = jnp.clip(colour, 0.0, 1.0)
-    return colour
+            highlight = highlight + material.specular * light.specular * spec * scale
+    if saturate:  # the diffuse and specular colour registers, then their sum
+        return jnp.clip(jnp.clip(colour, 0.0, 1.0) + jnp.clip(highlight, 0.0, 1.0), 0.0, 1.0)
+    return colour + highlight
 
 
 shade_vertices = eqx.filter_jit(shade_vertices)

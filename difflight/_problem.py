@@ -16,9 +16,8 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from ._lighting import shade_vertices
 from ._params import ParamLayout
-from ._renderer import render
+from ._renderer import apply_vertex_map, light_vertices, lighting_options, render
 from ._scene import Scene
 from ._shading import VertexMap
 
@@ -89,10 +88,9 @@ class _Problem(eqx.Module):
 
         def vertex_values(v):
             lights, gain = lights_of(v)
-            return [gain * shade_vertices(
-                sc.mesh.vertices, sc.mesh.normals, sc.mesh.material, lights, model=self.model,
-                global_ambient=sc.global_ambient, eye=sc.camera.eye, saturate=self.saturate,
-                specular=bool(sc.specular), check_domain=False) for sc in self.scenes], gain
+            return [gain * light_vertices(sc, lights, **lighting_options(
+                sc, self.model, self.saturate, bool(sc.specular), False))
+                for sc in self.scenes], gain
 
         (dqs, dgain), (qs, gain) = jax.jacfwd(lambda v: (vertex_values(v),) * 2,
                                               has_aux=True)(u)
@@ -100,10 +98,8 @@ class _Problem(eqx.Module):
         imgs, dimgs = [], []
         for sc, vm, q, dq in zip(self.scenes, self.fragments, qs, dqs):
             both = jnp.concatenate([q[..., None], dq], -1)  # (V, 3, 1 + p)
-            h, w = vm.background.shape
-            out = vm.apply(both.reshape(q.shape[0], -1)).reshape(h, w, 3, -1)
-            bg = vm.background[..., None] * jnp.asarray(sc.background, q.dtype)
-            out = out + bg[..., None] * gains
+            bg = jnp.asarray(sc.background, q.dtype)[:, None] * gains  # (3, 1 + p)
+            out = apply_vertex_map(sc, vm, both, bg)  # (H, W, 3, 1 + p)
             imgs.append(out[..., 0])
             dimgs.append(out[..., 1:])
         # Each residual depends on one channel of one pixel (residuals_of is elementwise), so

@@ -29,6 +29,7 @@ culled. Both sides of a triangle are rasterized (no back-face culling).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import warnings
 
@@ -63,6 +64,10 @@ class RasterSettings(eqx.Module):
     ``faces_per_pixel``: K. ``tile_size``: bin size in pixels. ``max_faces_per_tile`` and
     ``max_tile_pairs``: bin capacities; ``None`` lets :func:`plan_raster` size them from the
     actual geometry (needs concrete, not traced, vertex positions).
+
+    ``samples``: N x N stratified sub-pixel positions per pixel; the fragments then hold
+    (H N, W N) sub-pixels, which the renderer averages (:mod:`difflight._sensor`).
+    ``psf_sigma_px``: Gaussian optical blur of the resolved image, in pixels (0: none).
     """
 
     sigma: float = eqx.field(static=True, default=1e-5)
@@ -73,12 +78,20 @@ class RasterSettings(eqx.Module):
     tile_size: int = eqx.field(static=True, default=8)
     max_faces_per_tile: int | None = eqx.field(static=True, default=None)
     max_tile_pairs: int | None = eqx.field(static=True, default=None)
+    samples: int = eqx.field(static=True, default=1)
+    psf_sigma_px: float = eqx.field(static=True, default=0.0)
 
     def __check_init__(self):
         if not self.hard and not (self.sigma > 0 and self.gamma > 0):
             raise ValueError("RasterSettings needs sigma > 0 and gamma > 0 in soft mode")
         if self.faces_per_pixel < 1 or self.tile_size < 1:
             raise ValueError("RasterSettings needs faces_per_pixel >= 1 and tile_size >= 1")
+        if int(self.samples) != self.samples or not 1 <= self.samples <= 16:
+            raise ValueError(f"RasterSettings samples must be an integer in [1, 16] (N x N "
+                             f"sub-pixels per pixel), got {self.samples}")
+        if not (math.isfinite(self.psf_sigma_px) and 0 <= self.psf_sigma_px <= 64):
+            raise ValueError(f"RasterSettings psf_sigma_px must be in [0, 64] pixels, got "
+                             f"{self.psf_sigma_px}")
 
     @property
     def radius_ndc(self) -> float:
@@ -340,16 +353,14 @@ def plan_raster(verts, faces, camera: Camera, settings: RasterSettings | None = 
             "outside jit and pass its RasterSettings (max_faces_per_tile, max_tile_pairs)")
     verts = jnp.asarray(verts)
     faces = jnp.asarray(faces, jnp.int32)
+    camera = camera.subsampled(settings.samples)
     tri, _, alive = eqx.filter_jit(_face_screen)(verts, faces, camera)
     _, _, _, count = _tile_ranges(tri, alive, camera, settings)
     total = int(jnp.sum(count))
     max_pairs = settings.max_tile_pairs or 1 << max(int(total - 1).bit_length(), 4)
     _, per_tile = _bin_stats(verts, faces, camera, settings, max_pairs)
     per_tile = settings.max_faces_per_tile or _round_up(int(per_tile), 8)
-    return RasterSettings(sigma=settings.sigma, gamma=settings.gamma, eps=settings.eps,
-                          hard=settings.hard, faces_per_pixel=settings.faces_per_pixel,
-                          tile_size=settings.tile_size, max_faces_per_tile=per_tile,
-                          max_tile_pairs=max_pairs)
+    return dataclasses.replace(settings, max_faces_per_tile=per_tile, max_tile_pairs=max_pairs)
 
 
 # ----------------------------------------------------------------------------------------
@@ -474,7 +485,8 @@ def rasterize(verts: Float[Array, "V 3"], faces: Int[Array, "F 3"], camera: Came
             (moving one of two coincident vertices would otherwise tear the surface there).
 
     Returns:
-        :class:`Fragments` for an (H, W) = (camera.height, camera.width) image. Outside jit a
+        :class:`Fragments` for an (H, W) = (camera.height, camera.width) image, or for its
+        (H N, W N) sub-pixels with ``settings.samples`` = N > 1. Outside jit a
         :class:`RasterOverflowWarning` is issued when the bin capacity dropped faces.
     """
     verts = jnp.asarray(verts)
@@ -487,6 +499,7 @@ def rasterize(verts: Float[Array, "V 3"], faces: Int[Array, "F 3"], camera: Came
         raise ValueError(f"rasterize: faces must have shape (F, 3) with F >= 1, got "
                          f"{faces.shape}")
     settings = plan_raster(verts, faces, camera, settings)
+    camera = camera.subsampled(settings.samples)
     if partners is not None:
         partners = jnp.asarray(partners, jnp.int32)
         if partners.shape != faces.shape:

@@ -24,9 +24,11 @@ from ._lighting import MODELS, shade_vertices
 from ._lights import as_light_list
 from ._rasterizer import Fragments, RasterSettings, plan_raster, rasterize
 from ._scene import Scene
+from ._sensor import blur, expose
 from ._shading import SHADINGS, VertexMap, shade_fragments
 
-__all__ = ["render", "rasterize_scene", "plan_scene"]
+__all__ = ["render", "rasterize_scene", "plan_scene", "lighting_options", "light_vertices",
+           "apply_vertex_map"]
 
 
 def plan_scene(scene: Scene, settings: RasterSettings | None = None) -> Scene:
@@ -43,30 +45,51 @@ def rasterize_scene(scene: Scene, *, compact: bool = True) -> Fragments:
     return frags.compact(0.0) if compact else frags
 
 
+def lighting_options(scene: Scene, model: str, saturate: bool, specular: bool,
+                     check_domain: bool) -> dict:
+    """The keyword arguments of :func:`shade_vertices` for ``scene``'s camera and states."""
+    return dict(model=model, global_ambient=scene.global_ambient, eye=scene.camera.eye,
+                view_direction=-scene.camera.rotation[2], saturate=saturate,
+                specular=specular, check_domain=check_domain,
+                normalize_normals=scene.normalize_normals, local_viewer=scene.local_viewer)
+
+
+def light_vertices(scene: Scene, lights, **options) -> Array:
+    """(V, 3) colours of the mesh vertices (``options``: :func:`lighting_options`)."""
+    mesh = scene.mesh
+    return shade_vertices(mesh.vertices, mesh.normals, mesh.material, lights, **options)
+
+
+def apply_vertex_map(scene: Scene, vmap: VertexMap, values: Array, background: Array
+                     ) -> Array:
+    """Image of per-vertex ``values`` (V, C, ...) through ``vmap`` (sub-pixels resolved),
+    plus ``background`` (C, ...) where nothing covers, then the optical blur: (H, W, C, ...)."""
+    flat = vmap.apply(values.reshape(values.shape[0], -1))
+    image = flat.reshape(flat.shape[:2] + values.shape[1:])
+    weight = vmap.background.reshape(vmap.background.shape + (1,) * (values.ndim - 1))
+    return blur(image + weight * background, scene.raster.psf_sigma_px)
+
+
 @eqx.filter_jit
 def _render(scene: Scene, lights, fragments: Fragments | None, model: str, shading: str,
             saturate: bool, specular: bool, check_domain: bool) -> Array:
+    options = lighting_options(scene, model, saturate, specular, check_domain)
     if isinstance(fragments, VertexMap):
-        mesh = scene.mesh
-        colours = shade_vertices(mesh.vertices, mesh.normals, mesh.material, lights,
-                                 model=model, global_ambient=scene.global_ambient,
-                                 eye=scene.camera.eye, saturate=saturate, specular=specular,
-                                 check_domain=check_domain)
-        bg = jnp.asarray(scene.background, colours.dtype)
-        return fragments.apply(colours) + fragments.background[..., None] * bg
+        colours = light_vertices(scene, lights, **options)
+        return apply_vertex_map(scene, fragments, colours,
+                                jnp.asarray(scene.background, colours.dtype))
     if fragments is None:
         fragments = rasterize(scene.mesh.vertices, scene.mesh.faces, scene.camera, scene.raster,
                               partners=scene.mesh.partners)
-    colours = shade_fragments(fragments, scene.mesh, lights, model=model, shading=shading,
-                              global_ambient=scene.global_ambient, eye=scene.camera.eye,
-                              saturate=saturate, specular=specular,
-                              check_domain=check_domain)
-    return blend(fragments, colours, scene.background)
+    colours = shade_fragments(fragments, scene.mesh, lights, shading=shading, **options)
+    return expose(blend(fragments, colours, scene.background), scene.raster.samples,
+                  scene.raster.psf_sigma_px)
 
 
 def render(scene: Scene, lights=None, *, model: str | None = None, shading: str | None = None,
            fragments: Fragments | VertexMap | None = None, saturate: bool | None = None,
-           specular: bool | None = None, check_domain: bool = True
+           specular: bool | None = None, check_domain: bool = True,
+           samples: int | None = None, psf_sigma_px: float | None = None
            ) -> Float[Array, "H W 3"]:
     """Render ``scene`` to an (H, W, 3) linear-radiance image (row 0 at the top).
 
@@ -79,6 +102,10 @@ def render(scene: Scene, lights=None, *, model: str | None = None, shading: str 
         fragments: precomputed :func:`rasterize_scene` output (geometry and camera fixed),
             or its :func:`vertex_map` (vertex shading only, fastest); ``None`` rasterizes
             inside the call (differentiable in vertex positions).
+        samples: N x N sub-pixel samples per pixel, default ``scene.raster.samples``;
+            ``psf_sigma_px``: Gaussian optical blur in pixels, default
+            ``scene.raster.psf_sigma_px`` (see :mod:`difflight._sensor`). Fragments passed
+            in must have been made with the same ``samples``.
 
     ``jit`` compiled; new light *values* reuse the compiled code.
     """
@@ -94,6 +121,22 @@ def render(scene: Scene, lights=None, *, model: str | None = None, shading: str 
     if isinstance(fragments, VertexMap) and shading != "vertex":
         raise ValueError("render: a VertexMap serves vertex shading only; pass the Fragments "
                          "for shading='pixel'")
+    if samples is not None or psf_sigma_px is not None:
+        raster = scene.raster
+        scene = dataclasses.replace(scene, raster=dataclasses.replace(
+            raster, samples=raster.samples if samples is None else int(samples),
+            psf_sigma_px=raster.psf_sigma_px if psf_sigma_px is None else float(psf_sigma_px)))
+    if fragments is not None:
+        n, cam = scene.raster.samples, scene.camera
+        if isinstance(fragments, VertexMap):
+            got = (fragments.samples,) + fragments.background.shape
+            want = (n, cam.height, cam.width)
+        else:
+            got, want = fragments.background.shape, (cam.height * n, cam.width * n)
+        if got != want:
+            raise ValueError(f"render: the fragments were made for {got} but the camera "
+                             f"({cam.width}x{cam.height}) with samples={n} needs {want}; "
+                             "rasterize the scene with its own settings")
     if fragments is None and scene.raster.max_faces_per_tile is None:
         if isinstance(scene.mesh.vertices, jax.core.Tracer):
             raise ValueError("render: call difflight.plan_scene(scene) outside jit/grad first "

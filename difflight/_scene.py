@@ -32,8 +32,10 @@ class Scene(eqx.Module):
 
     ``mesh`` is all the scene's meshes merged (per-vertex materials); ``lights`` a tuple of
     lights; ``global_ambient`` and ``background`` (3,) linear RGB; ``model``, ``shading``,
-    ``saturate``, ``specular`` and ``raster`` are the default render settings; ``source`` the
-    scene file it came from, if any.
+    ``saturate``, ``specular`` and ``raster`` are the default render settings;
+    ``normalize_normals`` and ``local_viewer`` the D3D9 render states of those names
+    (see :func:`~difflight.shade_vertices`; difflight's default normalises, D3D9's does not);
+    ``source`` the scene file it came from, if any.
     """
 
     camera: Camera
@@ -45,6 +47,8 @@ class Scene(eqx.Module):
     shading: str = eqx.field(static=True, default="vertex")
     saturate: bool = eqx.field(static=True, default=True)
     specular: bool = eqx.field(static=True, default=False)
+    normalize_normals: bool = eqx.field(static=True, default=True)
+    local_viewer: bool = eqx.field(static=True, default=True)
     raster: RasterSettings = eqx.field(static=True, default_factory=RasterSettings)
     source: str | None = eqx.field(static=True, default=None)
 
@@ -92,8 +96,11 @@ _REQUIRED_LIGHT = {"directional": ("direction",), "point": ("position",),
 _RENDER: dict[str, Kind] = {"model": MODELS, "shading": SHADINGS, "background": "vec3",
                             "saturate": "bool", "specular": "bool", "sigma": "number",
                             "gamma": "number", "eps": "number", "hard": "bool",
-                            "faces_per_pixel": "posint", "tile_size": "posint"}
-_RASTER_KEYS = ("sigma", "gamma", "eps", "hard", "faces_per_pixel", "tile_size")
+                            "faces_per_pixel": "posint", "tile_size": "posint",
+                            "samples": "posint", "psf_sigma_px": "number",
+                            "normalize_normals": "bool", "local_viewer": "bool"}
+_RASTER_KEYS = ("sigma", "gamma", "eps", "hard", "faces_per_pixel", "tile_size", "samples",
+                "psf_sigma_px")
 
 
 def _show(value: Any) -> str:

@@ -38,14 +38,11 @@ def interpolate(fragments: Fragments, faces: Array, attributes: Float[Array, "V 
     return jnp.einsum("hwkv,hwkvc->hwkc", fragments.bary, attributes[face_verts])
 
 
-def shade_fragments(fragments: Fragments, mesh: Mesh, lights, *, model: str = "d3d9",
-                    shading: Shading = "vertex", global_ambient=(0.0, 0.0, 0.0),
-                    eye=None, saturate: bool = True, specular: bool = False,
-                    check_domain: bool = True) -> Float[Array, "H W K 3"]:
+def shade_fragments(fragments: Fragments, mesh: Mesh, lights, *, shading: Shading = "vertex",
+                    **kw) -> Float[Array, "H W K 3"]:
     """Colour of every fragment slot, (H, W, K, 3) linear RGB (empty slots are arbitrary and
-    carry zero weight). ``check_domain``: see :func:`~difflight.shade_vertices`."""
-    kw = dict(model=model, global_ambient=global_ambient, eye=eye, saturate=saturate,
-              specular=specular, check_domain=check_domain)
+    carry zero weight). ``kw``: the keyword arguments of :func:`~difflight.shade_vertices`
+    (model, global_ambient, eye, saturate, specular, render states, ...)."""
     if shading == "vertex":
         colours = shade_vertices(mesh.vertices, mesh.normals, mesh.material, lights, **kw)
         return interpolate(fragments, mesh.faces, colours)
@@ -111,7 +108,9 @@ class VertexMap(eqx.Module):
     the fragments' SoftRas weights times barycentrics, with the up to ``3 K`` vertex references
     of a pixel merged into its U distinct vertices (adjacent faces share vertices, so U is
     about 2.5x smaller than 3 K). Exact, and the cheapest form of a render with fixed
-    geometry and camera (:func:`vertex_map`).
+    geometry and camera (:func:`vertex_map`). With ``samples`` = N > 1 each pixel's row
+    holds the references of its N x N sub-pixels, each weighted 1 / N^2 (the sensor's
+    average folded into the map).
 
     With ``transpose`` (:func:`vertex_map`'s default on accelerators) it also holds the
     same references grouped by vertex, in rows of ``L`` (``t_vertex`` (R,), ``t_pixel``
@@ -126,6 +125,7 @@ class VertexMap(eqx.Module):
     t_vertex: Int[Array, " R"] | None = None
     t_pixel: Int[Array, "R L"] | None = None
     t_coef: Float[Array, "R L"] | None = None
+    samples: int = eqx.field(static=True, default=1)
 
     def apply(self, colours: Float[Array, "V C"]) -> Float[Array, "H W C"]:
         """Map per-vertex values (any number of channels) to pixels (without background)."""
@@ -143,8 +143,11 @@ def _row_length(refs: int, vertices: int) -> int:
 
 
 def vertex_map(fragments: Fragments, faces: Int[Array, "F 3"], *,
-               transpose: bool | None = None) -> VertexMap:
+               transpose: bool | None = None, samples: int = 1) -> VertexMap:
     """Build the :class:`VertexMap` of fixed fragments (eager, numpy).
+
+    ``samples``: the ``RasterSettings.samples`` the fragments were made with; each N x N
+    block of sub-pixels becomes one pixel (their average).
 
     ``transpose``: also group the references by vertex, so that reverse-mode gradients with
     respect to the lights (``jax.grad`` of a loss of the image) gather per vertex row
@@ -155,11 +158,22 @@ def vertex_map(fragments: Fragments, faces: Int[Array, "F 3"], *,
     """
     if transpose is None:
         transpose = jax.default_backend() != "cpu"
-    h, w, k = fragments.pix_to_face.shape
-    face = np.asarray(fragments.pix_to_face).reshape(h * w, k)
+    n = int(samples)
+    hn, wn, k0 = fragments.pix_to_face.shape
+    if hn % n or wn % n:
+        raise ValueError(f"vertex_map: {wn}x{hn} sub-pixels do not split into {n}x{n} blocks")
+    h, w = hn // n, wn // n
+
+    def blocks(x):  # (H N, W N, K, ...) -> (H W, N N K, ...): a pixel's sub-pixel slots
+        x = np.asarray(x).reshape((h, n, w, n) + x.shape[2:])
+        x = np.moveaxis(x, 2, 1)  # (h, w, n, n, K, ...)
+        return x.reshape((h * w, n * n * k0) + x.shape[5:])
+
+    face = blocks(fragments.pix_to_face)
+    k = face.shape[1]
     verts = np.asarray(faces)[np.maximum(face, 0)].reshape(h * w, 3 * k)
-    coef = (np.asarray(fragments.weights)[..., None] * np.asarray(fragments.bary)).reshape(
-        h * w, 3 * k)
+    coef = (blocks(fragments.weights)[..., None] * blocks(fragments.bary)).reshape(
+        h * w, 3 * k) / (n * n)
     coef = np.where(np.repeat(face >= 0, 3, axis=1), coef, 0.0)
     order = np.argsort(verts, axis=1, kind="stable")
     verts = np.take_along_axis(verts, order, 1)
@@ -186,9 +200,10 @@ def vertex_map(fragments: Fragments, faces: Int[Array, "F 3"], *,
     extra = {}
     if transpose:
         extra = _transposed(r, ids[r, c], merged[r, c], h * w, dtype)
+    background = np.asarray(fragments.background).reshape(h, n, w, n).mean(axis=(1, 3))
     return VertexMap(vertex=jnp.asarray(out_ids.reshape(h, w, u)),
                      coef=jnp.asarray(out_coef.reshape(h, w, u), dtype),
-                     background=fragments.background, **extra)
+                     background=jnp.asarray(background, dtype), samples=n, **extra)
 
 
 def _transposed(pixel: np.ndarray, vert: np.ndarray, coef: np.ndarray, pixels: int,

@@ -70,7 +70,7 @@ RESULTS = os.path.join(HERE, "results")
 sys.path.insert(0, HERE)
 sys.path.insert(0, os.path.join(HERE, "..", "tests"))
 from bench_render import make_scene, spot_params, with_params  # noqa: E402
-from naive_raster import naive_render_colours  # noqa: E402
+from naive_raster import interior_edges, naive_render_colours  # noqa: E402
 
 SECTIONS = ("render", "fit", "first_fit", "scaling", "memory", "batch", "peers", "floor")
 FREE = "theta,phi,diffuse"
@@ -717,13 +717,16 @@ def section_batch(b: Bench, md: list[str]) -> dict:
     return out
 
 
-def dense_functions():
+def dense_functions(edges: dict):
+    """The dense peer's render and its gradient; ``edges["interior"]``: the scene's shared
+    edges (``naive_raster.interior_edges``, from concrete geometry), read when tracing."""
     def image(p, scene):
         mesh, cam, s = scene.mesh, scene.camera, scene.raster
         colours = dl.shade_vertices(mesh.vertices, mesh.normals, mesh.material,
                                     with_params(scene.lights[0], p))
         return naive_render_colours(mesh.vertices, mesh.faces, cam, colours, scene.background,
-                                    sigma=s.sigma, gamma=s.gamma, eps=s.eps)
+                                    sigma=s.sigma, gamma=s.gamma, eps=s.eps,
+                                    interior=edges["interior"])
 
     return image, jax.grad(lambda p, s: jnp.mean(image(p, s) ** 2))
 
@@ -748,7 +751,8 @@ def mitsuba_peer(res: int, quick: bool) -> dict:
 
 
 def section_peers(b: Bench, md: list[str]) -> dict:
-    dense_img, dense_bwd = dense_functions()
+    edges: dict = {}
+    dense_img, dense_bwd = dense_functions(edges)
     t = Table(md, "Peers: naive dense soft rasterizer (ms)",
               ["pixels", "faces", "dense fwd", "dense fwd+bwd", "dense / cached fwd",
                "dense / cached fwd+bwd", "dense / recompute fwd", "dense / recompute fwd+bwd"],
@@ -762,6 +766,7 @@ def section_peers(b: Bench, md: list[str]) -> dict:
             continue
         r = b.render(res, n)
         scene = b.case(res, n)["scene"]
+        edges["interior"] = interior_edges(scene.mesh.vertices, scene.mesh.faces, scene.camera)
         p0 = spot_params(scene.lights[0])
         row = {"res": res, "faces": faces}
         for name, f in (("dense_fwd", dense_img), ("dense_bwd", dense_bwd)):

@@ -1,0 +1,62 @@
+"""Sensor stage: what a camera does with the radiance that reaches a pixel.
+
+* ``samples`` (``RasterSettings.samples``): the rasterizer renders N x N stratified sub-pixel
+  positions per pixel (the centres of an N x N grid of cells, ``j + (s + 0.5) / N``), and
+  :func:`resolve` averages each N x N block: the pixel's area integral by the midpoint rule,
+  as a sensor pixel integrates over its area (antialiased edges).
+* ``psf_sigma_px`` (``RasterSettings.psf_sigma_px``): an optional Gaussian optical blur of that
+  standard deviation in output pixels, applied to the resolved linear image (:func:`blur`).
+  The kernel is truncated at 4 sigma and normalised; the image is extended by its edge values
+  beyond the border.
+
+Both are linear maps of the image, so they apply unchanged to tangents (the fitter's
+Jacobian) and to images with extra trailing axes.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+__all__ = ["resolve", "blur", "expose"]
+
+
+def resolve(image: Float[Array, "HN WN ..."], samples: int) -> Float[Array, "H W ..."]:
+    """Average each ``samples`` x ``samples`` block of sub-pixel values into one pixel."""
+    if samples == 1:
+        return image
+    hn, wn = image.shape[:2]
+    h, w = hn // samples, wn // samples
+    blocks = image.reshape((h, samples, w, samples) + image.shape[2:])
+    return blocks.mean(axis=(1, 3))
+
+
+def _kernel(sigma: float) -> list[float]:
+    radius = max(1, math.ceil(4.0 * sigma))
+    taps = [math.exp(-0.5 * (k / sigma) ** 2) for k in range(-radius, radius + 1)]
+    total = sum(taps)
+    return [t / total for t in taps]
+
+
+def blur(image: Float[Array, "H W ..."], sigma_px: float) -> Float[Array, "H W ..."]:
+    """Separable Gaussian blur of standard deviation ``sigma_px`` pixels (0: none)."""
+    if sigma_px == 0:
+        return image
+    taps = _kernel(float(sigma_px))
+    radius = len(taps) // 2
+    for axis in (0, 1):
+        pad = [(0, 0)] * image.ndim
+        pad[axis] = (radius, radius)
+        padded = jnp.pad(image, pad, mode="edge")
+        n = image.shape[axis]
+        image = sum(t * jnp.take(padded, jnp.arange(k, k + n), axis=axis)
+                    for k, t in enumerate(taps))
+    return image
+
+
+def expose(image: Float[Array, "HN WN ..."], samples: int, psf_sigma_px: float
+           ) -> Float[Array, "H W ..."]:
+    """Sub-pixel average, then optical blur: the rendered image as the sensor records it."""
+    return blur(resolve(image, samples), psf_sigma_px)
