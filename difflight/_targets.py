@@ -18,6 +18,7 @@ import numpy as np
 from ._io import read_image_with_info, srgb_to_linear
 from ._renderer import rasterize_scene
 from ._scene import Scene
+from ._sensor import resolve
 
 __all__ = ["Target", "prepare_targets"]
 
@@ -140,8 +141,8 @@ def prepare_targets(targets, scenes, mask="auto", levels=None) -> list[Target]:
                              f"scene's camera is {w}x{h}")
         if id(scene) not in rasterized:
             frags = scene_fragments(scene)
-            covered = np.asarray(frags.background) < 0.5
-            _check_front_facing(scene, frags, covered, source)
+            _check_front_facing(scene, frags, np.asarray(frags.background) < 0.5, source)
+            covered = np.asarray(resolve(frags.background, scene.raster.samples)) < 0.5
             rasterized[id(scene)] = frags, covered
         frags, covered = rasterized[id(scene)]
         clipped = np.zeros((h, w), bool)

@@ -30,7 +30,7 @@ import jax.numpy as jnp
 import difflight as dl
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "tests"))
-from naive_raster import naive_render_colours  # noqa: E402
+from naive_raster import interior_edges, naive_render_colours  # noqa: E402
 
 DENSE_MAX_ENTRIES = 1.5e8  # pixels x faces; 128x128 x 8192 faces is 1.3e8 (~6 GB peak)
 
@@ -94,13 +94,14 @@ def bench_case(res: int, subdiv: int, repeats: int, dense: bool) -> dict:
     if dense and entries <= DENSE_MAX_ENTRIES:
         mesh, cam = scene.mesh, scene.camera
         s = scene.raster
+        interior = interior_edges(mesh.vertices, mesh.faces, cam)
 
         def dense_image(p):
             colours = dl.shade_vertices(mesh.vertices, mesh.normals, mesh.material,
                                         with_params(light, p))
             return naive_render_colours(mesh.vertices, mesh.faces, cam, colours,
                                         scene.background, sigma=s.sigma, gamma=s.gamma,
-                                        eps=s.eps)
+                                        eps=s.eps, interior=interior)
 
         dense_fwd = jax.jit(dense_image)
         dense_bwd = jax.jit(jax.grad(lambda p: loss_of(dense_image(p))))

@@ -278,8 +278,8 @@ def test_fit_batch_censored_stage_matches_fit():
         assert float(b.lights[0].theta) == pytest.approx(float(one.lights[0].theta), abs=1e-4)
 
 
-@pytest.mark.parametrize("tobit", [False, True])
-def test_fast_jacobian_matches_jacfwd(tobit):
+@pytest.mark.parametrize("tobit, sensor", [(False, False), (True, False), (False, True)])
+def test_fast_jacobian_matches_jacfwd(tobit, sensor):
     """The fitter's one-pass Jacobian (tangents through the vertex lighting, one VertexMap
     gather) against jax.jacfwd of the residuals, with two targets, a background, specular
     light, an exposure gain and (tobit) censored rows."""
@@ -292,7 +292,8 @@ def test_fast_jacobian_matches_jacfwd(tobit):
     mat = dl.Material(diffuse=(0.7,) * 3, specular=(0.3,) * 3, power=12.0)
     scene = dataclasses.replace(scene, mesh=dataclasses.replace(scene.mesh, material=mat))
     other = dataclasses.replace(scene, camera=dl.Camera.look_at(
-        (0.4, -3, 0.3), (0, 0, 0), (0, 0, 1), 39.6, "x", 24, 24), raster=dl.RasterSettings())
+        (0.4, -3, 0.3), (0, 0, 0), (0, 0, 1), 39.6, "x", 24, 24), raster=dl.RasterSettings(
+        samples=2 if sensor else 1, psf_sigma_px=0.7 if sensor else 0.0))
     other = dl.plan_scene(other)
     imgs = [np.asarray(dl.render(s, TRUE)) for s in (scene, other)]
     _, problem_of, _, _, _ = _fit._setup(

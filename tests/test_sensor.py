@@ -1,0 +1,106 @@
+"""The sensor stage: N x N stratified sub-pixel samples and the Gaussian optical blur.
+
+Checked against the exact image of ``test_exact_shading`` (float64 ray casts of the D3D9
+formula), averaged over the same sub-pixel rays and blurred with scipy's Gaussian filter;
+the cached paths (fragments, VertexMap) against the direct render; and in the fitter."""
+
+import dataclasses
+import math
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.ndimage import gaussian_filter
+from test_exact_shading import GLOBAL, LIGHT, _d3d9, _float32, _room_case
+
+import difflight as dl
+
+
+def _exact_room(samples: int):
+    """Exact room image at N x N sub-pixels, averaged per pixel, float64."""
+    cam, mesh, (pos, axis, theta, phi), _, _, _ = _room_case()
+    sub = cam.subsampled(samples)
+    eye = np.asarray(sub.eye, np.float64)
+    h, w, f = sub.height, sub.width, float(sub.focal)
+    jj, ii = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5, indexing="xy")
+    d = np.stack([(jj - w / 2) / f, -(ii - h / 2) / f, -np.ones_like(jj)], -1) @ np.asarray(
+        sub.rotation, np.float64)
+    lo, hi = np.array([-2.0, -2.0, 0.0]), np.array([2.0, 2.0, 3.0])
+    t_axis = (np.where(d > 0, hi, lo) - eye) / d
+    k = np.argmin(t_axis, -1)
+    hit = eye + np.take_along_axis(t_axis, k[..., None], -1) * d
+    normals = -np.sign(np.take_along_axis(d, k[..., None], -1)) * np.eye(3)[k]
+    img = _d3d9(hit, normals, pos, axis, (theta, phi))
+    img = img.reshape(cam.height, samples, cam.width, samples, 3).mean(axis=(1, 3))
+    light = dl.SpotLight(pos, axis, **dict(LIGHT, theta=theta, phi=phi))
+    scene = dl.Scene(camera=cam, mesh=mesh, lights=(light,), global_ambient=jnp.full(3, GLOBAL),
+                     background=jnp.zeros(3))
+    return scene, img
+
+
+@pytest.mark.parametrize("samples, psf", [(3, 0.0), (2, 1.3)])
+def test_supersampled_render_matches_the_exact_average(samples, psf):
+    scene, exact = _exact_room(samples)
+    if psf:
+        exact = np.stack([gaussian_filter(exact[..., c], psf, mode="nearest", truncate=4.0)
+                          for c in range(3)], -1)
+    got = np.asarray(dl.render(_float32(scene), shading="pixel", samples=samples,
+                               psf_sigma_px=psf), np.float64)
+    assert got.shape == exact.shape == (scene.camera.height, scene.camera.width, 3)
+    lit = exact.max(-1) > 0.05
+    assert lit.sum() > 300
+    rel = (np.abs(got - exact) / np.maximum(exact, 1e-3)).max(-1)[lit]
+    assert np.percentile(rel, 99) <= 1e-4, np.percentile(rel, 99)
+    # And it is not the one-sample image: the cone's edge is antialiased.
+    one = np.asarray(dl.render(scene, shading="pixel"))
+    assert np.abs(one - got).max() > 0.02
+
+
+def test_cached_paths_match_the_direct_render():
+    scene, _ = _exact_room(1)
+    raster = dataclasses.replace(scene.raster, samples=2, psf_sigma_px=0.8)
+    scene = dl.plan_scene(dataclasses.replace(scene, raster=raster))
+    direct = dl.render(scene)
+    frags = dl.rasterize_scene(scene)
+    assert frags.background.shape == (2 * scene.camera.height, 2 * scene.camera.width)
+    np.testing.assert_allclose(dl.render(scene, fragments=frags), direct, atol=1e-12)
+    vmap = dl.vertex_map(frags, scene.mesh.faces, samples=2)
+    np.testing.assert_allclose(dl.render(scene, fragments=vmap), direct, atol=1e-12)
+    with pytest.raises(ValueError, match="samples=1"):
+        dl.render(scene, fragments=vmap, samples=1)
+
+
+def test_sensor_settings_are_checked():
+    with pytest.raises(ValueError, match="samples"):
+        dl.RasterSettings(samples=0)
+    with pytest.raises(ValueError, match="psf_sigma_px"):
+        dl.RasterSettings(psf_sigma_px=-1.0)
+
+
+def test_scene_file_sets_samples_and_blur(tmp_path):
+    text = open("data/demo_scene.toml").read().replace("width = 256", "width = 16").replace(
+        "height = 256", "height = 16").replace("subdivisions = 64", "subdivisions = 4")
+    path = tmp_path / "s.toml"
+    path.write_text(text.replace("[render]", "[render]\nsamples = 3\npsf_sigma_px = 0.5"))
+    scene = dl.load_scene(str(path))
+    assert (scene.raster.samples, scene.raster.psf_sigma_px) == (3, 0.5)
+    assert dl.render(scene).shape == (16, 16, 3)
+
+
+@pytest.mark.parametrize("shading", ["vertex", "pixel"])
+def test_fit_with_samples_and_blur(shading):
+    cam = dl.Camera.look_at((0, -3, 0), (0, 0, 0), (0, 0, 1), 39.6, "x", 32, 32)
+    wall = dl.quad((0, 0, 0), (0, -1, 0), (0, 0, 1), (3, 3), 16, dl.Material(diffuse=(0.7,) * 3))
+    truth = dl.SpotLight((0.0, -1.2, 0.0), (0.0, 1.0, 0.0), theta=math.radians(25),
+                         phi=math.radians(50), falloff=1.0, attenuation=(0.2, 0.0, 1.0))
+    guess = dl.SpotLight((0.0, -1.2, 0.0), (0.0, 1.0, 0.0), theta=math.radians(20),
+                         phi=math.radians(55), falloff=1.0, attenuation=(0.2, 0.0, 1.0))
+    scene = dl.plan_scene(dl.Scene(
+        camera=cam, mesh=wall, lights=(guess,), global_ambient=jnp.zeros(3),
+        background=jnp.zeros(3), shading=shading,
+        raster=dl.RasterSettings(samples=2, psf_sigma_px=0.8)))
+    target = np.asarray(dl.render(scene, truth))
+    result = dl.fit(target, scene, free="theta,phi")
+    assert result.status.value == "converged", result.message
+    assert float(result.lights[0].theta) == pytest.approx(float(truth.theta), abs=1e-3)
+    assert float(result.lights[0].phi) == pytest.approx(float(truth.phi), abs=1e-3)
