@@ -24,6 +24,7 @@ from ._rasterizer import rasterize as rasterize
 from ._renderer import plan_scene as plan_scene
 from ._renderer import rasterize_scene as rasterize_scene
 from ._renderer import render as render
+from ._renderer import with_sensor as with_sensor
 from ._scene import Scene as Scene
 from ._scene import SceneError as SceneError
 from ._scene import load_scene as load_scene

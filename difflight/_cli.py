@@ -24,13 +24,29 @@ class _Parser(argparse.ArgumentParser):
         self.exit(EXIT_BAD_INPUT, f"{self.prog}: error: {message}\n")
 
 
+def _scene_of(path, args):
+    """The scene file, with the command line's sensor settings over its [render] ones."""
+    from ._renderer import with_sensor
+    from ._scene import load_scene
+
+    return with_sensor(load_scene(path), args.samples, args.psf_sigma_px)
+
+
+def _sensor_arguments(p) -> None:
+    p.add_argument("--samples", type=int, default=None, metavar="N",
+                   help="N x N sub-pixel samples per pixel (default: the scene's [render] "
+                   "samples, else 1); use 2-4 for photos and antialiased renders")
+    p.add_argument("--psf-sigma-px", type=float, default=None, metavar="S",
+                   help="Gaussian optical blur in pixels (default: the scene's [render] "
+                   "psf_sigma_px, else 0)")
+
+
 def _render(args) -> int:
     from ._renderer import render
-    from ._scene import load_scene
 
     t0 = time.perf_counter()
     check_output_path(args.out, overwrite=args.force)  # fail before the work, not after
-    scene = load_scene(args.scene)
+    scene = _scene_of(args.scene, args)
     if not scene.lights:
         raise ValueError(f"{args.scene}: the scene has no [[lights]] to render with")
     image = render(scene, model=args.model, shading=args.shading)
@@ -72,7 +88,6 @@ def _json_bytes(doc: dict) -> bytes:
 
 def _fit(args) -> int:
     from ._params import parse_free
-    from ._scene import load_scene
 
     free = parse_free(args.free)
     say = (lambda *a: None) if args.quiet else (lambda *a: print(*a, file=sys.stderr))
@@ -86,7 +101,7 @@ def _fit(args) -> int:
         if out:
             check_output_path(out, overwrite=args.force)
     enable_compilation_cache()
-    scene = load_scene(args.scene)
+    scene = _scene_of(args.scene, args)
     doc, result = _fit_document(args.targets, scene, args, free, say)
     if args.out:
         write_bytes_atomically(args.out, _json_bytes(doc), overwrite=args.force)
@@ -102,7 +117,6 @@ def _fit(args) -> int:
 
 def _fit_batch(args, free, say) -> int:
     from ._batch import run_batch
-    from ._scene import load_scene
 
     if args.targets or args.scene or args.out or args.report:
         raise ValueError("--batch takes its targets and scenes from the list; give only "
@@ -112,7 +126,7 @@ def _fit_batch(args, free, say) -> int:
     enable_compilation_cache()
 
     def fit_one(target, scene_path):
-        doc, _ = _fit_document([target], load_scene(scene_path), args, free,
+        doc, _ = _fit_document([target], _scene_of(scene_path, args), args, free,
                                lambda *a: None)
         return doc
 
@@ -192,6 +206,7 @@ def _add_fit_arguments(f: argparse.ArgumentParser) -> None:
     f.add_argument("--max-steps", type=int, default=200)
     f.add_argument("--multistart", type=int, default=1)
     f.add_argument("--exposure", action="store_true", help="also fit an exposure gain")
+    _sensor_arguments(f)
     f.add_argument("--out", help="result JSON")
     f.add_argument("--report", help="report figure (PNG)")
     f.add_argument("--force", action="store_true",
@@ -225,6 +240,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="lighting model (default: the scene's [render] model)")
     r.add_argument("--shading", choices=SHADINGS, default=None,
                    help="vertex (Gouraud) or pixel (default: the scene's)")
+    _sensor_arguments(r)
     r.add_argument("--force", action="store_true", help="overwrite an existing output")
     r.add_argument("--quiet", action="store_true", help="print nothing on success")
     r.set_defaults(run=_render)

@@ -27,8 +27,8 @@ from ._scene import Scene
 from ._sensor import blur, expose
 from ._shading import SHADINGS, VertexMap, shade_fragments
 
-__all__ = ["render", "rasterize_scene", "plan_scene", "lighting_options", "light_vertices",
-           "apply_vertex_map"]
+__all__ = ["render", "rasterize_scene", "plan_scene", "with_sensor", "lighting_options",
+           "light_vertices", "apply_vertex_map"]
 
 
 def plan_scene(scene: Scene, settings: RasterSettings | None = None) -> Scene:
@@ -36,6 +36,22 @@ def plan_scene(scene: Scene, settings: RasterSettings | None = None) -> Scene:
     settings = scene.raster if settings is None else settings
     planned = plan_raster(scene.mesh.vertices, scene.mesh.faces, scene.camera, settings)
     return dataclasses.replace(scene, raster=planned)
+
+
+def with_sensor(scene: Scene, samples: int | None = None, psf_sigma_px: float | None = None,
+                *, plan: bool = True) -> Scene:
+    """``scene`` with other sensor settings (``None`` keeps one). A new ``samples`` resets
+    the bin capacities, which depend on it; ``plan`` sizes them again (eager)."""
+    raster = scene.raster
+    changes = {}
+    if samples is not None and int(samples) != raster.samples:
+        changes.update(samples=int(samples), max_faces_per_tile=None, max_tile_pairs=None)
+    if psf_sigma_px is not None and float(psf_sigma_px) != raster.psf_sigma_px:
+        changes.update(psf_sigma_px=float(psf_sigma_px))
+    if not changes:
+        return scene
+    scene = dataclasses.replace(scene, raster=dataclasses.replace(raster, **changes))
+    return plan_scene(scene) if plan and raster.max_faces_per_tile is not None else scene
 
 
 def rasterize_scene(scene: Scene, *, compact: bool = True) -> Fragments:
@@ -121,11 +137,7 @@ def render(scene: Scene, lights=None, *, model: str | None = None, shading: str 
     if isinstance(fragments, VertexMap) and shading != "vertex":
         raise ValueError("render: a VertexMap serves vertex shading only; pass the Fragments "
                          "for shading='pixel'")
-    if samples is not None or psf_sigma_px is not None:
-        raster = scene.raster
-        scene = dataclasses.replace(scene, raster=dataclasses.replace(
-            raster, samples=raster.samples if samples is None else int(samples),
-            psf_sigma_px=raster.psf_sigma_px if psf_sigma_px is None else float(psf_sigma_px)))
+    scene = with_sensor(scene, samples, psf_sigma_px, plan=False)
     if fragments is not None:
         n, cam = scene.raster.samples, scene.camera
         if isinstance(fragments, VertexMap):
