@@ -52,7 +52,27 @@ def edge_partners(verts: Array, faces: Array) -> Array:
     return partner.reshape(faces.shape)
 
 
-_edge_partners = jax.jit(edge_partners)
+def _edge_partners(verts, faces) -> Array:
+    """:func:`edge_partners` in numpy, for meshes as they are built (no compilation per
+    mesh size); the same rule, checked against it in the tests."""
+    v = np.asarray(verts, np.float64)
+    f = np.asarray(faces)
+    lo = v.min(0)
+    tol = 1e-5 * float(np.max(v.max(0) - lo)) + 1e-30
+    _, canon = np.unique(np.round((v - lo) / tol).astype(np.int64), axis=0,
+                         return_inverse=True)
+    a = canon.reshape(-1)[f]
+    b = np.roll(a, -1, axis=1)
+    lo_e, hi_e = np.minimum(a, b).reshape(-1), np.maximum(a, b).reshape(-1)
+    order = np.lexsort((hi_e, lo_e))
+    ls, hs = lo_e[order], hi_e[order]
+    same = (ls[1:] == ls[:-1]) & (hs[1:] == hs[:-1]) & (ls[1:] != hs[1:])
+    no = np.zeros(1, bool)
+    pair = np.flatnonzero(same & ~np.concatenate([no, same[:-1]]) & ~np.concatenate([same[1:], no]))
+    partner = np.full(lo_e.shape, -1, np.int32)
+    partner[order[pair]] = order[pair + 1]
+    partner[order[pair + 1]] = order[pair]
+    return jnp.asarray(partner.reshape(f.shape))
 
 
 class Mesh(eqx.Module):

@@ -248,3 +248,20 @@ def test_load_mesh_errors(tmp_path):
     points.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\n")
     with pytest.raises(ValueError, match="no faces"):
         dl.load_mesh(points)
+
+
+def test_edge_partners_numpy_and_jax_agree_and_pair_up():
+    """Mesh.partners (numpy, at build time) equals the rasterizer's in-jit edge_partners,
+    pairs are symmetric, and the counts are those of the shapes: a closed box has no open
+    edge, a quad's border edges are open."""
+    import jax
+
+    for mesh, open_edges in ((dl.box((0, 0, 0), (1, 2, 3), 3), 0),
+                             (dl.quad((0, 0, 0), (0, -1, 0), (0, 0, 1), (3, 3), 5), 4 * 5)):
+        p = np.asarray(mesh.partners)
+        np.testing.assert_array_equal(p, np.asarray(jax.jit(dl.edge_partners)(
+            mesh.vertices, mesh.faces)))
+        flat = p.reshape(-1)
+        paired = np.flatnonzero(flat >= 0)
+        np.testing.assert_array_equal(flat[flat[paired]], paired)  # symmetric
+        assert np.sum(flat < 0) == open_edges
