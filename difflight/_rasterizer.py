@@ -194,9 +194,10 @@ def pixel_face_geometry(p: Array, tri: Array, tri_depth: Array, ndc_scale: float
 def _face_table(tri: Array, tri_depth: Array, boundary: Array) -> Array:
     """Per-face constants of the candidate test, (F, 30): for the barycentrics the three edge
     functions ``b_i(p) = A_i x + B_i y + C_i`` (divided by the signed area), the inverse vertex
-    depths, per edge its start, direction and inverse squared length, and per edge 1 for a
-    boundary edge, 0 for an interior one. Computed once per face, so the per-(pixel, face)
-    test needs multiply-adds and one division."""
+    depths, per edge (canonically directed) its start, direction and inverse squared length,
+    and per edge 0 for a boundary edge, +1 or -1 for an interior one (the side of the edge's
+    line the face lies on). Computed once per face, so the per-(pixel, face) test needs
+    multiply-adds and one division."""
     v0, v1, v2 = tri[:, 0], tri[:, 1], tri[:, 2]
     area = _cross2(v1 - v0, v2 - v0)
     inv_area = 1.0 / jnp.where(jnp.abs(area) > 1e-12, area, 1.0)
@@ -205,16 +206,23 @@ def _face_table(tri: Array, tri_depth: Array, boundary: Array) -> Array:
         rows += [(a[:, 1] - b[:, 1]) * inv_area, (b[:, 0] - a[:, 0]) * inv_area,
                  (a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]) * inv_area]
     rows += [1.0 / tri_depth[:, 0], 1.0 / tri_depth[:, 1], 1.0 / tri_depth[:, 2]]
-    for a, b in ((v0, v1), (v1, v2), (v2, v0)):
+    sides = []
+    for a, b, c in ((v0, v1, v2), (v1, v2, v0), (v2, v0, v1)):
+        # Each edge in a canonical direction (lexicographic by screen position), so that the
+        # two faces of a shared edge compute its line function from the same numbers and
+        # round it the same way: a pixel on the edge then belongs to exactly one of them.
+        swap = (a[:, 0] > b[:, 0]) | ((a[:, 0] == b[:, 0]) & (a[:, 1] > b[:, 1]))
+        a, b = jnp.where(swap[:, None], b, a), jnp.where(swap[:, None], a, b)
         ab = b - a
         rows += [a[:, 0], a[:, 1], ab[:, 0], ab[:, 1],
                  1.0 / jnp.maximum(jnp.sum(ab * ab, -1), 1e-30)]
-    rows += [boundary[:, e].astype(tri.dtype) for e in range(3)]
+        sides.append(jnp.where(_cross2(ab, c - a) > 0, 1.0, -1.0))  # the face's own side
+    rows += [jnp.where(boundary[:, e], 0.0, sides[e]).astype(tri.dtype) for e in range(3)]
     degenerate = jnp.abs(area) <= 1e-12
     table = jnp.stack(rows, -1)
     # A degenerate face is never inside (b_0 = -1 everywhere) and far from every pixel.
     return jnp.where(degenerate[:, None], jnp.asarray(
-        [0.0, 0.0, -1.0] + [0.0] * 9 + [1e15, 1e15, 0.0, 0.0, 1.0] * 3 + [1.0] * 3,
+        [0.0, 0.0, -1.0] + [0.0] * 9 + [1e15, 1e15, 0.0, 0.0, 1.0] * 3 + [0.0] * 3,
         tri.dtype), table)
 
 
@@ -230,18 +238,23 @@ def _candidate_test(p: Array, t: Array, ndc_scale: float, max_d2: float):
     c = [jnp.clip(bi, 0.0, 1.0) for bi in b]
     s = jnp.maximum(c[0] + c[1] + c[2], 1e-12)
     inv_depth = (c[0] * t[..., 9] + c[1] * t[..., 10] + c[2] * t[..., 11]) / s
-    d2, own_side = None, None
+    d2, own_side, inside_boundary = None, None, None
     for e in range(3):
         ax, ay, abx, aby, inv_len2 = (t[..., 12 + 5 * e + k] for k in range(5))
         px, py = x - ax, y - ay
         u = jnp.clip((px * abx + py * aby) * inv_len2, 0.0, 1.0)
         dx, dy = px - u * abx, py - u * aby
-        on_boundary = t[..., 27 + e] > 0
-        de = jnp.where(on_boundary, dx * dx + dy * dy, _FAR)
+        kind = t[..., 27 + e]  # 0: boundary; +-1: interior, the face's side of the line
+        de = jnp.where(kind == 0, dx * dx + dy * dy, _FAR)
         d2 = de if d2 is None else jnp.minimum(d2, de)
-        side = on_boundary | (b[(e + 2) % 3] >= 0)  # segment e is opposite vertex e + 2
+        line = abx * py - aby * px  # the same numbers for both faces of a shared edge
+        side = (kind == 0) | jnp.where(kind > 0, line >= 0, line < 0)  # ties: the + face
         own_side = side if own_side is None else own_side & side
-    covered = own_side & (inside | (d2 * ndc_scale**2 < max_d2))
+        within = (kind != 0) | (b[(e + 2) % 3] >= 0)  # edge e is opposite vertex e + 2
+        inside_boundary = within if inside_boundary is None else inside_boundary & within
+    # Inside means inside the boundary edges: across an interior edge the line decides (a
+    # pixel on a shared edge may round to outside both faces' barycentric test).
+    covered = own_side & (inside_boundary | (d2 * ndc_scale**2 < max_d2))
     return inv_depth, covered, inside
 
 
@@ -422,15 +435,13 @@ def _rasterize(verts, faces, camera: Camera, settings: RasterSettings, partners=
     cand_ok = cand_ok.reshape(ny, nx, 1, 1, C)
     pix = _pixel_centres(camera, settings, dtype)  # (ny, nx, T, T, 2)
     safe_cand = jnp.maximum(cand, 0)
-    if settings.hard:  # the inside test alone partitions the surface
-        boundary = jnp.ones(faces.shape, bool)
-    else:
-        partners = edge_partners(verts, faces) if partners is None else partners
-        boundary = edge_boundary(tri_ng, alive, partners)
+    partners = edge_partners(verts, faces) if partners is None else partners
+    boundary = edge_boundary(tri_ng, alive, partners)
     table = _face_table(tri_ng, depth_ng, boundary)[safe_cand]  # (ny, nx, 1, 1, C, 30)
-    inv_depth, covered, inside_c = _candidate_test(pix[..., None, :], table, ndc_scale,
-                                                   _CUTOFF * settings.sigma)
-    ok = cand_ok & (inside_c if settings.hard else covered)
+    # Hard mode: radius 0, so a face covers the pixels inside it, shared edges split exactly.
+    inv_depth, covered, _ = _candidate_test(pix[..., None, :], table, ndc_scale,
+                                            0.0 if settings.hard else _CUTOFF * settings.sigma)
+    ok = cand_ok & covered
     ok = ok & (inv_depth < 1.0 / camera.near) & (inv_depth > 1.0 / camera.far)
     # Nearest first: the largest inverse depth (monotone in depth, no division per pair).
     k_eff = min(K, C)

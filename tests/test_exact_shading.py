@@ -107,3 +107,24 @@ def test_default_pixel_render_is_exact(case):
     assert lit.sum() > 300 and penumbra.sum() > 40
     rel = (np.abs(image - exact) / np.maximum(exact, 1e-3)).max(-1)[lit]
     assert np.percentile(rel, 99) <= 1e-4, (np.percentile(rel, 99), rel.max())
+
+
+def test_float32_grid_wall_has_no_holes():
+    """A frontal grid wall puts pixel centres exactly on the faces' shared diagonals; in
+    float32 both faces' barycentric tests can round such a pixel to outside. The shared edge's
+    line, computed from the same numbers for both faces, gives it to exactly one face."""
+    jax.config.update("jax_enable_x64", True)
+    cam = dl.Camera.look_at((0, -3, 0), (0, 0, 0), (0, 0, 1), 39.6, "x", 64, 64)
+    wall = dl.quad((0, 0, 0), (0, -1, 0), (0, 0, 1), (3, 3), 16, dl.Material(diffuse=(0.7,) * 3))
+    light = dl.SpotLight((0, -1.2, 0), (0, 1, 0), theta=0.4, phi=0.9)
+    scene = dl.Scene(camera=cam, mesh=wall, lights=(light,), global_ambient=jnp.zeros(3),
+                     background=jnp.zeros(3))
+    low = _float32(scene)
+    for hard in (False, True):
+        raster = dl.RasterSettings(hard=hard)
+        a = dl.render(dl.Scene(**{**vars(scene), "raster": raster}))
+        b = dl.render(dl.Scene(**{**vars(low), "raster": raster}))
+        frags = dl.rasterize(low.mesh.vertices, low.mesh.faces, low.camera, raster,
+                             partners=low.mesh.partners)
+        assert float(frags.background.max()) < 1e-6  # the wall fills the view: no holes
+        np.testing.assert_allclose(np.asarray(b, np.float64), a, atol=1e-5)
