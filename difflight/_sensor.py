@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 
+import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
@@ -51,7 +52,7 @@ def blur(image: Float[Array, "H W ..."], sigma_px: float) -> Float[Array, "H W .
         pad[axis] = (radius, radius)
         padded = jnp.pad(image, pad, mode="edge")
         n = image.shape[axis]
-        image = sum(t * jnp.take(padded, jnp.arange(k, k + n), axis=axis)
+        image = sum(t * jax.lax.slice_in_dim(padded, k, k + n, axis=axis)
                     for k, t in enumerate(taps))
     return image
 

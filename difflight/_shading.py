@@ -31,10 +31,20 @@ Shading = Literal["vertex", "pixel"]
 SHADINGS: tuple[str, ...] = ("vertex", "pixel")
 
 
+def slot_faces(pix_to_face: Int[Array, "H W K"], num_faces: int) -> Int[Array, "H W K"]:
+    """Face index of every slot, with the empty slots (-1, zero weight and barycentrics)
+    spread over all faces instead of all pointing at face 0: the reverse-mode scatter of a
+    gather through them then adds its zeros to many vertices, not thousands of atomic adds
+    into face 0's three (GPU contention; most slots are empty)."""
+    spread = (jnp.arange(pix_to_face.size, dtype=pix_to_face.dtype) % num_faces).reshape(
+        pix_to_face.shape)
+    return jnp.where(pix_to_face >= 0, pix_to_face, spread)
+
+
 def interpolate(fragments: Fragments, faces: Array, attributes: Float[Array, "V C"]
                 ) -> Float[Array, "H W K C"]:
     """Barycentric interpolation of per-vertex ``attributes`` at every fragment slot."""
-    face_verts = faces[jnp.maximum(fragments.pix_to_face, 0)]  # (H, W, K, 3)
+    face_verts = faces[slot_faces(fragments.pix_to_face, faces.shape[0])]  # (H, W, K, 3)
     return jnp.einsum("hwkv,hwkvc->hwkc", fragments.bary, attributes[face_verts])
 
 
@@ -50,7 +60,7 @@ def shade_fragments(fragments: Fragments, mesh: Mesh, lights, *, shading: Shadin
         pos = interpolate(fragments, mesh.faces, mesh.vertices)
         nrm = interpolate(fragments, mesh.faces, mesh.normals)
         lead = pos.shape[:-1]
-        first = mesh.faces[jnp.maximum(fragments.pix_to_face, 0), 0].reshape(-1)
+        first = mesh.faces[slot_faces(fragments.pix_to_face, mesh.num_faces), 0].reshape(-1)
         mat = jax.tree_util.tree_map(lambda x: x[first], mesh.material)
         mat = Material(diffuse=mat.diffuse, ambient=mat.ambient, emissive=mat.emissive,
                        specular=mat.specular, power=mat.power)
