@@ -197,6 +197,26 @@ def main(argv=None) -> int:
     report["speed"] = speed
     report["first_fit"] = cold_warm_first_fit(res)
 
+    # -- E: pixel integration ---------------------------------------------------------------
+    # Targets integrated over the pixel as a camera does (4 x 4 sub-pixels, optionally a
+    # 0.8-pixel Gaussian blur), noise-free, oblique wall; fitted with and without the same
+    # sensor settings.
+    print("E: pixel integration", flush=True)
+    sensor_rows = []
+    res_e = res // 2
+    base = wall_scene(res_e, subdiv, 60.0)
+    for t_samples, t_psf in ((4, 0.0), (4, 0.8)):
+        target = np.asarray(dl.render(dl.with_sensor(base, t_samples, t_psf)))
+        for f_samples, f_psf in ((1, 0.0), (4, 0.0), (4, t_psf)) if t_psf else ((1, 0.0),
+                                                                                (4, 0.0)):
+            scene = dl.with_sensor(base, f_samples, f_psf)
+            r = dl.fit(target, scene, lights=[spot(GUESS)], **kw)
+            e = errors(r)
+            e.update(target_samples=t_samples, target_psf=t_psf, fit_samples=f_samples,
+                     fit_psf=f_psf)
+            sensor_rows.append(e)
+    report["pixel_integration"] = sensor_rows
+
     # -- write ------------------------------------------------------------------------------
     os.makedirs(args.out_dir, exist_ok=True)
     cmd = "python experiments/fit_accuracy.py" + (" --quick" if args.quick else "")
@@ -245,6 +265,18 @@ def main(argv=None) -> int:
               f"cold cache {ff['cold']['process_wall_s']:.1f} s wall "
               f"(compile {ff['cold']['compile']:.2f} s), warm cache "
               f"{ff['warm']['process_wall_s']:.1f} s wall (compile {ff['warm']['compile']:.2f} s)."]
+    lines += ["", f"## Pixel integration ({res_e}x{res_e}, oblique 60 deg, noise-free)", "",
+              "Targets rendered with `samples` 4 (and a `psf_sigma_px` blur), fitted with and "
+              "without the same settings.", "",
+              "| target samples | target psf | fit samples | fit psf | status | it "
+              "| theta err (deg) | phi err (deg) | falloff rel err | a0/a2 rel err "
+              "| a1/a2 rel err |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for e in sensor_rows:
+        lines.append(f"| {e['target_samples']} | {e['target_psf']:g} | {e['fit_samples']} | "
+                     f"{e['fit_psf']:g} | {e['status']} | {e['iterations']} | "
+                     f"{fmt_err(e['theta_err_deg'])} | {fmt_err(e['phi_err_deg'])} | "
+                     f"{fmt_err(e['falloff_rel_err'], 5)} | {fmt_err(e['a0_a2_rel_err'], 5)} | "
+                     f"{fmt_err(e['a1_a2_rel_err'], 5)} |")
     text = "\n".join(lines) + "\n"
     with open(os.path.join(args.out_dir, "fit_accuracy.md"), "w") as f:
         f.write(text)
