@@ -10,9 +10,16 @@ Pipeline (all ``jit``-compiled, static shapes):
    ``Fragments.overflow`` (never dropped silently). Cost: O(F + pairs log pairs).
 3. For every pixel, among its tile's candidates keep the ``faces_per_pixel`` nearest (in depth)
    faces whose coverage is not negligible. Cost: O(pixels x max_faces_per_tile).
+   Faces of one surface do not blend across the edges they share (:func:`edge_boundary`):
+   a shared edge is a hard cut, one line that both faces evaluate from the same numbers, so
+   each pixel near it belongs to exactly one of them and is shaded exactly. Soft coverage
+   comes from the *boundary* edges alone (open edges, silhouettes, edges next to culled
+   faces), where geometry gradients matter. Plain SoftRas blends neighbouring faces along
+   every interior edge with barycentrics clipped to each face, which was up to 20% off the
+   exact shading along a sharp cone edge.
 4. For the kept faces recompute, differentiably in the vertex positions: perspective-correct
-   barycentrics, signed squared distance to the triangle in NDC units and depth; then the
-   SoftRas aggregation weights (reference section 5; Liu et al. 2019):
+   barycentrics, signed squared distance to the face's boundary edges in NDC units and depth;
+   then the SoftRas aggregation weights (reference section 5; Liu et al. 2019):
    ``D_j = sigmoid(delta_j d_j^2 / sigma)``,
    ``w_j = D_j exp(z_j / gamma) / (sum_k D_k exp(z_k / gamma) + exp(eps / gamma))`` with
    ``z = (far - depth) / (far - near)``, and the background weight from ``eps``.
@@ -106,8 +113,10 @@ class Fragments(eqx.Module):
     perspective-correct barycentrics (clipped to the triangle for pixels outside it);
     ``weights`` (H, W, K) SoftRas aggregation weights (0 for empty slots); ``background``
     (H, W) the background's weight (``weights.sum(-1) + background == 1``); ``zbuf`` (H, W, K)
-    view depth; ``dists`` (H, W, K) signed squared distance to the face in NDC units (> 0
-    inside); ``overflow`` () number of (tile, face) pairs dropped by the bin capacity.
+    view depth; ``dists`` (H, W, K) signed squared distance to the face's boundary edges in
+    NDC units (> 0 inside; ``_FAR`` scaled for a face with no boundary edge); ``overflow`` ()
+    number of (tile, face) pairs dropped by the bin capacity. With ``RasterSettings.samples``
+    N > 1, H and W count sub-pixels (N times the camera's).
     """
 
     pix_to_face: Int[Array, "H W K"]

@@ -182,6 +182,12 @@ CASES = [
      "--force"),
     ("batch list missing", lambda d: ["--batch", "none.txt", "--out-dir", "."], 2,
      "batch list not found"),
+    ("sub-pixel samples below 1", lambda d: ["t.png", "--scene", "s.toml", "--samples", "0"],
+     2, "samples must be an integer in [1, 16]"),
+    ("negative optical blur", lambda d: ["t.png", "--scene", "s.toml", "--psf-sigma-px",
+                                         "-1"], 2, "psf_sigma_px must be in [0, 64]"),
+    ("samples in the scene file out of range", lambda d: ["t.png", "--scene", _scene(
+        d, "ss.toml", "[render]", "[render]\nsamples = 40")], 2, "samples must be"),
 ]
 
 
