@@ -70,15 +70,16 @@ def _wall_case():
     return cam, mesh, (pos, axis, LIGHT["theta"], LIGHT["phi"]), hit, normals, full
 
 
-def _room_case():
+def _room_case(samples: int = 1):
     """Inside a 4 x 4 x 3 box room (8 x 8 cells a side), a spot aimed into a corner so that
-    the cone's edge crosses the creases between walls, floor and ceiling."""
+    the cone's edge crosses the creases between walls, floor and ceiling. The rays, hits and
+    normals are those of ``samples`` x ``samples`` sub-pixels per pixel."""
     lo, hi = np.array([-2.0, -2.0, 0.0]), np.array([2.0, 2.0, 3.0])
     cam = dl.Camera.look_at((-1.2, -1.5, 1.4), (2.0, 2.0, 2.0), (0, 0, 1), 60.0, "x", 80, 64)
     mesh = dl.box(tuple((lo + hi) / 2), tuple(hi - lo), 8,
                   dl.Material(diffuse=tuple(DIFFUSE), ambient=tuple(AMBIENT)), inward=True)
     pos, axis = (0.6, 0.8, 1.5), (1.0, 1.0, 0.35)
-    eye, d = _rays(cam)
+    eye, d = _rays(cam.subsampled(samples))
     bound = np.where(d > 0, hi, lo)
     t_axis = (bound - eye) / d
     k = np.argmin(t_axis, -1)

@@ -18,18 +18,7 @@ import difflight as dl
 
 def _exact_room(samples: int):
     """Exact room image at N x N sub-pixels, averaged per pixel, float64."""
-    cam, mesh, (pos, axis, theta, phi), _, _, _ = _room_case()
-    sub = cam.subsampled(samples)
-    eye = np.asarray(sub.eye, np.float64)
-    h, w, f = sub.height, sub.width, float(sub.focal)
-    jj, ii = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5, indexing="xy")
-    d = np.stack([(jj - w / 2) / f, -(ii - h / 2) / f, -np.ones_like(jj)], -1) @ np.asarray(
-        sub.rotation, np.float64)
-    lo, hi = np.array([-2.0, -2.0, 0.0]), np.array([2.0, 2.0, 3.0])
-    t_axis = (np.where(d > 0, hi, lo) - eye) / d
-    k = np.argmin(t_axis, -1)
-    hit = eye + np.take_along_axis(t_axis, k[..., None], -1) * d
-    normals = -np.sign(np.take_along_axis(d, k[..., None], -1)) * np.eye(3)[k]
+    cam, mesh, (pos, axis, theta, phi), hit, normals, _ = _room_case(samples)
     img = _d3d9(hit, normals, pos, axis, (theta, phi))
     img = img.reshape(cam.height, samples, cam.width, samples, 3).mean(axis=(1, 3))
     light = dl.SpotLight(pos, axis, **dict(LIGHT, theta=theta, phi=phi))
