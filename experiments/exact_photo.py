@@ -109,7 +109,7 @@ def exact_image(camera: dl.Camera, samples: int) -> np.ndarray:
     return np.repeat(value[..., None], 3, -1)
 
 
-def run(quick: bool, out_dir: str) -> dict:
+def run(quick: bool, out_dir: str, draws: int) -> dict:
     res, subdiv = (64, 16) if quick else (192, 32)
     rows = []
     rng = np.random.default_rng(11)
@@ -120,14 +120,17 @@ def run(quick: bool, out_dir: str) -> dict:
             with open(scenes[name], "w") as f:
                 f.write(scene_text(res, subdiv, guess))
         camera = dl.load_scene(scenes["near"]).camera
-        for target_kind, target_samples in (("centre", 1), ("4x4", 4)):
+        for target_kind, target_samples, draw in [(k, n, i) for k, n in (("centre", 1),
+                                                                          ("4x4", 4))
+                                                  for i in range(draws)]:
             clean = exact_image(camera, target_samples)
             assert 0.3 < clean.max() < 1.0  # the light's own scale: no exposure to fit
             image = photo(clean, rng)
             target = os.path.join(tmp, f"{target_kind}.png")
             write_image(target, image, overwrite=True)
-            for guess, fit_samples in ((("near", 1),) if quick else
-                                       (("near", 1), ("near", 4), ("rough", 1), ("rough", 4))):
+            configs = (("near", 1), ("near", 4)) if draw else (("near", 1), ("near", 4),
+                                                                ("rough", 1), ("rough", 4))
+            for guess, fit_samples in configs[:1] if quick else configs:
                 out = os.path.join(tmp, f"{target_kind}-{guess}-{fit_samples}.json")
                 cmd = [sys.executable, "-m", "difflight._cli", "fit", target, "--scene",
                        scenes[guess], "--shading", "pixel", "--free",
@@ -137,7 +140,8 @@ def run(quick: bool, out_dir: str) -> dict:
                 proc = subprocess.run(cmd, capture_output=True, text=True)
                 wall = time.perf_counter() - t0
                 doc = json.load(open(out)) if os.path.exists(out) else {}
-                rows.append({"target": target_kind, "guess": guess, "fit_samples": fit_samples,
+                rows.append({"target": target_kind, "draw": draw, "guess": guess,
+                             "fit_samples": fit_samples,
                              "exit": proc.returncode, "wall_s": wall, "doc": doc,
                              "stderr": proc.stderr.strip()[-300:]})
     return {"res": res, "subdivisions": subdiv, "rows": rows}
@@ -146,10 +150,11 @@ def run(quick: bool, out_dir: str) -> dict:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--draws", type=int, default=8, help="noise draws per target")
     ap.add_argument("--out-dir", default=os.path.join(os.path.dirname(__file__), "results"))
     args = ap.parse_args(argv)
     t0 = time.perf_counter()
-    out = run(args.quick, args.out_dir)
+    out = run(args.quick, args.out_dir, 1 if args.quick else args.draws)
     lines = [f"# exact_photo ({machine()})", "",
              f"Command: `python experiments/exact_photo.py{' --quick' if args.quick else ''}` "
              f"({time.perf_counter() - t0:.0f} s). {__doc__.split(chr(10) + chr(10))[1]}",
@@ -159,6 +164,8 @@ def main(argv=None) -> int:
              "| a1 | a2 | max att. rel. err | a sd (reported) | wall (s) |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in out["rows"]:
+        if r["draw"]:
+            continue
         doc = r["doc"]
         if not doc:
             lines.append(f"| {r['target']} | {r['guess']} | {r['fit_samples']} | {r['exit']} | "
@@ -175,7 +182,32 @@ def main(argv=None) -> int:
             f"{doc['iterations']} | {light['theta_deg']:.2f} | {light['phi_deg']:.2f} | "
             f"{light['falloff']:.3f} | {att[0]:.4f} | {att[1]:.4f} | {att[2]:.4f} | "
             f"{100 * err.max():.2f}% | {', '.join(f'{v:.4f}' for v in sd)} | {r['wall_s']:.1f} |")
-    lines += ["", f"Truth: {TRUTH}. First guesses: {GUESSES}."]
+    lines += ["", f"Truth: {TRUTH}. First guesses: {GUESSES}.", "",
+              f"## Over {max(r['draw'] for r in out['rows']) + 1} noise draws (guess `near`)",
+              "", "Per target and fit setting: the largest relative error of the three "
+              "attenuation terms in each draw (median and worst over the draws), how many "
+              "draws have all three within 2%, and how many have all three within 2 reported "
+              "sd.", "",
+              "| target | fit --samples | fits | median max error | worst max error | all within "
+              "2% | all within 2 sd |", "|---|---|---|---|---|---|---|"]
+    for target in ("centre", "4x4"):
+        for n in (1, 4):
+            sel = [r for r in out["rows"] if r["target"] == target and r["fit_samples"] == n
+                   and r["guess"] == "near" and r["doc"]]
+            if not sel:
+                continue
+            errs, within_sd = [], 0
+            for r in sel:
+                att = np.asarray(r["doc"]["lights"][0]["attenuation"])
+                sd = np.asarray([np.inf if v is None else v
+                                 for v in r["doc"]["std"][0]["attenuation"]])
+                diff = np.abs(att - np.asarray(TRUTH["attenuation"]))
+                errs.append(float(np.max(diff / np.asarray(TRUTH["attenuation"]))))
+                within_sd += bool(np.all(diff <= 2 * sd))
+            errs = np.asarray(errs)
+            lines.append(f"| {target} | {n} | {len(sel)} | {100 * np.median(errs):.2f}% | "
+                         f"{100 * errs.max():.2f}% | {int(np.sum(errs <= 0.02))}/{len(sel)} | "
+                         f"{within_sd}/{len(sel)} |")
     text = "\n".join(lines) + "\n"
     print(text)
     if not args.quick:

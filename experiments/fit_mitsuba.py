@@ -29,15 +29,15 @@ DATA = os.path.join(HERE, "..", "data", "mitsuba")
 NAMES = ("spot_wall", "spot_wall_floor", "spot_oblique")
 
 
-def fit_target(name: str, model: str, free: str) -> dict:
+def fit_target(name: str, model: str, free: str, samples: int = 1) -> dict:
     meta = json.load(open(os.path.join(DATA, f"{name}.json")))
-    scene = dl.load_scene(os.path.join(DATA, f"{name}.toml"))
+    scene = dl.with_sensor(dl.load_scene(os.path.join(DATA, f"{name}.toml")), samples)
     res = dl.fit(os.path.join(DATA, f"{name}.exr"), scene, model=model, free=free,
                  max_steps=300)
     (lt,) = res.lights
     a = np.asarray(lt.attenuation, np.float64)
     eq = meta["d3d9_equivalent"]
-    return {"target": name, "model": model, "status": res.status.value,
+    return {"target": name, "model": model, "samples": samples, "status": res.status.value,
             "iterations": res.iterations, "theta_deg": float(np.degrees(lt.theta)),
             "phi_deg": float(np.degrees(lt.phi)), "falloff": float(lt.falloff),
             "expected_theta": eq["theta_deg"], "expected_phi": eq["phi_deg"],
@@ -56,6 +56,8 @@ def main(argv=None) -> int:
     models = ("d3d9",) if args.quick else dl.MODELS
     free = "theta,phi,falloff,attenuation"
     rows = [fit_target(n, m, free) for n in names for m in models]
+    # Mitsuba's box pixel filter integrates over the pixel: the same, with 4 x 4 sub-pixels.
+    rows += [fit_target(n, "d3d9", free, samples=4) for n in ([] if args.quick else names)]
     cmd = "python experiments/fit_mitsuba.py" + (" --quick" if args.quick else "")
     lines = ["# Fitting Mitsuba 3 renders", "",
              f"Command: `{cmd}`. Targets: `data/mitsuba/*.exr` (Mitsuba 3 `scalar_rgb`, path "
@@ -63,12 +65,13 @@ def main(argv=None) -> int:
              "geometry, pixel shading, rough first guess); free: " + free + ". Expected "
              "theta/phi are 2 beam_width / 2 cutoff_angle; the expected falloff is the "
              "least-squares D3D9 match of Mitsuba's linear-in-angle ramp.", "",
-             "| target | model | status | it | theta (expected) | phi (expected) | falloff "
-             "(expected) | a2 / (a0+a1+a2) | RMSE / peak | undetermined |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "| target | model | samples | status | it | theta (expected) | phi (expected) "
+             "| falloff (expected) | a2 / (a0+a1+a2) | RMSE / peak | undetermined |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         und = ", ".join(u.split(".")[-1] for u in r["undetermined"]) or "none"
-        lines.append(f"| {r['target']} | {r['model']} | {r['status']} | {r['iterations']} | "
+        lines.append(f"| {r['target']} | {r['model']} | {r['samples']} | {r['status']} | "
+                     f"{r['iterations']} | "
                      f"{r['theta_deg']:.2f} ({r['expected_theta']:.0f}) | {r['phi_deg']:.2f} "
                      f"({r['expected_phi']:.0f}) | {r['falloff']:.3f} "
                      f"({r['expected_falloff']:.3f}) | {r['quadratic_share']:.3f} | "

@@ -149,9 +149,9 @@ def geometry_check(res: int) -> dict:
     own = render_beam(None, res, res).astype(np.float64) * math.pi
     diff = np.abs(ref - own) / np.max(ref)
     rel, med = float(np.max(diff)), float(np.median(diff))
-    # Most pixels agree to float32 rounding; a few near triangle edges differ by up to ~1e-3
-    # (difflight's soft rasterizer blends neighbouring faces there).
-    return {"max_rel_diff": rel, "median_rel_diff": med, "passed": rel < 2e-3 and med < 1e-3,
+    # Every pixel agrees to float32 rounding (before issue 11 a few near triangle edges
+    # differed by up to ~1e-3: the soft rasterizer blended neighbouring faces there).
+    return {"max_rel_diff": rel, "median_rel_diff": med, "passed": rel < 1e-5 and med < 1e-6,
             "resolution": res, "subdivisions": 8}
 
 
@@ -449,9 +449,8 @@ def report(quick, targets, rows, geo, wall, skipped, res) -> str:
          "intensity cost nothing). `d3d9 (theta0=1)`: d3d9 started from Theta = 1 deg.", "",
          f"Renderer geometry check (isotropic point light, attenuation (0,0,1), difflight pixel "
          f"shading vs own renderer x pi, {geo['resolution']}x{geo['resolution']}): max relative "
-         f"difference {geo['max_rel_diff']:.2e} (median {geo['median_rel_diff']:.1e}; the few "
-         "larger ones at "
-         f"triangle edges, where the soft rasterizer blends faces) -> "
+         f"difference {geo['max_rel_diff']:.2e} (median {geo['median_rel_diff']:.1e}; "
+         "bound 1e-5) -> "
          f"{'PASS' if geo['passed'] else 'FAIL'}.", "",
          "Skipped for time: " + (", ".join(skipped) or "none") + ".", "",
          "Beams: " + "; ".join(f"`{k}`: {v}" for k, v in seen.items()) + ".", ""]
