@@ -16,7 +16,7 @@ import json
 import os
 from collections.abc import Callable
 
-from ._io import check_output_path, write_bytes_atomically
+from ._io import check_output_path, json_bytes, write_bytes_atomically
 
 __all__ = ["read_batch_list", "run_batch"]
 
@@ -26,7 +26,7 @@ def read_batch_list(path: str) -> list[dict]:
     if not os.path.isfile(path):
         raise ValueError(f"{path}: batch list not found")
     try:
-        with open(path, encoding="utf-8") as f:
+        with open(path, encoding="utf-8-sig") as f:  # a byte-order mark is dropped
             lines = f.read().splitlines()
     except (OSError, UnicodeDecodeError) as e:
         raise ValueError(f"{path}: cannot read batch list ({e})") from None
@@ -52,8 +52,18 @@ def read_batch_list(path: str) -> list[dict]:
 
 
 def _write_json(path: str, doc: dict) -> None:
-    payload = json.dumps(doc, indent=2, allow_nan=False, sort_keys=False) + "\n"
-    write_bytes_atomically(path, payload.encode(), overwrite=True)
+    write_bytes_atomically(path, json_bytes(doc), overwrite=True)
+
+
+def _read_done(path: str, say: Callable[[str], None]) -> dict | None:
+    """A finished entry's result, or ``None`` (said in one line) when the file is empty or
+    not JSON: the entry is then fitted again."""
+    try:
+        with open(path, encoding="utf-8") as f:
+            return json.load(f)
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        say(f"{path}: unreadable result ({type(e).__name__}: {e}); fitting the entry again")
+        return None
 
 
 def run_batch(list_path: str, out_dir: str, fit_one: Callable[[str, str], dict], *,
@@ -70,8 +80,13 @@ def run_batch(list_path: str, out_dir: str, fit_one: Callable[[str, str], dict],
         err = os.path.join(out_dir, e["name"] + ".error.json")
         row = {"line": e["line"], "name": e["name"], "target": e.get("target"),
                "scene": e.get("scene")}
+        done = None
         if not redo and (os.path.exists(out) or os.path.exists(err)):
-            done = json.load(open(out if os.path.exists(out) else err))
+            done = _read_done(out if os.path.exists(out) else err, say)
+            if done is not None and done.get("status") == "interrupted":
+                say(f"[{k}/{len(entries)}] {e['name']}: interrupted before; fitting it again")
+                done = None
+        if done is not None:
             row.update(status=done.get("status", "error"), skipped=True,
                        message=done.get("message", done.get("error")))
             say(f"[{k}/{len(entries)}] {e['name']}: already done ({row['status']})")

@@ -1,4 +1,4 @@
-"""Command line: ``difflight render`` (and ``difflight fit`` once the fitter is available).
+"""Command line: ``difflight render`` and ``difflight fit`` (also ``fit-light-params``).
 
 A thin shell over the library: parse kebab-case flags, call the library, turn every expected
 error into one line on stderr and a non-zero exit code (2 for bad input, 130 for Ctrl-C).
@@ -7,10 +7,11 @@ error into one line on stderr and a non-zero exit code (2 for bad input, 130 for
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 
-from ._io import ImageError, check_output_path, write_bytes_atomically, write_image
+from ._io import ImageError, check_output_path, json_bytes, write_bytes_atomically, write_image
 from ._lighting import MODELS
 from ._shading import SHADINGS
 
@@ -22,6 +23,34 @@ EXIT_OK, EXIT_NOT_CONVERGED, EXIT_BAD_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 130
 class _Parser(argparse.ArgumentParser):
     def error(self, message):  # one line, exit 2 (argparse's own convention)
         self.exit(EXIT_BAD_INPUT, f"{self.prog}: error: {message}\n")
+
+
+def _int_in(lo: int, hi: int):
+    """An argparse type: an integer in [lo, hi] (argparse names the option in its error)."""
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+        if not lo <= value <= hi:
+            raise argparse.ArgumentTypeError(f"must be in [{lo}, {hi}], got {value}")
+        return value
+
+    return parse
+
+
+def check_outputs_apart(outputs: dict[str, str | None], inputs: dict[str, str]) -> None:
+    """Refuse, before any work, an output that resolves (through links too) to an input or
+    to another output of the same run: ``outputs`` {option: path}, ``inputs`` {path: what}."""
+    taken = {os.path.realpath(path): f"the {what} {path}" for path, what in inputs.items()}
+    for option, path in outputs.items():
+        if not path:
+            continue
+        real = os.path.realpath(path)
+        if real in taken:
+            raise ValueError(f"{path}: {option} would overwrite {taken[real]}; choose another "
+                             "output path (inputs are never modified)")
+        taken[real] = f"the {option} output {path}"
 
 
 def _scene_of(path, args):
@@ -45,8 +74,10 @@ def _render(args) -> int:
     from ._renderer import render
 
     t0 = time.perf_counter()
-    check_output_path(args.out, overwrite=args.force)  # fail before the work, not after
     scene = _scene_of(args.scene, args)
+    check_outputs_apart({"--out": args.out}, {f: "scene file" if f == scene.source
+                                              else "mesh file" for f in scene.files})
+    check_output_path(args.out, overwrite=args.force)  # fail before the work, not after
     if not scene.lights:
         raise ValueError(f"{args.scene}: the scene has no [[lights]] to render with")
     image = render(scene, model=args.model, shading=args.shading)
@@ -80,12 +111,6 @@ def _fit_document(targets, scene, args, free, say) -> tuple[dict, object]:
     return doc, result
 
 
-def _json_bytes(doc: dict) -> bytes:
-    import json
-
-    return (json.dumps(doc, indent=2, allow_nan=False, default=_json_default) + "\n").encode()
-
-
 def _fit(args) -> int:
     from ._params import parse_free
 
@@ -97,14 +122,21 @@ def _fit(args) -> int:
         raise ValueError("give TARGET image(s) and --scene, or --batch LIST --out-dir DIR")
     if not args.scene:
         raise ValueError("--scene is required (a scene file with a first guess of the light)")
+    if args.report and not args.report.lower().endswith(".png"):
+        raise ValueError(f"{args.report}: --report writes a PNG figure; give a .png path")
+    scene = _scene_of(args.scene, args)
+    inputs = {t: "target" for t in args.targets} | {f: "scene file" if f == scene.source
+                                                    else "mesh file" for f in scene.files}
+    if args.mask not in ("auto", "none"):
+        inputs[args.mask] = "mask"
+    check_outputs_apart({"--out": args.out, "--report": args.report}, inputs)
     for out in (args.out, args.report):
         if out:
             check_output_path(out, overwrite=args.force)
     enable_compilation_cache()
-    scene = _scene_of(args.scene, args)
     doc, result = _fit_document(args.targets, scene, args, free, say)
     if args.out:
-        write_bytes_atomically(args.out, _json_bytes(doc), overwrite=args.force)
+        write_bytes_atomically(args.out, json_bytes(doc), overwrite=args.force)
     if args.report:
         from ._report import save_report
 
@@ -136,14 +168,6 @@ def _fit_batch(args, free, say) -> int:
     print("batch: " + ", ".join(f"{v} {k}" for k, v in sorted(counts.items())),
           file=sys.stderr if args.quiet else sys.stdout)
     return EXIT_OK if set(counts) <= {"converged"} else EXIT_NOT_CONVERGED
-
-
-def _json_default(x):
-    import math
-
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    raise TypeError(f"not JSON serialisable: {type(x).__name__}")
 
 
 def _summary(doc: dict) -> str:
@@ -203,8 +227,8 @@ def _add_fit_arguments(f: argparse.ArgumentParser) -> None:
     f.add_argument("--solver", choices=SOLVERS, default="lm")
     f.add_argument("--shading", choices=SHADINGS, default=None)
     f.add_argument("--mask", default="auto", help="auto | none | MASK.png")
-    f.add_argument("--max-steps", type=int, default=200)
-    f.add_argument("--multistart", type=int, default=1)
+    f.add_argument("--max-steps", type=_int_in(1, 100_000), default=200)
+    f.add_argument("--multistart", type=_int_in(1, 1000), default=1)
     f.add_argument("--exposure", action="store_true", help="also fit an exposure gain")
     _sensor_arguments(f)
     f.add_argument("--out", help="result JSON")

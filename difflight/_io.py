@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import contextlib
 import io
+import json
+import math
 import os
 import struct
 import tempfile
@@ -326,3 +328,32 @@ def _new_file_mode(name: str) -> int:
     umask = os.umask(0o022)
     os.umask(umask)
     return 0o666 & ~umask
+
+
+def finite_json(doc):
+    """``doc`` with every NaN or infinite number replaced by ``null``; each replacement is
+    named in ``doc["nonfinite"]`` (``"identifiability.condition_number: inf"``), so the JSON
+    stays strict and says why a value is missing."""
+    found: list[str] = []
+
+    def walk(x, where):
+        if isinstance(x, dict):
+            return {k: walk(v, f"{where}.{k}" if where else str(k)) for k, v in x.items()}
+        if isinstance(x, list | tuple):
+            return [walk(v, f"{where}[{i}]") for i, v in enumerate(x)]
+        if isinstance(x, float | np.floating) and not math.isfinite(float(x)):
+            found.append(f"{where}: {float(x)}")
+            return None
+        if isinstance(x, np.floating | np.integer):
+            return x.item()
+        return x
+
+    out = walk(doc, "")
+    if found and isinstance(out, dict):
+        out["nonfinite"] = found
+    return out
+
+
+def json_bytes(doc) -> bytes:
+    """Strict JSON (no NaN or Infinity: see :func:`finite_json`), indented, with a newline."""
+    return (json.dumps(finite_json(doc), indent=2, allow_nan=False) + "\n").encode()

@@ -61,7 +61,11 @@ def parse_free(free: str | Sequence[str]) -> tuple[str, ...]:
                              f"{', '.join(FREE_NAMES)}")
     if not names:
         raise ValueError("no free parameters given")
-    return tuple(dict.fromkeys(names))
+    repeated = sorted({n for n in names if names.count(n) > 1})
+    if repeated:
+        raise ValueError(f"parameter name{'s' if len(repeated) > 1 else ''} "
+                         f"{', '.join(map(repr, repeated))} given more than once")
+    return tuple(names)
 
 
 def _logit(p: float) -> float:

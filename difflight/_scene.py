@@ -35,7 +35,8 @@ class Scene(eqx.Module):
     ``saturate``, ``specular`` and ``raster`` are the default render settings;
     ``normalize_normals`` and ``local_viewer`` the D3D9 render states of those names
     (see :func:`~difflight.shade_vertices`; difflight's default normalises, D3D9's does not);
-    ``source`` the scene file it came from, if any.
+    ``source`` the scene file it came from, if any, and ``files`` every file it was read
+    from (the scene file and its mesh files), so that no output overwrites one.
     """
 
     camera: Camera
@@ -51,6 +52,7 @@ class Scene(eqx.Module):
     local_viewer: bool = eqx.field(static=True, default=True)
     raster: RasterSettings = eqx.field(static=True, default_factory=RasterSettings)
     source: str | None = eqx.field(static=True, default=None)
+    files: tuple[str, ...] = eqx.field(static=True, default=())
 
 
 # ----------------------------------------------------------------------------------------
@@ -272,7 +274,9 @@ def load_scene(path: str | os.PathLike) -> Scene:
     file = str(path)
     try:
         with open(path, "rb") as f:
-            doc = tomllib.load(f)
+            raw = f.read()
+        # A UTF-8 byte-order mark (Windows editors write one) is not TOML: drop it.
+        doc = tomllib.loads(raw.decode("utf-8").removeprefix("\ufeff"))
     except FileNotFoundError:
         raise SceneError(f"{file}: file not found") from None
     except OSError as e:
@@ -296,8 +300,11 @@ def load_scene(path: str | os.PathLike) -> Scene:
     background = settings.pop("background", (0.0, 0.0, 0.0))
     materials = _materials(file, _array_of_tables(file, doc, "materials"))
     folder = Path(path).parent
+    tables = _array_of_tables(file, doc, "meshes")
     meshes = [_mesh(_Table(file, f"[[meshes]][{i}]", data), materials, folder)
-              for i, data in enumerate(_array_of_tables(file, doc, "meshes"))]
+              for i, data in enumerate(tables)]
+    mesh_files = tuple(str(folder / data["path"]) for data in tables
+                       if data.get("kind") == "file")
     if not meshes:
         raise SceneError(f"{file}: needs at least one [[meshes]] table")
     lights = tuple(_light(_Table(file, f"[[lights]][{i}]", data))
@@ -306,5 +313,5 @@ def load_scene(path: str | os.PathLike) -> Scene:
     scene = Scene(camera=camera, mesh=merge_meshes(meshes), lights=lights,
                   global_ambient=jnp.asarray(ambient.get("colour", (0.0, 0.0, 0.0)), dtype),
                   background=jnp.asarray(background, dtype), raster=raster, source=file,
-                  **settings)
+                  files=(file,) + mesh_files, **settings)
     return plan_scene(scene)

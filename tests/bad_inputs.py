@@ -91,6 +91,13 @@ def _truncated(d, name):
     return _write(d, name, data[: len(data) // 2])
 
 
+def _link(d, target, name):
+    path = os.path.join(d, name)
+    if not os.path.lexists(path):
+        os.symlink(target, path)
+    return name
+
+
 def _obj(d, name, text):
     with open(os.path.join(d, name), "w") as f:
         f.write(text)
@@ -182,6 +189,29 @@ CASES = [
      "--force"),
     ("batch list missing", lambda d: ["--batch", "none.txt", "--out-dir", "."], 2,
      "batch list not found"),
+    ("--out is the target", lambda d: ["t.png", "--scene", "s.toml", "--out", "t.png",
+                                       "--force"], 2, "--out would overwrite the target"),
+    ("--report is the target (through a link)", lambda d: ["t.png", "--scene", "s.toml",
+                                                           "--report", _link(d, "t.png",
+                                                                             "tl.png"),
+                                                           "--force"], 2,
+     "--report would overwrite the target"),
+    ("--out is the scene", lambda d: ["t.png", "--scene", "s.toml", "--out", "s.toml",
+                                      "--force"], 2, "--out would overwrite the scene file"),
+    ("--out equal to --report", lambda d: ["t.png", "--scene", "s.toml", "--out", "o.png",
+                                           "--report", "o.png"], 2,
+     "--report would overwrite the --out output"),
+    ("--max-steps 0", lambda d: ["t.png", "--scene", "s.toml", "--max-steps", "0"], 2,
+     "--max-steps: must be in [1, 100000], got 0"),
+    ("--max-steps 2147483648", lambda d: ["t.png", "--scene", "s.toml", "--max-steps",
+                                          "2147483648"], 2, "must be in [1, 100000]"),
+    ("--multistart 0", lambda d: ["t.png", "--scene", "s.toml", "--multistart", "0"], 2,
+     "--multistart: must be in [1, 1000], got 0"),
+    ("duplicate --free names", lambda d: ["t.png", "--scene", "s.toml", "--free",
+                                          "theta,theta,phi"], 2,
+     "'theta' given more than once"),
+    ("report not a PNG", lambda d: ["t.png", "--scene", "s.toml", "--report", "r.txt"], 2,
+     "--report writes a PNG figure"),
     ("sub-pixel samples below 1", lambda d: ["t.png", "--scene", "s.toml", "--samples", "0"],
      2, "samples must be an integer in [1, 16]"),
     ("negative optical blur", lambda d: ["t.png", "--scene", "s.toml", "--psf-sigma-px",

@@ -92,3 +92,58 @@ def test_no_temporary_files_left(folder, tmp_path):
                              "--out", str(out), "--report", str(tmp_path / "r.png"),
                              "--quiet"]) == 0
     assert sorted(p.name for p in tmp_path.iterdir()) == ["r.json", "r.png"]
+
+
+def test_batch_refits_corrupt_and_interrupted_results(folder, tmp_path, capsys):
+    """A 0-byte or non-JSON result file is named in one line and refitted; an entry recorded
+    as interrupted is fitted again on the next run (no --force needed); a byte-order mark at
+    the start of the list is ignored."""
+    lst = tmp_path / "list.txt"
+    t, s = os.path.join(folder, "t.png"), os.path.join(folder, "s.toml")
+    lst.write_bytes(b"\xef\xbb\xbf" + f"{t} {s}\n".encode())
+    out = tmp_path / "out"
+    out.mkdir()
+    args = ["--batch", str(lst), "--out-dir", str(out), "--free", "theta,phi"]
+    assert fit_light_params(args + ["--quiet"]) == 0
+    (result,) = [p for p in out.glob("*.json") if p.name != "batch.json"]
+    for broken in (b"", b"{not json"):
+        result.write_bytes(broken)
+        capsys.readouterr()
+        assert fit_light_params(args) == 0
+        err = capsys.readouterr().err
+        assert f"{result}: unreadable result" in err and "fitting the entry again" in err
+        assert json.loads(result.read_text())["status"] == "converged"
+    doc = json.loads(result.read_text())
+    result.write_text(json.dumps(dict(doc, status="interrupted")))
+    capsys.readouterr()
+    assert fit_light_params(args) == 0
+    assert "interrupted before; fitting it again" in capsys.readouterr().err
+    assert json.loads(result.read_text())["status"] == "converged"
+
+
+def test_scene_with_a_byte_order_mark(folder, tmp_path):
+    scene = tmp_path / "bom.toml"
+    scene.write_bytes(b"\xef\xbb\xbf" + open(os.path.join(folder, "s.toml"), "rb").read())
+    assert fit_light_params([os.path.join(folder, "t.png"), "--scene", str(scene), "--free",
+                             "theta,phi", "--quiet"]) == 0
+
+
+def test_json_is_strict_with_non_finite_numbers():
+    """NaN and infinities become null, each named with its place in the document."""
+    import math
+
+    import numpy as np
+
+    from difflight._io import json_bytes
+
+    doc = {"status": "nonfinite", "identifiability": {"condition_number": math.inf},
+           "history": [1.0, float("nan"), np.float32(2.5)], "r2": np.float64(-np.inf)}
+
+    def no_constants(name):
+        raise ValueError(f"non-standard JSON constant {name}")
+
+    back = json.loads(json_bytes(doc), parse_constant=no_constants)
+    assert back["identifiability"]["condition_number"] is None
+    assert back["history"] == [1.0, None, 2.5] and back["r2"] is None
+    assert back["nonfinite"] == ["identifiability.condition_number: inf", "history[1]: nan",
+                                 "r2: -inf"]
