@@ -110,6 +110,10 @@ def run_batch(list_path: str, out_dir: str, fit_one: Callable[[str, str], dict],
                 + (f" ({row['message']})" if row["status"] == "error" else ""))
         summary["entries"].append(row)
         _write_json(os.path.join(out_dir, "batch.json"), summary)
+        if row["status"] == "interrupted":  # written as interrupted; a rerun fits it again
+            say(f"batch interrupted after {k} of {len(entries)} entries; run again to resume")
+            summary["interrupted"] = True
+            break
     counts: dict[str, int] = {}
     for row in summary["entries"]:
         counts[row["status"]] = counts.get(row["status"], 0) + 1

@@ -143,7 +143,7 @@ def _fit(args) -> int:
         save_report(result, args.report, overwrite=args.force)
     print(_summary(doc), file=sys.stderr if args.quiet else sys.stdout)
     if doc["status"] == "interrupted":
-        return EXIT_INTERRUPTED
+        return _exit_for_signal()
     return EXIT_OK if result.converged else EXIT_NOT_CONVERGED
 
 
@@ -167,7 +167,17 @@ def _fit_batch(args, free, say) -> int:
     counts = summary["counts"]
     print("batch: " + ", ".join(f"{v} {k}" for k, v in sorted(counts.items())),
           file=sys.stderr if args.quiet else sys.stdout)
+    if summary.get("interrupted"):
+        return _exit_for_signal()
     return EXIT_OK if set(counts) <= {"converged"} else EXIT_NOT_CONVERGED
+
+
+def _exit_for_signal() -> int:
+    """The shell's convention for a run stopped by a signal: 128 + its number (130 for
+    Ctrl-C, 143 for SIGTERM, 129 for SIGHUP)."""
+    from ._solve import _Interrupt
+
+    return 128 + _Interrupt.signum if _Interrupt.signum else EXIT_INTERRUPTED
 
 
 def _summary(doc: dict) -> str:

@@ -71,11 +71,19 @@ def _progress(step, loss):
 
 
 class _Interrupt:
-    """Ctrl-C during a solve: the SIGINT handler sets ``requested``; the solve runs in chunks
-    of iterations (see :func:`_run`) and stops after the current chunk, at the current
-    (accepted, so best so far) point, which the fit then reports with status "interrupted"."""
+    """Ctrl-C (or SIGTERM, SIGHUP) during a solve: the handler sets ``requested`` and
+    ``signum``; the solve runs in chunks of iterations (see :func:`_run`) and stops after the
+    current chunk, at the current (accepted, so best so far) point, which the fit then reports
+    with status "interrupted"."""
 
     requested = False
+    signum = 0
+
+
+# The signals that stop a solve at its best point: Ctrl-C, a scheduler's or `kill`'s SIGTERM,
+# a closed terminal's SIGHUP (where the platform has them).
+_STOP_SIGNALS = tuple(getattr(signal, n) for n in ("SIGINT", "SIGTERM", "SIGHUP")
+                      if hasattr(signal, n))
 
 
 class _Config(eqx.Module):
@@ -360,9 +368,11 @@ def _run(compiled: _Compiled, problem, z0, cfg: _Config, verbose: bool):
 
 @contextlib.contextmanager
 def _interrupt_handler():
-    """While solving, the first Ctrl-C asks the solver to stop at its current point (see
-    _Interrupt); a second one interrupts at once. Outside the main thread, nothing changes."""
+    """While solving, the first Ctrl-C, SIGTERM or SIGHUP asks the solver to stop at its
+    current point (see _Interrupt); a second one interrupts at once. Outside the main thread,
+    nothing changes."""
     _Interrupt.requested = False
+    _Interrupt.signum = 0
     if threading.current_thread() is not threading.main_thread():
         yield
         return
@@ -371,14 +381,16 @@ def _interrupt_handler():
         if _Interrupt.requested:
             raise KeyboardInterrupt
         _Interrupt.requested = True
-        print("interrupt: stopping at the current point (Ctrl-C again to abort)",
-              file=sys.stderr, flush=True)
+        _Interrupt.signum = signum
+        print(f"interrupt ({signal.Signals(signum).name}): stopping at the current point "
+              "(again to abort)", file=sys.stderr, flush=True)
 
-    previous = signal.signal(signal.SIGINT, handler)
+    previous = {s: signal.signal(s, handler) for s in _STOP_SIGNALS}
     try:
         yield
     finally:
-        signal.signal(signal.SIGINT, previous)
+        for s, h in previous.items():
+            signal.signal(s, h)
 
 
 def _check_solver_args(solver: str, max_steps: int) -> None:

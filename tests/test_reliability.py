@@ -23,7 +23,11 @@ def folder(tmp_path_factory):
     return d
 
 
-def test_ctrl_c_writes_best_so_far_and_exits_130(tmp_path):
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM, signal.SIGHUP],
+                         ids=["SIGINT", "SIGTERM", "SIGHUP"])
+def test_ctrl_c_writes_best_so_far_and_exits_130(tmp_path, signum):
+    """Ctrl-C, SIGTERM and SIGHUP: the best point so far is written with status
+    interrupted, and the exit code is 128 + the signal's number (130, 143, 129)."""
     out = tmp_path / "r.json"
     env = dict(os.environ, PYTHONUNBUFFERED="1", DIFFLIGHT_CACHE_DIR=str(tmp_path / "cache"))
     proc = subprocess.Popen(
@@ -35,11 +39,11 @@ def test_ctrl_c_writes_best_so_far_and_exits_130(tmp_path):
     deadline = time.time() + 240
     for line in proc.stderr:  # wait until the solver iterates, then press Ctrl-C
         if "iter" in line:
-            proc.send_signal(signal.SIGINT)
+            proc.send_signal(signum)
             break
         assert time.time() < deadline
     proc.communicate(timeout=240)
-    assert proc.returncode == 130
+    assert proc.returncode == 128 + signum
     doc = json.loads(out.read_text())
     assert doc["status"] == "interrupted" and "best point so far" in doc["message"]
     assert all(x is not None for x in doc["lights"][0]["position"])
@@ -147,3 +151,38 @@ def test_json_is_strict_with_non_finite_numbers():
     assert back["history"] == [1.0, None, 2.5] and back["r2"] is None
     assert back["nonfinite"] == ["identifiability.condition_number: inf", "history[1]: nan",
                                  "r2: -inf"]
+
+
+def test_interrupted_batch_resumes_with_the_interrupted_entry(tmp_path):
+    """Ctrl-C during a batch: the current entry is written as interrupted, the batch stops
+    (exit 130), and a rerun fits that entry again and then the rest."""
+    t = os.path.join(ROOT, "data", "demo_target.png")
+    s = os.path.join(ROOT, "data", "demo_guess.toml")
+    other = tmp_path / "guess2.toml"
+    other.write_text(open(s).read())
+    lst = tmp_path / "list.txt"
+    lst.write_text(f"{t} {s}\n{t} {other}\n")
+    out = tmp_path / "out"
+    out.mkdir()
+    env = dict(os.environ, PYTHONUNBUFFERED="1", DIFFLIGHT_CACHE_DIR=str(tmp_path / "cache"))
+    cmd = [sys.executable, "-m", "difflight._cli", "fit", "--batch", str(lst), "--out-dir",
+           str(out), "--free", "theta,phi,falloff"]
+    proc = subprocess.Popen(cmd + ["--max-steps", "100000"], stderr=subprocess.PIPE,
+                            stdout=subprocess.PIPE, text=True, env=env)
+    deadline = time.time() + 240
+    for line in proc.stderr:
+        if "iter" in line:
+            proc.send_signal(signal.SIGINT)
+            break
+        assert time.time() < deadline
+    proc.communicate(timeout=240)
+    assert proc.returncode == 130
+    results = sorted(p for p in out.glob("*.json") if p.name != "batch.json")
+    assert len(results) == 1  # the second entry was not started
+    assert json.loads(results[0].read_text())["status"] == "interrupted"
+    done = subprocess.run(cmd + ["--max-steps", "300"], capture_output=True, text=True,
+                          env=env, timeout=600)
+    assert done.returncode == 0, done.stderr
+    assert "interrupted before; fitting it again" in done.stderr
+    results = sorted(p for p in out.glob("*.json") if p.name != "batch.json")
+    assert [json.loads(p.read_text())["status"] for p in results] == ["converged"] * 2
