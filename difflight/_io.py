@@ -51,8 +51,20 @@ class ImageInfo:
     path: str
     format: str  # "exr" | "png" | "jpeg"
     bit_depth: int
-    encoding: str  # "linear" | "srgb"
+    encoding: str  # "linear" | "srgb" | "gamma G" (a PNG gAMA other than sRGB's or 1)
     clip_level: float | None
+
+    def to_linear(self, codes: Any) -> np.ndarray:
+        """Code values in [0, 1] to linear radiance with this file's transfer curve."""
+        return _decode(self.encoding, codes)
+
+
+def _decode(encoding: str, codes: Any) -> np.ndarray:
+    if encoding == "srgb":
+        return srgb_to_linear(codes)
+    if encoding == "linear":
+        return _float(codes)
+    return _float(codes) ** np.float32(1.0 / float(encoding.split()[1]))
 
 
 def _float(x: Any) -> np.ndarray:
@@ -117,11 +129,13 @@ def read_image_with_info(
     fmt = next((f for f, magic in _MAGIC.items() if head.startswith(magic)), None)
     if fmt is None:
         raise ImageError(f"{name}: cannot read image (not a PNG/JPEG/EXR or truncated)")
+    encoding = "linear"
     try:
         if fmt == "exr":
             rgb, depth = _read_exr(name)
         else:
-            rgb, depth = _read_srgb(name, fmt, head)
+            encoding = _transfer_curve(name)
+            rgb, depth = _read_srgb(name, fmt, head, encoding)
     except ImageError:
         raise
     except Exception as e:  # the decoders raise anything from OSError to IndexError
@@ -129,8 +143,50 @@ def read_image_with_info(
         raise ImageError(f"{name}: cannot read image (bad {fmt.upper()}: {reason})") from None
     if not allow_nonfinite and (bad := _count_nonfinite(rgb)):
         raise ImageError(f"{name}: {_pixels(bad)} NaN or infinite")
-    encoding, clip = ("linear", None) if fmt == "exr" else ("srgb", 1.0)
+    clip = None if fmt == "exr" else 1.0
     return rgb, ImageInfo(name, fmt, depth, encoding, clip)
+
+
+# PNG gAMA values (file gamma) read as the sRGB curve: 1/2.2 as most writers store it.
+_SRGB_GAMMA = 1.0 / 2.2
+
+
+def _transfer_curve(name: str) -> str:
+    """What the file says its codes mean: "srgb" (an sRGB chunk, an sRGB ICC profile, a
+    gAMA of 1/2.2, or nothing: the web's default), "linear" (gAMA 1.0), "gamma G" (another
+    gAMA, codes = linear^G). An ICC profile of another colour space is refused, naming it."""
+    from PIL import Image
+
+    with Image.open(name) as im:
+        info = dict(im.info)
+    icc = info.get("icc_profile")
+    if icc:
+        desc = _icc_description(icc)
+        if "srgb" not in desc.lower().replace(" ", ""):
+            raise ImageError(f"{name}: embedded ICC profile {desc!r} is not sRGB; difflight "
+                             "reads sRGB, linear and gAMA-tagged images only: convert the "
+                             "file to sRGB first")
+        return "srgb"
+    if "srgb" in info or "gamma" not in info:
+        return "srgb"
+    g = float(info["gamma"])
+    if not (math.isfinite(g) and g > 0):
+        raise ImageError(f"{name}: invalid PNG gAMA value {g}")
+    if abs(g - 1.0) < 1e-3:
+        return "linear"
+    if abs(g - _SRGB_GAMMA) < 5e-3:
+        return "srgb"
+    return f"gamma {g:.5g}"
+
+
+def _icc_description(icc: bytes) -> str:
+    from PIL import ImageCms
+
+    try:
+        profile = ImageCms.ImageCmsProfile(io.BytesIO(icc))
+        return (ImageCms.getProfileDescription(profile) or "unnamed").strip()
+    except Exception:  # a damaged profile: say so rather than guess
+        return "unreadable profile"
 
 
 def _read_exr(name: str) -> tuple[np.ndarray, int]:
@@ -140,6 +196,8 @@ def _read_exr(name: str) -> tuple[np.ndarray, int]:
         if not f.parts:  # a truncated file prints a warning and gives no parts, no exception
             raise RuntimeError("no readable image part")
         chans = {k: np.asarray(c.pixels) for k, c in f.parts[0].channels.items()}
+        header = f.parts[0].header
+        data_win, display_win = header.get("dataWindow"), header.get("displayWindow")
     if all(k in chans for k in "RGB"):  # separate_channels: never an interleaved "RGB(A)"
         planes = [chans[k] for k in "RGB"]
     elif "Y" in chans and not {"RY", "BY"} & chans.keys():
@@ -150,10 +208,28 @@ def _read_exr(name: str) -> tuple[np.ndarray, int]:
     if len({p.shape for p in planes}) != 1 or planes[0].ndim != 2:
         raise ImageError(f"{name}: subsampled or mismatched channels are not supported")
     depth = 16 if all(p.dtype == np.float16 for p in planes) else 32
-    return np.stack(planes, axis=-1).astype(np.float32), depth
+    rgb = np.stack(planes, axis=-1).astype(np.float32)
+    if data_win is not None and display_win is not None:
+        rgb = _display_window(name, rgb, data_win, display_win)
+    return rgb, depth
 
 
-def _read_srgb(name: str, fmt: str, head: bytes) -> tuple[np.ndarray, int]:
+def _display_window(name: str, rgb: np.ndarray, data_win, display_win) -> np.ndarray:
+    """The pixels of the EXR's display window (the image as viewers show it), cut from the
+    data window's pixels; a display window the data does not cover is refused, not padded."""
+    (dx0, dy0), (dx1, dy1) = (tuple(int(v) for v in c) for c in data_win)
+    (vx0, vy0), (vx1, vy1) = (tuple(int(v) for v in c) for c in display_win)
+    if (dx0, dy0, dx1, dy1) == (vx0, vy0, vx1, vy1):
+        return rgb
+    if not (dx0 <= vx0 and dy0 <= vy0 and dx1 >= vx1 and dy1 >= vy1):
+        raise ImageError(f"{name}: the data window ({dx0},{dy0})-({dx1},{dy1}) does not cover "
+                         f"the display window ({vx0},{vy0})-({vx1},{vy1}): part of the image "
+                         "has no pixels")
+    return rgb[vy0 - dy0: vy1 - dy0 + 1, vx0 - dx0: vx1 - dx0 + 1]
+
+
+def _read_srgb(name: str, fmt: str, head: bytes, encoding: str = "srgb"
+               ) -> tuple[np.ndarray, int]:
     import skimage.io
 
     bits, ctype = (head[24], head[25]) if fmt == "png" and head[12:16] == b"IHDR" else (0, -1)
@@ -171,7 +247,7 @@ def _read_srgb(name: str, fmt: str, head: bytes) -> tuple[np.ndarray, int]:
     if codes.dtype not in (np.uint8, np.uint16):
         raise ImageError(f"{name}: unsupported pixel type {codes.dtype}")
     top = np.iinfo(codes.dtype).max
-    lut = srgb_to_linear(np.arange(top + 1, dtype=np.float32) / np.float32(top))  # fast decode
+    lut = _decode(encoding, np.arange(top + 1, dtype=np.float32) / np.float32(top))  # fast
     rgb = lut[codes[..., :3] if chans >= 3 else np.repeat(codes, 3, axis=-1)]
     if bits in (1, 2, 4) and ctype != 3:  # low-bit grey PNG (palette images index 8 bits)
         return rgb, int(bits)

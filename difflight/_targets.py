@@ -15,7 +15,7 @@ import weakref
 import jax
 import numpy as np
 
-from ._io import read_image_with_info, srgb_to_linear
+from ._io import read_image_with_info
 from ._renderer import rasterize_scene
 from ._scene import Scene
 from ._sensor import resolve
@@ -125,7 +125,7 @@ def prepare_targets(targets, scenes, mask="auto", levels=None) -> list[Target]:
                                  "16 bits per channel")
             clip = _clip_level(info)
             if clip is not None:  # half a code step above 0, decoded from sRGB
-                black = float(srgb_to_linear(np.asarray(0.5 / (2**info.bit_depth - 1))))
+                black = float(info.to_linear(np.asarray(0.5 / (2**info.bit_depth - 1))))
             source = os.fspath(t)
         else:
             image, clip, source = np.asarray(t, np.float32), None, "<array>"

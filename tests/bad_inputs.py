@@ -86,6 +86,29 @@ def _nan_exr(d, name):
     return name
 
 
+def _window_exr(d, name):
+    """A 48x48 data window that covers only part of a 64x48 display window."""
+    import OpenEXR
+
+    img = np.full((48, 48, 3), 0.2, np.float32)
+    chans = {c: np.ascontiguousarray(img[..., k]) for k, c in enumerate("RGB")}
+    OpenEXR.File({"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage,
+                  "dataWindow": ((0, 0), (47, 47)), "displayWindow": ((0, 0), (63, 47))},
+                 chans).write(os.path.join(d, name))
+    return name
+
+
+def _lab_png(d, name):
+    """The demo target with an embedded ICC profile that is not sRGB (CIE Lab)."""
+    from PIL import Image, ImageCms
+
+    with Image.open(os.path.join(d, "t.png")) as im:
+        im.load()
+        icc = ImageCms.ImageCmsProfile(ImageCms.createProfile("LAB")).tobytes()
+        im.save(os.path.join(d, name), icc_profile=icc)
+    return name
+
+
 def _truncated(d, name):
     data = open(os.path.join(d, "t.png"), "rb").read()
     return _write(d, name, data[: len(data) // 2])
@@ -212,6 +235,10 @@ CASES = [
      "'theta' given more than once"),
     ("report not a PNG", lambda d: ["t.png", "--scene", "s.toml", "--report", "r.txt"], 2,
      "--report writes a PNG figure"),
+    ("EXR data window short of its display window", lambda d: [
+        _window_exr(d, "win.exr"), "--scene", "s.toml"], 2, "does not cover the display"),
+    ("PNG with a non-sRGB ICC profile", lambda d: [_lab_png(d, "lab.png"), "--scene",
+                                                   "s.toml"], 2, "is not sRGB"),
     ("sub-pixel samples below 1", lambda d: ["t.png", "--scene", "s.toml", "--samples", "0"],
      2, "samples must be an integer in [1, 16]"),
     ("negative optical blur", lambda d: ["t.png", "--scene", "s.toml", "--psf-sigma-px",

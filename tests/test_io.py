@@ -393,3 +393,64 @@ def test_image_metrics_delta_e_matches_colour_science() -> None:
     lab = [colour.XYZ_to_Lab(colour.sRGB_to_XYZ(x, apply_cctf_decoding=True)) for x in (sb, sa)]
     ref = float(np.mean(colour.delta_E(lab[0], lab[1], method="CIE 2000")))
     assert image_metrics(b, a, m)["delta_e2000"] == pytest.approx(ref, rel=1e-3)
+
+
+def _png_with(path, codes, *, gamma=None, icc=None, srgb=False):
+    import struct
+
+    from PIL import Image, PngImagePlugin
+
+    meta = PngImagePlugin.PngInfo()
+    if gamma is not None:
+        meta.add(b"gAMA", struct.pack(">I", round(gamma * 100000)))
+    if srgb:
+        meta.add(b"sRGB", b"\x00")
+    kw = {"icc_profile": icc} if icc is not None else {}
+    Image.fromarray(codes).save(path, pnginfo=meta, **kw)
+    return str(path)
+
+
+def test_png_transfer_curves_are_read_from_the_file(tmp_path):
+    """gAMA 1.0 is linear data, 1/2.2 and sRGB chunks and sRGB ICC profiles are sRGB, another
+    gAMA is its power law; an ICC profile of another space is refused, naming it."""
+    from PIL import ImageCms
+
+    from difflight._io import ImageError, read_image_with_info, srgb_to_linear
+
+    codes = np.tile(np.arange(0, 256, 16, dtype=np.uint8)[None, :, None], (2, 1, 3))
+    want_srgb = srgb_to_linear(codes / 255.0)
+    cases = [({}, "srgb", want_srgb), ({"gamma": 1.0}, "linear", codes / 255.0),
+             ({"gamma": 1 / 2.2}, "srgb", want_srgb), ({"gamma": 0.5}, "gamma 0.5",
+                                                       (codes / 255.0) ** 2.0),
+             ({"gamma": 1.0, "srgb": True}, "srgb", want_srgb)]
+    srgb_icc = ImageCms.ImageCmsProfile(ImageCms.createProfile("sRGB")).tobytes()
+    cases.append(({"icc": srgb_icc}, "srgb", want_srgb))
+    for i, (kw, encoding, want) in enumerate(cases):
+        rgb, info = read_image_with_info(_png_with(tmp_path / f"c{i}.png", codes, **kw))
+        assert info.encoding == encoding, kw
+        np.testing.assert_allclose(rgb, want, atol=1e-6)
+    lab_icc = ImageCms.ImageCmsProfile(ImageCms.createProfile("LAB")).tobytes()
+    with pytest.raises(ImageError, match="embedded ICC profile .* is not sRGB"):
+        read_image_with_info(_png_with(tmp_path / "lab.png", codes, icc=lab_icc))
+
+
+def test_exr_display_window(tmp_path):
+    """The image is the display window: cut from a larger data window; a display window the
+    data does not cover is refused."""
+    import OpenEXR
+
+    from difflight._io import ImageError, read_image
+
+    rgb = np.random.default_rng(0).random((8, 12, 3)).astype(np.float32)
+
+    def write(name, data_win, display_win):
+        header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage,
+                  "dataWindow": data_win, "displayWindow": display_win}
+        with OpenEXR.File(header, {"RGB": rgb}) as f:
+            f.write(str(tmp_path / name))
+        return str(tmp_path / name)
+
+    got = read_image(write("over.exr", ((-2, -1), (9, 6)), ((0, 0), (5, 3))))
+    np.testing.assert_array_equal(got, rgb[1:5, 2:8])
+    with pytest.raises(ImageError, match=r"data window \(2,1\)-\(13,8\) does not cover"):
+        read_image(write("part.exr", ((2, 1), (13, 8)), ((0, 0), (13, 8))))
