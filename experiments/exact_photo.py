@@ -120,18 +120,22 @@ def run(quick: bool, out_dir: str, draws: int) -> dict:
             with open(scenes[name], "w") as f:
                 f.write(scene_text(res, subdiv, guess))
         camera = dl.load_scene(scenes["near"]).camera
+        # Draw -1: 8-bit quantisation only (no added noise), where the bias shows; then the
+        # noise draws.
         for target_kind, target_samples, draw in [(k, n, i) for k, n in (("centre", 1),
                                                                           ("4x4", 4))
-                                                  for i in range(draws)]:
+                                                  for i in range(-1, draws)]:
             clean = exact_image(camera, target_samples)
             assert 0.3 < clean.max() < 1.0  # the light's own scale: no exposure to fit
-            image = photo(clean, rng)
+            image = photo(clean, rng, 0.0 if draw < 0 else 0.01)
             target = os.path.join(tmp, f"{target_kind}.png")
             write_image(target, image, overwrite=True)
             configs = (("near", 1), ("near", 4)) if draw else (("near", 1), ("near", 4),
                                                                 ("rough", 1), ("rough", 4))
+            if quick and draw < 0:
+                continue
             for guess, fit_samples in configs[:1] if quick else configs:
-                out = os.path.join(tmp, f"{target_kind}-{guess}-{fit_samples}.json")
+                out = os.path.join(tmp, f"{target_kind}-{draw}-{guess}-{fit_samples}.json")
                 cmd = [sys.executable, "-m", "difflight._cli", "fit", target, "--scene",
                        scenes[guess], "--shading", "pixel", "--free",
                        "theta,phi,falloff,attenuation", "--samples",
@@ -147,6 +151,10 @@ def run(quick: bool, out_dir: str, draws: int) -> dict:
     return {"res": res, "subdivisions": subdiv, "rows": rows}
 
 
+def draw_name(row: dict) -> str:
+    return "8-bit" if row["draw"] < 0 else str(row["draw"])
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true")
@@ -160,15 +168,18 @@ def main(argv=None) -> int:
              f"({time.perf_counter() - t0:.0f} s). {__doc__.split(chr(10) + chr(10))[1]}",
              f"Image {out['res']}x{out['res']}, wall {out['subdivisions']}x"
              f"{out['subdivisions']} cells.", "",
-             "| target | guess | fit --samples | exit | status | it | theta | phi | falloff | a0 "
-             "| a1 | a2 | max att. rel. err | a sd (reported) | wall (s) |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "Draw `8-bit` is quantisation alone (no added noise): the bias; draw 0 is the "
+             "first 1% noise draw.", "",
+             "| target | draw | guess | fit --samples | exit | status | it | theta | phi "
+             "| falloff | a0 | a1 | a2 | max att. rel. err | a sd (reported) | wall (s) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in out["rows"]:
-        if r["draw"]:
+        if r["draw"] > 0:
             continue
         doc = r["doc"]
         if not doc:
-            lines.append(f"| {r['target']} | {r['guess']} | {r['fit_samples']} | {r['exit']} | "
+            lines.append(f"| {r['target']} | {draw_name(r)} | {r['guess']} | "
+                         f"{r['fit_samples']} | {r['exit']} | "
                          f"failed: {r['stderr']} |" + " |" * 10)
             continue
         light = doc["lights"][0]
@@ -177,8 +188,8 @@ def main(argv=None) -> int:
         sd = [float("nan") if v is None else v for v in doc["std"][0]["attenuation"]]
         r["max_att_rel_err"] = float(err.max())
         lines.append(
-            f"| {r['target']} | {r['guess']} | {r['fit_samples']} | {r['exit']} | "
-            f"{doc['status']} | "
+            f"| {r['target']} | {draw_name(r)} | {r['guess']} | {r['fit_samples']} | "
+            f"{r['exit']} | {doc['status']} | "
             f"{doc['iterations']} | {light['theta_deg']:.2f} | {light['phi_deg']:.2f} | "
             f"{light['falloff']:.3f} | {att[0]:.4f} | {att[1]:.4f} | {att[2]:.4f} | "
             f"{100 * err.max():.2f}% | {', '.join(f'{v:.4f}' for v in sd)} | {r['wall_s']:.1f} |")
@@ -193,7 +204,7 @@ def main(argv=None) -> int:
     for target in ("centre", "4x4"):
         for n in (1, 4):
             sel = [r for r in out["rows"] if r["target"] == target and r["fit_samples"] == n
-                   and r["guess"] == "near" and r["doc"]]
+                   and r["guess"] == "near" and r["doc"] and r["draw"] >= 0]
             if not sel:
                 continue
             errs, within_sd = [], 0
