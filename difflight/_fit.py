@@ -228,7 +228,7 @@ def _setup(targets, scene, *, model, free, shading, mask, lights, exposure, satu
     def problem_of(group):
         u0 = layout.initial(base)
         return _Problem(
-            u0=u0, scale=jnp.ones_like(u0), scenes=tuple(t.scene for t in group),
+            u0=u0, scale=jnp.ones_like(u0), scenes=tuple(t.scene.content() for t in group),
             fragments=tuple(cache_of(t) for t in group),
             targets=tuple(jnp.asarray(t.image) for t in group),
             masks=tuple(jnp.asarray(t.mask[..., None] & ~t.censored, jnp.float32)

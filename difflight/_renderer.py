@@ -156,5 +156,5 @@ def render(scene: Scene, lights=None, *, model: str | None = None, shading: str 
         scene = plan_scene(scene)
     saturate = scene.saturate if saturate is None else saturate
     specular = scene.specular if specular is None else specular
-    return _render(scene, lights, fragments, model, shading, bool(saturate), bool(specular),
-                   bool(check_domain))
+    return _render(scene.content(), lights, fragments, model, shading, bool(saturate),
+                   bool(specular), bool(check_domain))

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import difflib
 import json
 import math
@@ -53,6 +54,14 @@ class Scene(eqx.Module):
     raster: RasterSettings = eqx.field(static=True, default_factory=RasterSettings)
     source: str | None = eqx.field(static=True, default=None)
     files: tuple[str, ...] = eqx.field(static=True, default=())
+
+    def content(self) -> Scene:
+        """The scene without where it came from (``source``, ``files``): what renders and
+        compiled programs depend on. Two files of the same content give equal ``content()``
+        structures, so they share compiled programs."""
+        if self.source is None and not self.files:
+            return self
+        return dataclasses.replace(self, source=None, files=())
 
 
 # ----------------------------------------------------------------------------------------

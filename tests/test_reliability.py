@@ -186,3 +186,31 @@ def test_interrupted_batch_resumes_with_the_interrupted_entry(tmp_path):
     assert "interrupted before; fitting it again" in done.stderr
     results = sorted(p for p in out.glob("*.json") if p.name != "batch.json")
     assert [json.loads(p.read_text())["status"] for p in results] == ["converged"] * 2
+
+
+def test_hundred_distinct_scene_files_in_one_process(folder, tmp_path):
+    """100 batch entries whose scene files differ only in name share one set of compiled
+    programs: the process's memory maps stay flat (before, each new file compiled its own
+    programs, about 900 maps each, and a batch of 80 died at the kernel's 65,530)."""
+    text = open(os.path.join(folder, "s.toml")).read()
+    lst = tmp_path / "list.txt"
+    lines = []
+    for i in range(100):
+        (tmp_path / f"s{i}.toml").write_text(text)
+        lines.append(f"{os.path.join(folder, 't.png')} s{i}.toml")
+
+    def maps():
+        with open("/proc/self/maps") as f:
+            return sum(1 for _ in f)
+
+    out = tmp_path / "out"
+    out.mkdir()
+    args = ["--batch", str(lst), "--out-dir", str(out), "--free", "theta,phi", "--quiet"]
+    lst.write_text("\n".join(lines[:10]) + "\n")
+    assert fit_light_params(args) == 0  # compiles what the entries share
+    warm = maps()
+    lst.write_text("\n".join(lines) + "\n")
+    assert fit_light_params(args) == 0
+    summary = json.loads((out / "batch.json").read_text())
+    assert summary["counts"] == {"converged": 100}
+    assert maps() - warm < 500, (warm, maps())
