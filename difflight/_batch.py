@@ -7,10 +7,16 @@ input, with the one-line message), where NAME is the target's file stem plus a s
 the two paths, so a re-run finds what a killed run finished and skips it. ``batch.json`` in
 the output folder lists every entry with its status and is rewritten after each one. Every
 file is written to a temporary name and renamed: a kill leaves no half-written output.
+
+Several processes may share one output folder (on one machine): each entry is fitted under
+a lock file ``OUT_DIR/NAME.lock`` holding the process id, so no entry is fitted twice; an
+entry locked by a live process is recorded as ``elsewhere``, a lock left by a dead process is
+taken over.
 """
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
@@ -66,6 +72,40 @@ def _read_done(path: str, say: Callable[[str], None]) -> dict | None:
         return None
 
 
+def _lock(path: str) -> int | None:
+    """Take the entry's lock file (holding this process's id): ``None`` when taken, else the
+    id of the live process on this machine that holds it. A lock left by a dead process is
+    taken over."""
+    for _ in range(2):
+        try:
+            fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+        except FileExistsError:
+            try:
+                with open(path) as f:
+                    holder = int(f.read().strip() or 0)
+            except (OSError, ValueError):
+                holder = 0
+            if holder > 0 and _alive(holder):
+                return holder
+            with contextlib.suppress(FileNotFoundError):
+                os.remove(path)  # stale: its process is gone
+            continue
+        with os.fdopen(fd, "w") as f:
+            f.write(str(os.getpid()))
+        return None
+    return -1  # lost a race to another process twice: leave the entry to it
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
 def run_batch(list_path: str, out_dir: str, fit_one: Callable[[str, str], dict], *,
               redo: bool = False, say: Callable[[str], None] = lambda m: None) -> dict:
     """Fit every entry of ``list_path``; ``fit_one(target, scene)`` returns the JSON result
@@ -94,9 +134,14 @@ def run_batch(list_path: str, out_dir: str, fit_one: Callable[[str, str], dict],
             _write_json(err, {"status": "error", "error": e["error"], "line": e["line"]})
             row.update(status="error", message=e["error"])
             say(f"[{k}/{len(entries)}] {e['error']}")
+        elif (holder := _lock(lock := os.path.join(out_dir, e["name"] + ".lock"))) is not None:
+            row.update(status="elsewhere", message=f"being fitted by process {holder}")
         else:
             try:
-                doc = fit_one(e["target"], e["scene"])
+                # Another process may have finished it between the first look and the lock.
+                doc = (_read_done(out, say) if not redo and os.path.exists(out) else None)
+                doc = doc if doc and doc.get("status") != "interrupted" else fit_one(
+                    e["target"], e["scene"])
                 _write_json(out, doc)
                 row.update(status=doc["status"], message=doc["message"])
             except KeyboardInterrupt:
@@ -106,8 +151,11 @@ def run_batch(list_path: str, out_dir: str, fit_one: Callable[[str, str], dict],
                 _write_json(err, {"status": "error", "error": msg, "target": e["target"],
                                   "scene": e["scene"], "type": type(ex).__name__})
                 row.update(status="error", message=msg)
+            finally:
+                with contextlib.suppress(FileNotFoundError):
+                    os.remove(lock)
             say(f"[{k}/{len(entries)}] {e['name']}: {row['status']}"
-                + (f" ({row['message']})" if row["status"] == "error" else ""))
+                + (f" ({row['message']})" if row["status"] in ("error", "elsewhere") else ""))
         summary["entries"].append(row)
         _write_json(os.path.join(out_dir, "batch.json"), summary)
         if row["status"] == "interrupted":  # written as interrupted; a rerun fits it again

@@ -169,7 +169,7 @@ def _fit_batch(args, free, say) -> int:
           file=sys.stderr if args.quiet else sys.stdout)
     if summary.get("interrupted"):
         return _exit_for_signal()
-    return EXIT_OK if set(counts) <= {"converged"} else EXIT_NOT_CONVERGED
+    return EXIT_OK if set(counts) <= {"converged", "elsewhere"} else EXIT_NOT_CONVERGED
 
 
 def _exit_for_signal() -> int:

@@ -214,3 +214,30 @@ def test_hundred_distinct_scene_files_in_one_process(folder, tmp_path):
     summary = json.loads((out / "batch.json").read_text())
     assert summary["counts"] == {"converged": 100}
     assert maps() - warm < 500, (warm, maps())
+
+
+def test_batch_entry_locks(folder, tmp_path):
+    """An entry locked by another live process is left to it (status elsewhere, exit 0);
+    a lock left by a dead process is taken over and the entry fitted."""
+    lst = tmp_path / "list.txt"
+    lst.write_text(f"{os.path.join(folder, 't.png')} {os.path.join(folder, 's.toml')}\n")
+    out = tmp_path / "out"
+    out.mkdir()
+    args = ["--batch", str(lst), "--out-dir", str(out), "--free", "theta,phi", "--quiet"]
+    from difflight._batch import read_batch_list
+
+    (entry,) = read_batch_list(str(lst))
+    lock = out / (entry["name"] + ".lock")
+    other = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        lock.write_text(str(other.pid))
+        assert fit_light_params(args) == 0
+        summary = json.loads((out / "batch.json").read_text())
+        assert summary["entries"][0]["status"] == "elsewhere"
+        assert not (out / (entry["name"] + ".json")).exists() and lock.exists()
+    finally:
+        other.kill()
+        other.wait()
+    assert fit_light_params(args) == 0  # the holder is gone: the lock is stale
+    assert json.loads((out / (entry["name"] + ".json")).read_text())["status"] == "converged"
+    assert not lock.exists()
