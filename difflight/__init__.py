@@ -1,6 +1,7 @@
 """difflight: fit Direct3D 9 style lights to images with a differentiable JAX renderer."""
 
 from ._blending import blend as blend
+from ._cache import clear_caches as clear_caches
 from ._camera import Camera as Camera
 from ._lighting import MODELS as MODELS
 from ._lighting import attenuation_factor as attenuation_factor

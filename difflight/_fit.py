@@ -19,6 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._cache import release_if_crowded
 from ._diagnostics import identifiability, image_metrics, single_threaded_blas
 from ._lighting import MODELS
 from ._lights import SpotLight
@@ -308,6 +309,7 @@ def fit(targets, scene, *, model: str = "d3d9",
         rasterizing, preconditioning), ``compile``, ``solve``, ``diagnostics`` and ``total``.
     """
     t_start = time.perf_counter()
+    release_if_crowded()  # a long run over many problem structures: free old programs
     _check_solver_args(solver, max_steps)
     prepared, problem_of, layout, base, free_per = _setup(
         targets, scene, model=model, free=free, shading=shading, mask=mask, lights=lights,
@@ -406,6 +408,7 @@ def fit_batch(targets: Sequence, scene, *, model: str = "d3d9",
         raise ValueError("fit_batch: no targets")
     if not isinstance(scene, Scene):
         raise ValueError("fit_batch: the images of a batch share one scene")
+    release_if_crowded()
     _check_solver_args(solver, max_steps)
     if vectorize is None:
         vectorize = jax.default_backend() != "cpu"

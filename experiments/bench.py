@@ -72,7 +72,8 @@ sys.path.insert(0, os.path.join(HERE, "..", "tests"))
 from bench_render import make_scene, spot_params, with_params  # noqa: E402
 from naive_raster import interior_edges, naive_render_colours  # noqa: E402
 
-SECTIONS = ("render", "fit", "first_fit", "scaling", "memory", "batch", "peers", "floor")
+SECTIONS = ("render", "fit", "first_fit", "scaling", "memory", "batch", "peers", "floor",
+            "longrun")
 FREE = "theta,phi,diffuse"
 TRUE_THETA, TRUE_PHI = 25.0, 50.0
 GUESS_THETA, GUESS_PHI, GUESS_DIFFUSE = 18.0, 58.0, 0.8
@@ -965,9 +966,21 @@ def targets_md(b: Bench, results: dict, quick: bool) -> list[str]:
     return lines
 
 
+def section_longrun(b: Bench, md: list[str]) -> dict:
+    """Memory maps and RSS over many fits in one process (experiments/bench_longrun.py)."""
+    import bench_longrun
+
+    quick = b.cfg["quick"]
+    say(md, "", "## Long run (`experiments/bench_longrun.py`)", "",
+        bench_longrun.__doc__.split("\n\n")[1].replace("\n", " "))
+    lines = bench_longrun.longrun(12 if quick else 1000, 4 if quick else 30)
+    md.extend(lines)
+    return {"lines": lines}
+
+
 RUNNERS = {"render": section_render, "fit": section_fit, "first_fit": section_first_fit,
            "scaling": section_scaling, "memory": section_memory, "batch": section_batch,
-           "peers": section_peers, "floor": section_floor}
+           "peers": section_peers, "floor": section_floor, "longrun": section_longrun}
 
 
 def main(argv=None) -> int:

@@ -15,8 +15,6 @@ def _release_compiled_programs():
     modules; the kernel allows 65,530 (vm.max_map_count). The next compile then crashed inside
     LLVM, with SIGSEGV or SIGABRT. Each module's programs are freed when it ends."""
     yield
-    from difflight import _solve, _targets
+    import difflight
 
-    _solve._COMPILED.clear()
-    _targets._FRAGMENTS.clear()
-    jax.clear_caches()
+    difflight.clear_caches()

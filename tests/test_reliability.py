@@ -241,3 +241,19 @@ def test_batch_entry_locks(folder, tmp_path):
     assert fit_light_params(args) == 0  # the holder is gone: the lock is stale
     assert json.loads((out / (entry["name"] + ".json")).read_text())["status"] == "converged"
     assert not lock.exists()
+
+
+def test_caches_are_released_near_the_map_limit(folder):
+    """Above the high-water mark of memory maps every compiled program and cached fragment
+    set is freed (a long run over many problem structures would otherwise crash in LLVM)."""
+    import difflight as dl
+    from difflight import _cache, _solve, _targets
+
+    dl.fit(os.path.join(folder, "t.png"), dl.load_scene(os.path.join(folder, "s.toml")),
+           free="theta,phi")
+    assert _solve._COMPILED and _targets._FRAGMENTS
+    assert _cache.memory_maps() > 100
+    assert not _cache.release_if_crowded(limit=10**9)
+    assert _solve._COMPILED
+    assert _cache.release_if_crowded(limit=0)
+    assert not _solve._COMPILED and not _targets._FRAGMENTS
