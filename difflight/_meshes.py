@@ -139,9 +139,30 @@ def _unit(v, name: str) -> np.ndarray:
     return a / n
 
 
+# Bytes per vertex of a built mesh, temporaries included: positions, normals and the
+# per-vertex material (13 numbers) in float64, the grid's index arrays, and a factor 3 for the
+# intermediate copies numpy and JAX make while building it.
+_BYTES_PER_VERTEX = 3 * (8 * (3 + 3 + 13) + 2 * 3 * 8)
+
+
+def _check_size(vertices: int, what: str) -> None:
+    """Refuse, before allocating, a mesh that would not fit in this machine's free memory."""
+    need = vertices * _BYTES_PER_VERTEX
+    try:
+        with open("/proc/meminfo") as f:
+            have = next(int(x.split()[1]) for x in f if x.startswith("MemAvailable")) * 1024
+    except (OSError, StopIteration, ValueError):
+        return
+    if need > have:
+        raise ValueError(f"{what} would make {vertices:.3g} vertices, about "
+                         f"{need / 2**30:.3g} GiB, but {have / 2**30:.1f} GiB is free; use "
+                         "fewer subdivisions")
+
+
 def _grid(center, u_axis, v_axis, size_u, size_v, subdivisions):
     """(s+1)^2 vertices and 2 s^2 faces of a planar grid; CCW seen from u x v."""
     s = int(subdivisions)
+    _check_size((s + 1) ** 2, f"subdivisions = {s}")
     t = np.linspace(-0.5, 0.5, s + 1)
     uu, vv = np.meshgrid(t * size_u, t * size_v, indexing="xy")
     verts = center + uu.reshape(-1, 1) * u_axis + vv.reshape(-1, 1) * v_axis

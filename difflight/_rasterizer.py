@@ -48,7 +48,8 @@ from jaxtyping import Array, Float, Int
 from ._camera import Camera
 from ._meshes import edge_partners
 
-__all__ = ["RasterSettings", "Fragments", "rasterize", "plan_raster", "RasterOverflowWarning"]
+__all__ = ["RasterSettings", "Fragments", "rasterize", "plan_raster", "RasterOverflowWarning",
+           "check_memory"]
 
 # D_j below this is treated as zero coverage: d^2 > ln(1/1e-4 - 1) sigma (reference section 5).
 _COVERAGE_EPS = 1e-4
@@ -419,9 +420,8 @@ def _aggregate(dist, depth, valid, camera: Camera, settings: RasterSettings):
     return e / denom[..., None], e_bg / denom
 
 
-@eqx.filter_jit
-def _rasterize(verts, faces, camera: Camera, settings: RasterSettings, partners=None
-               ) -> Fragments:
+def _rasterize_impl(verts, faces, camera: Camera, settings: RasterSettings, partners=None
+                    ) -> Fragments:
     T, K, C = settings.tile_size, settings.faces_per_pixel, settings.max_faces_per_tile
     nx, ny = _grid_tiles(camera, settings)
     ndc_scale = 2.0 / min(camera.width, camera.height)
@@ -487,6 +487,62 @@ def _rasterize(verts, faces, camera: Camera, settings: RasterSettings, partners=
                      dists=to_image(jnp.where(chosen >= 0, dist, -jnp.inf)), overflow=overflow)
 
 
+_rasterize = eqx.filter_jit(_rasterize_impl)
+
+# From this many (sub-)pixels on, an eager rasterize first asks XLA how much memory the
+# compiled rasterizer needs and refuses a request that does not fit (one extra compile).
+_CHECK_PIXELS = 2048 * 2048
+
+
+def _available_bytes() -> tuple[int | None, str]:
+    """Free memory of the default device: the accelerator's own, or the machine's."""
+    device = jax.devices()[0]
+    stats = device.memory_stats() if device.platform != "cpu" else None
+    if stats and "bytes_limit" in stats:
+        return stats["bytes_limit"] - stats.get("bytes_in_use", 0), str(device.device_kind)
+    try:
+        with open("/proc/meminfo") as f:
+            kb = next(int(x.split()[1]) for x in f if x.startswith("MemAvailable"))
+        return kb * 1024, "this machine (CPU)"
+    except (OSError, StopIteration, ValueError):
+        return None, "this machine"
+
+
+def check_memory(lower, what: str) -> None:
+    """Refuse, before allocating, work that needs more memory than is free: ``lower()``
+    returns the ``jax.jit(...).lower(...)`` of the work, whose compiled memory analysis
+    (temporaries and outputs) is held against the device's free memory; ``what`` describes
+    the work for the message."""
+    try:
+        m = lower().compile().memory_analysis()
+    except Exception:  # noqa: BLE001 - backends without the analysis: nothing to check
+        return
+    if m is None:
+        return
+    need = int(m.temp_size_in_bytes) + int(m.output_size_in_bytes)
+    have, where = _available_bytes()
+    if have is not None and need > have:
+        raise ValueError(f"{what} needs {need / 2**30:.1f} GiB but {have / 2**30:.1f} GiB is "
+                         f"free on {where}; use a smaller camera, fewer samples or fewer "
+                         "faces")
+
+
+def raster_work(camera: Camera, settings: RasterSettings, faces: int) -> str:
+    """'W x H pixels (N x N samples each) with F faces' for messages."""
+    n = settings.samples
+    return (f"{camera.width}x{camera.height} pixels ({n}x{n} samples each) with {faces} "
+            "faces")
+
+
+def _check_memory(verts, faces, camera: Camera, settings: RasterSettings, partners) -> None:
+    run = jax.jit(lambda v, f, p: _rasterize_impl(v, f, camera, settings, p))
+    base = Camera(eye=camera.eye, rotation=camera.rotation, focal=camera.focal,
+                  width=camera.width // settings.samples,
+                  height=camera.height // settings.samples, near=camera.near, far=camera.far)
+    check_memory(lambda: run.lower(verts, faces, partners),
+                 "rasterizing " + raster_work(base, settings, faces.shape[0]))
+
+
 def rasterize(verts: Float[Array, "V 3"], faces: Int[Array, "F 3"], camera: Camera,
               settings: RasterSettings | None = None, *,
               partners: Int[Array, "F 3"] | None = None) -> Fragments:
@@ -525,6 +581,9 @@ def rasterize(verts: Float[Array, "V 3"], faces: Int[Array, "F 3"], camera: Came
         if partners.shape != faces.shape:
             raise ValueError(f"rasterize: partners must have the shape of faces {faces.shape}, "
                              f"got {partners.shape}")
+    concrete = not isinstance(verts, jax.core.Tracer)
+    if concrete and camera.width * camera.height >= _CHECK_PIXELS:
+        _check_memory(verts, faces, camera, settings, partners)
     frags = _rasterize(verts, faces, camera, settings, partners)
     if not isinstance(frags.overflow, jax.core.Tracer):
         n = int(frags.overflow)

@@ -22,7 +22,15 @@ from jaxtyping import Array, Float
 from ._blending import blend
 from ._lighting import MODELS, shade_vertices
 from ._lights import as_light_list
-from ._rasterizer import Fragments, RasterSettings, plan_raster, rasterize
+from ._rasterizer import (
+    _CHECK_PIXELS,
+    Fragments,
+    RasterSettings,
+    check_memory,
+    plan_raster,
+    raster_work,
+    rasterize,
+)
 from ._scene import Scene
 from ._sensor import blur, expose
 from ._shading import SHADINGS, VertexMap, shade_fragments
@@ -154,7 +162,15 @@ def render(scene: Scene, lights=None, *, model: str | None = None, shading: str 
             raise ValueError("render: call difflight.plan_scene(scene) outside jit/grad first "
                              "so the rasterizer's bin capacities are static")
         scene = plan_scene(scene)
-    saturate = scene.saturate if saturate is None else saturate
-    specular = scene.specular if specular is None else specular
-    return _render(scene.content(), lights, fragments, model, shading, bool(saturate),
-                   bool(specular), bool(check_domain))
+    saturate = bool(scene.saturate if saturate is None else saturate)
+    specular = bool(scene.specular if specular is None else specular)
+    scene = scene.content()
+    cam, n = scene.camera, scene.raster.samples
+    if (fragments is None and not isinstance(scene.mesh.vertices, jax.core.Tracer)
+            and cam.width * cam.height * n * n >= _CHECK_PIXELS):
+        check_memory(lambda: jax.jit(lambda sc, lt: _render(
+            sc, lt, None, model, shading, saturate, specular, bool(check_domain))).lower(
+                scene, lights),
+            "rendering " + raster_work(cam, scene.raster, scene.mesh.num_faces))
+    return _render(scene, lights, fragments, model, shading, saturate, specular,
+                   bool(check_domain))

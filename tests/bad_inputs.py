@@ -239,6 +239,9 @@ CASES = [
         _window_exr(d, "win.exr"), "--scene", "s.toml"], 2, "does not cover the display"),
     ("PNG with a non-sRGB ICC profile", lambda d: [_lab_png(d, "lab.png"), "--scene",
                                                    "s.toml"], 2, "is not sRGB"),
+    ("a mesh too large for memory", lambda d: ["t.png", "--scene", _scene(
+        d, "huge.toml", "subdivisions = 12", "subdivisions = 1000000000")], 2,
+     "would make 1e+18 vertices"),
     ("sub-pixel samples below 1", lambda d: ["t.png", "--scene", "s.toml", "--samples", "0"],
      2, "samples must be an integer in [1, 16]"),
     ("negative optical blur", lambda d: ["t.png", "--scene", "s.toml", "--psf-sigma-px",

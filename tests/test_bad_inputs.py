@@ -40,3 +40,21 @@ def test_bad_input(folder, what, build, code, needle):
 
 def test_at_least_25_cases():
     assert len(CASES) >= 25
+
+
+def test_render_too_large_for_memory_is_refused(tmp_path, capsys):
+    """A camera whose render would not fit in free memory: one line with the size it needs,
+    before anything is allocated (XLA's memory analysis of the compiled render)."""
+    from bad_inputs import small_scene_text
+
+    from difflight._cli import main
+
+    scene = tmp_path / "big.toml"
+    scene.write_text(small_scene_text().replace("width = 48", "width = 16000").replace(
+        "height = 48", "height = 16000"))
+    out = tmp_path / "big.exr"
+    assert main(["render", str(scene), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "rendering 16000x16000 pixels" in err[0] and "GiB" in err[0]
+    assert "needs" in err[0] and "is free on" in err[0]
+    assert not out.exists()
