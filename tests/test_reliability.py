@@ -257,3 +257,43 @@ def test_caches_are_released_near_the_map_limit(folder):
     assert _solve._COMPILED
     assert _cache.release_if_crowded(limit=0)
     assert not _solve._COMPILED and not _targets._FRAGMENTS
+
+
+def test_every_status_is_written_as_strict_json(folder, tmp_path):
+    """Each FitStatus, with the non-finite numbers the bad cases carry (an infinite condition
+    number, NaN in the loss history and the metrics), goes through the CLI's writer and is
+    read back by a strict parser."""
+    import dataclasses
+    import math
+
+    import difflight as dl
+    from difflight._fit import FitStatus, result_to_json
+    from difflight._io import json_bytes
+
+    result = dl.fit(os.path.join(folder, "t.png"),
+                    dl.load_scene(os.path.join(folder, "s.toml")), free="theta,phi")
+
+    def strict(name):
+        raise ValueError(f"non-standard JSON constant {name}")
+
+    for status in FitStatus:
+        bad = dataclasses.replace(
+            result, status=status,
+            identifiability=dict(result.identifiability, condition_number=math.inf),
+            loss_history=list(result.loss_history) + [math.nan],
+            metrics=dict(result.metrics, r2=-math.inf))
+        path = tmp_path / f"{status.value}.json"
+        path.write_bytes(json_bytes(result_to_json(bad)))
+        doc = json.loads(path.read_text(), parse_constant=strict)
+        assert doc["status"] == status.value
+        assert doc["identifiability"]["condition_number"] is None
+        assert doc["loss_history"][-1] is None and doc["metrics"]["r2"] is None
+        assert "identifiability.condition_number: inf" in doc["nonfinite"]
+
+
+def test_max_steps_fit_writes_json_and_exits_1(folder, tmp_path):
+    out = tmp_path / "r.json"
+    assert fit_light_params([os.path.join(folder, "t.png"), "--scene",
+                             os.path.join(folder, "s.toml"), "--max-steps", "1", "--out",
+                             str(out), "--quiet"]) == 1
+    assert json.loads(out.read_text())["status"] == "max_steps"
