@@ -124,6 +124,7 @@ def _fit(args) -> int:
         raise ValueError("--scene is required (a scene file with a first guess of the light)")
     if args.report and not args.report.lower().endswith(".png"):
         raise ValueError(f"{args.report}: --report writes a PNG figure; give a .png path")
+    enable_compilation_cache()  # before the scene: planning it compiles
     scene = _scene_of(args.scene, args)
     inputs = {t: "target" for t in args.targets} | {f: "scene file" if f == scene.source
                                                     else "mesh file" for f in scene.files}
@@ -133,7 +134,6 @@ def _fit(args) -> int:
     for out in (args.out, args.report):
         if out:
             check_output_path(out, overwrite=args.force)
-    enable_compilation_cache()
     doc, result = _fit_document(args.targets, scene, args, free, say)
     if args.out:
         write_bytes_atomically(args.out, json_bytes(doc), overwrite=args.force)
