@@ -85,7 +85,7 @@ def _lock(path: str) -> int | None:
                     holder = int(f.read().strip() or 0)
             except (OSError, ValueError):
                 holder = 0
-            if holder > 0 and _alive(holder):
+            if holder > 0 and holder != os.getpid() and _alive(holder):
                 return holder
             with contextlib.suppress(FileNotFoundError):
                 os.remove(path)  # stale: its process is gone
@@ -139,9 +139,9 @@ def run_batch(list_path: str, out_dir: str, fit_one: Callable[[str, str], dict],
         else:
             try:
                 # Another process may have finished it between the first look and the lock.
-                doc = (_read_done(out, say) if not redo and os.path.exists(out) else None)
-                doc = doc if doc and doc.get("status") != "interrupted" else fit_one(
-                    e["target"], e["scene"])
+                doc = _read_done(out, say) if not redo and os.path.exists(out) else None
+                if not doc or doc.get("status") == "interrupted":
+                    doc = fit_one(e["target"], e["scene"])
                 _write_json(out, doc)
                 row.update(status=doc["status"], message=doc["message"])
             except KeyboardInterrupt:

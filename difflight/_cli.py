@@ -53,6 +53,11 @@ def check_outputs_apart(outputs: dict[str, str | None], inputs: dict[str, str]) 
         taken[real] = f"the {option} output {path}"
 
 
+def _scene_inputs(scene) -> dict[str, str]:
+    """{path: what} of the files a scene was read from."""
+    return {f: "scene file" if f == scene.source else "mesh file" for f in scene.files}
+
+
 def _scene_of(path, args):
     """The scene file, with the command line's sensor settings over its [render] ones."""
     from ._renderer import with_sensor
@@ -75,8 +80,7 @@ def _render(args) -> int:
 
     t0 = time.perf_counter()
     scene = _scene_of(args.scene, args)
-    check_outputs_apart({"--out": args.out}, {f: "scene file" if f == scene.source
-                                              else "mesh file" for f in scene.files})
+    check_outputs_apart({"--out": args.out}, _scene_inputs(scene))
     check_output_path(args.out, overwrite=args.force)  # fail before the work, not after
     if not scene.lights:
         raise ValueError(f"{args.scene}: the scene has no [[lights]] to render with")
@@ -126,8 +130,7 @@ def _fit(args) -> int:
         raise ValueError(f"{args.report}: --report writes a PNG figure; give a .png path")
     enable_compilation_cache()  # before the scene: planning it compiles
     scene = _scene_of(args.scene, args)
-    inputs = {t: "target" for t in args.targets} | {f: "scene file" if f == scene.source
-                                                    else "mesh file" for f in scene.files}
+    inputs = {t: "target" for t in args.targets} | _scene_inputs(scene)
     if args.mask not in ("auto", "none"):
         inputs[args.mask] = "mask"
     check_outputs_apart({"--out": args.out, "--report": args.report}, inputs)

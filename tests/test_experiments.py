@@ -29,7 +29,7 @@ def test_fit_mitsuba_quick(tmp_path, capsys):
     assert fit_mitsuba.main(["--quick", "--out-dir", str(tmp_path)]) == 0
     text = (tmp_path / "fit_mitsuba.md").read_text()
     row = next(line for line in text.splitlines() if line.startswith("| spot_wall | d3d9 |"))
-    theta, phi = (float(c.split()[0]) for c in row.split("|")[5:7])
+    theta, phi = (float(c.split()[0]) for c in row.split("|")[6:8])  # after samples, it
     # Mitsuba's cone: 2 x beam_width = 25, 2 x cutoff = 50 (different ramp shape: +- 2 deg).
     assert abs(theta - 25) < 2 and abs(phi - 50) < 2
 
