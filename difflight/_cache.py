@@ -22,10 +22,11 @@ def clear_caches() -> None:
     """Free every compiled program and cached fragment set of this process (JAX's too)."""
     import jax
 
-    from . import _solve, _targets
+    from . import _rasterizer, _solve, _targets
 
     _solve._COMPILED.clear()
     _targets._FRAGMENTS.clear()
+    _rasterizer._FITS_IN_MEMORY.clear()
     jax.clear_caches()
 
 

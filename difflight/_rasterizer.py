@@ -508,11 +508,17 @@ def _available_bytes() -> tuple[int | None, str]:
         return None, "this machine"
 
 
-def check_memory(lower, what: str) -> None:
+_FITS_IN_MEMORY: set = set()  # keys of work already found to fit (checked once per process)
+
+
+def check_memory(lower, what: str, key=None) -> None:
     """Refuse, before allocating, work that needs more memory than is free: ``lower()``
     returns the ``jax.jit(...).lower(...)`` of the work, whose compiled memory analysis
     (temporaries and outputs) is held against the device's free memory; ``what`` describes
-    the work for the message."""
+    the work for the message. ``key`` (hashable: the work's shapes and settings) skips the
+    check, and its compile, for work of that key that fitted before."""
+    if key is not None and key in _FITS_IN_MEMORY:
+        return
     try:
         m = lower().compile().memory_analysis()
     except Exception:  # noqa: BLE001 - backends without the analysis: nothing to check
@@ -525,6 +531,8 @@ def check_memory(lower, what: str) -> None:
         raise ValueError(f"{what} needs {need / 2**30:.1f} GiB but {have / 2**30:.1f} GiB is "
                          f"free on {where}; use a smaller camera, fewer samples or fewer "
                          "faces")
+    if key is not None:
+        _FITS_IN_MEMORY.add(key)
 
 
 def raster_work(camera: Camera, settings: RasterSettings, faces: int) -> str:
@@ -540,7 +548,9 @@ def _check_memory(verts, faces, camera: Camera, settings: RasterSettings, partne
                   width=camera.width // settings.samples,
                   height=camera.height // settings.samples, near=camera.near, far=camera.far)
     check_memory(lambda: run.lower(verts, faces, partners),
-                 "rasterizing " + raster_work(base, settings, faces.shape[0]))
+                 "rasterizing " + raster_work(base, settings, faces.shape[0]),
+                 key=("rasterize", camera.width, camera.height, settings, verts.shape,
+                      faces.shape, str(verts.dtype)))
 
 
 def rasterize(verts: Float[Array, "V 3"], faces: Int[Array, "F 3"], camera: Camera,

@@ -171,6 +171,9 @@ def render(scene: Scene, lights=None, *, model: str | None = None, shading: str 
         check_memory(lambda: jax.jit(lambda sc, lt: _render(
             sc, lt, None, model, shading, saturate, specular, bool(check_domain))).lower(
                 scene, lights),
-            "rendering " + raster_work(cam, scene.raster, scene.mesh.num_faces))
+            "rendering " + raster_work(cam, scene.raster, scene.mesh.num_faces),
+            key=("render", cam.width, cam.height, scene.raster, scene.mesh.vertices.shape,
+                 scene.mesh.num_faces, str(scene.mesh.vertices.dtype), model, shading,
+                 saturate, specular))
     return _render(scene, lights, fragments, model, shading, saturate, specular,
                    bool(check_domain))
