@@ -17,31 +17,40 @@ from ._meshes import edge_partners as edge_partners
 from ._meshes import load_mesh as load_mesh
 from ._meshes import merge_meshes as merge_meshes
 from ._meshes import quad as quad
-from ._rasterizer import Fragments as Fragments
-from ._rasterizer import RasterOverflowWarning as RasterOverflowWarning
-from ._rasterizer import RasterSettings as RasterSettings
-from ._rasterizer import plan_raster as plan_raster
+from ._raster_plan import Fragments as Fragments
+from ._raster_plan import RasterOverflowWarning as RasterOverflowWarning
+from ._raster_plan import RasterSettings as RasterSettings
+from ._raster_plan import plan_raster as plan_raster
 from ._rasterizer import rasterize as rasterize
-from ._renderer import plan_scene as plan_scene
 from ._renderer import rasterize_scene as rasterize_scene
 from ._renderer import render as render
 from ._renderer import with_sensor as with_sensor
 from ._scene import Scene as Scene
-from ._scene import SceneError as SceneError
-from ._scene import load_scene as load_scene
+from ._scene import plan_scene as plan_scene
+from ._scene_file import SceneError as SceneError
+from ._scene_file import load_scene as load_scene
 from ._shading import VertexMap as VertexMap
 from ._shading import interpolate as interpolate
 from ._shading import shade_fragments as shade_fragments
 from ._shading import vertex_map as vertex_map
 
-__version__ = "0.1.0"
-
-from ._fit import FitResult as FitResult  # noqa: E402
-from ._fit import FitStatus as FitStatus  # noqa: E402
+from ._cache import enable_persistent_cache as enable_persistent_cache  # noqa: E402
 from ._fit import fit as fit  # noqa: E402
 from ._fit import fit_batch as fit_batch  # noqa: E402
-from ._fit import result_to_json as result_to_json  # noqa: E402
 from ._io import ImageError as ImageError  # noqa: E402
 from ._io import read_image as read_image  # noqa: E402
 from ._io import write_image as write_image  # noqa: E402
+from ._monitor import Monitor as Monitor  # noqa: E402
+from ._monitor import PrintMonitor as PrintMonitor  # noqa: E402
+from ._monitor import SignalMonitor as SignalMonitor  # noqa: E402
+from ._options import DEFAULT_FREE as DEFAULT_FREE  # noqa: E402
+from ._options import SOLVERS as SOLVERS  # noqa: E402
+from ._options import FitOptions as FitOptions  # noqa: E402
+from ._result import FitResult as FitResult  # noqa: E402
+from ._result import FitStatus as FitStatus  # noqa: E402
+from ._result import Identifiability as Identifiability  # noqa: E402
+from ._result import ImageMetrics as ImageMetrics  # noqa: E402
+from ._select import Candidate as Candidate  # noqa: E402
+from ._select import Selection as Selection  # noqa: E402
 from ._select import select_model as select_model  # noqa: E402
+from ._version import __version__ as __version__  # noqa: E402

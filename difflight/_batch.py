@@ -4,14 +4,14 @@ A list file holds one pair a line, ``TARGET SCENE`` separated by white space (``
 comment; relative paths are relative to the list file's folder). Each pair gets a result
 ``OUT_DIR/NAME.json`` (the fit, whatever its status) or ``OUT_DIR/NAME.error.json`` (bad
 input, with the one-line message), where NAME is the target's file stem plus a short hash of
-the two paths, so a re-run finds what a killed run finished and skips it. ``batch.json`` in
+the two paths (``demo_target-1a2b3c4d.json``), so a re-run finds what a killed run finished and skips it. ``batch.json`` in
 the output folder lists every entry with its status and is rewritten after each one. Every
 file is written to a temporary name and renamed: a kill leaves no half-written output.
 
 Several processes may share one output folder (on one machine): each entry is fitted under
 a lock file ``OUT_DIR/NAME.lock`` holding the process id, so no entry is fitted twice; an
 entry locked by a live process is recorded as ``elsewhere``, a lock left by a dead process is
-taken over.
+taken over. The output folder is made when it does not exist and its parent does.
 """
 
 from __future__ import annotations
@@ -111,7 +111,12 @@ def run_batch(list_path: str, out_dir: str, fit_one: Callable[[str, str], dict],
     """Fit every entry of ``list_path``; ``fit_one(target, scene)`` returns the JSON result
     or raises ``ValueError``/``OSError`` for bad input. Returns the summary (also written)."""
     if not os.path.isdir(out_dir):
-        raise ValueError(f"{out_dir}: output folder does not exist")
+        parent = os.path.dirname(os.path.abspath(out_dir))
+        if os.path.exists(out_dir) or not os.path.isdir(parent):
+            why = "not a folder" if os.path.exists(out_dir) else f"no parent folder {parent}"
+            raise ValueError(f"{out_dir}: output folder does not exist and cannot be made "
+                             f"({why})")
+        os.mkdir(out_dir)
     check_output_path(os.path.join(out_dir, "batch.json"), overwrite=True)
     entries = read_batch_list(list_path)
     summary = {"list": os.path.abspath(list_path), "entries": []}

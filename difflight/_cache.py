@@ -1,33 +1,75 @@
 """The process's caches of compiled programs and derived data, in one place.
 
-difflight keeps compiled solves (:mod:`difflight._solve`, an LRU keyed by problem
-structure), each recent scene's fragments and VertexMap (:mod:`difflight._targets`), and
-JAX keeps every program it compiled. XLA's CPU backend maps memory for each compiled
-program, and the kernel allows a process about 65,530 maps (``vm.max_map_count``): a long
-run over many *different* problem structures would reach it and crash inside LLVM.
-:func:`release_if_crowded`, called at the start of every fit, frees all of them when the
-process nears that limit. Programs of one structure are shared whatever the scene files are
-called (see ``Scene.content``), so ordinary batches never get there.
+difflight keeps compiled solves (:mod:`difflight._solve_loop`, an LRU keyed by problem
+structure), each recent scene's fragments and VertexMap (:mod:`difflight._targets`), the
+memory checks already made (:mod:`difflight._rasterizer`), and JAX keeps every program it
+compiled. :func:`clear_caches` frees them all; :func:`enable_persistent_cache` makes JAX
+keep compiled programs on disk, so that a fresh process starts fast.
+
+XLA's CPU backend maps memory for each compiled program, and the kernel allows a process
+about 65,530 maps (``vm.max_map_count``): a long run over many *different* problem
+structures would reach it and crash inside LLVM. :func:`release_if_crowded`, called at the
+start of every fit, frees all of them when the process nears that limit. Programs of one
+structure are shared whatever the scene files are called (see ``Scene.content``), so
+ordinary batches never get there.
 """
 
 from __future__ import annotations
 
-__all__ = ["clear_caches", "memory_maps", "release_if_crowded"]
+import os
+
+__all__ = ["cache_sizes", "clear_caches", "enable_persistent_cache", "memory_maps",
+           "release_if_crowded"]
 
 # Free everything above this many memory maps (the kernel's default limit is 65,530).
 MAPS_HIGH_WATER = 40_000
+
+
+def _registry() -> dict:
+    """The caches difflight itself keeps, by what they hold (each a dict with ``clear``)."""
+    from . import _rasterizer, _solve_loop, _targets
+
+    return {"compiled solves": _solve_loop._COMPILED,
+            "scene fragments": _targets._FRAGMENTS,
+            "memory checks": _rasterizer._FITS_IN_MEMORY}
+
+
+def cache_sizes() -> dict[str, int]:
+    """How many entries each of difflight's caches holds now."""
+    return {name: len(cache) for name, cache in _registry().items()}
 
 
 def clear_caches() -> None:
     """Free every compiled program and cached fragment set of this process (JAX's too)."""
     import jax
 
-    from . import _rasterizer, _solve, _targets
-
-    _solve._COMPILED.clear()
-    _targets._FRAGMENTS.clear()
-    _rasterizer._FITS_IN_MEMORY.clear()
+    for cache in _registry().values():
+        cache.clear()
     jax.clear_caches()
+
+
+def default_cache_dir() -> str:
+    """``$DIFFLIGHT_CACHE_DIR``, else ``~/.cache/difflight/jax``."""
+    return os.environ.get("DIFFLIGHT_CACHE_DIR",
+                          os.path.join(os.path.expanduser("~"), ".cache", "difflight", "jax"))
+
+
+def enable_persistent_cache(path: str | None = None) -> bool:
+    """Keep every compiled program in JAX's persistent compilation cache at ``path``
+    (default :func:`default_cache_dir`), so that the first fit of a new process is fast.
+    Returns False (and changes nothing) where the folder cannot be made, e.g. a read-only
+    home: fitting works, only slower to start."""
+    import jax
+
+    path = default_cache_dir() if path is None else path
+    try:
+        os.makedirs(path, exist_ok=True)
+    except OSError:
+        return False
+    jax.config.update("jax_compilation_cache_dir", path)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    return True
 
 
 def memory_maps() -> int | None:

@@ -1,7 +1,9 @@
 """Command line: ``difflight render`` and ``difflight fit`` (also ``fit-light-params``).
 
-A thin shell over the library: parse kebab-case flags, call the library, turn every expected
-error into one line on stderr and a non-zero exit code (2 for bad input, 130 for Ctrl-C).
+A thin shell over the library: parse kebab-case flags into a :class:`~difflight.FitOptions`
+(whose defaults are the CLI's), call the library, turn every expected error into one line on
+stderr and a non-zero exit code (2 for bad input, 128 + the signal's number when stopped by
+Ctrl-C, SIGTERM or SIGHUP: 130, 143, 129).
 """
 
 from __future__ import annotations
@@ -13,14 +15,33 @@ import time
 
 from ._io import ImageError, check_output_path, json_bytes, write_bytes_atomically, write_image
 from ._lighting import MODELS
+from ._options import DEFAULT_FREE, SOLVERS, FitOptions
 from ._shading import SHADINGS
+from ._version import __version__
 
 __all__ = ["main"]
 
 EXIT_OK, EXIT_NOT_CONVERGED, EXIT_BAD_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 130
 
 
+class _Formatter(argparse.HelpFormatter):
+    """Help that shows every default (a flag's default is off; an option whose default
+    depends on the scene says so in its own text)."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        default = action.default
+        if ("default" in text or default in (None, False, argparse.SUPPRESS)
+                or not action.option_strings):
+            return text
+        return f"{text} (default: {default})"
+
+
 class _Parser(argparse.ArgumentParser):
+    def __init__(self, *args, **kwargs):
+        kwargs.setdefault("formatter_class", _Formatter)
+        super().__init__(*args, **kwargs)
+
     def error(self, message):  # one line, exit 2 (argparse's own convention)
         self.exit(EXIT_BAD_INPUT, f"{self.prog}: error: {message}\n")
 
@@ -95,21 +116,29 @@ def _render(args) -> int:
     return EXIT_OK
 
 
-def _fit_document(targets, scene, args, free, say) -> tuple[dict, object]:
+def fit_options(args) -> FitOptions:
+    """The command line's settings as a FitOptions (``--model all``: d3d9 for each fit,
+    replaced per candidate)."""
+    return FitOptions(model="d3d9" if args.model == "all" else args.model,
+                      solver=args.solver, shading=args.shading, mask=args.mask,
+                      max_steps=args.max_steps, exposure=args.exposure,
+                      multistart=args.multistart)
+
+
+def _fit_document(targets, scene, args, free, monitor) -> tuple[dict, object]:
     """Fit (or select a model) and return the JSON document and the result."""
-    from ._fit import fit, result_to_json
+    from ._fit import fit
     from ._select import select_model
 
-    say(f"fitting {', '.join(map(str, targets))} with model {args.model}, solver "
-        f"{args.solver}, free {','.join(free)}")
-    kw = dict(free=free, solver=args.solver, shading=args.shading, mask=args.mask,
-              max_steps=args.max_steps, exposure=args.exposure, verbose=not args.quiet,
-              multistart=args.multistart)
+    monitor.note(f"fitting {', '.join(map(str, targets))} with model {args.model}, solver "
+                 f"{args.solver}, free {','.join(free)}")
+    options = fit_options(args)
     if args.model == "all":
-        result, table = select_model(targets, scene, **kw)
+        selection = select_model(targets, scene, options, free=free, monitor=monitor)
+        result, table = selection.best, selection.table()
     else:
-        result, table = fit(targets, scene, model=args.model, **kw), None
-    doc = result_to_json(result, timings=not args.no_timings)
+        result, table = fit(targets, scene, options, free=free, monitor=monitor), None
+    doc = result.to_json(timings=not args.no_timings)
     if table is not None:
         doc["models"] = table
     return doc, result
@@ -118,17 +147,20 @@ def _fit_document(targets, scene, args, free, say) -> tuple[dict, object]:
 def _fit(args) -> int:
     from ._params import parse_free
 
+    from ._cache import enable_persistent_cache
+    from ._monitor import SignalMonitor
+
     free = parse_free(args.free)
-    say = (lambda *a: None) if args.quiet else (lambda *a: print(*a, file=sys.stderr))
     if args.batch:
-        return _fit_batch(args, free, say)
+        with SignalMonitor(quiet=args.quiet) as monitor:
+            return _fit_batch(args, free, monitor)
     if not args.targets:
         raise ValueError("give TARGET image(s) and --scene, or --batch LIST --out-dir DIR")
     if not args.scene:
         raise ValueError("--scene is required (a scene file with a first guess of the light)")
     if args.report and not args.report.lower().endswith(".png"):
         raise ValueError(f"{args.report}: --report writes a PNG figure; give a .png path")
-    enable_compilation_cache()  # before the scene: planning it compiles
+    enable_persistent_cache()  # before the scene: planning it compiles
     scene = _scene_of(args.scene, args)
     inputs = {t: "target" for t in args.targets} | _scene_inputs(scene)
     if args.mask not in ("auto", "none"):
@@ -137,111 +169,78 @@ def _fit(args) -> int:
     for out in (args.out, args.report):
         if out:
             check_output_path(out, overwrite=args.force)
-    doc, result = _fit_document(args.targets, scene, args, free, say)
+    with SignalMonitor(quiet=args.quiet) as monitor:
+        doc, result = _fit_document(args.targets, scene, args, free, monitor)
     if args.out:
         write_bytes_atomically(args.out, json_bytes(doc), overwrite=args.force)
     if args.report:
         from ._report import save_report
 
         save_report(result, args.report, overwrite=args.force)
-    print(_summary(doc), file=sys.stderr if args.quiet else sys.stdout)
+    print(result.summary(), file=sys.stderr if args.quiet else sys.stdout)
     if doc["status"] == "interrupted":
-        return _exit_for_signal()
+        return _exit_for_signal(monitor)
     return EXIT_OK if result.converged else EXIT_NOT_CONVERGED
 
 
-def _fit_batch(args, free, say) -> int:
+def _fit_batch(args, free, monitor) -> int:
     from ._batch import run_batch
+    from ._cache import enable_persistent_cache
 
     if args.targets or args.scene or args.out or args.report:
         raise ValueError("--batch takes its targets and scenes from the list; give only "
                          "--out-dir (no TARGET, --scene, --out or --report)")
     if not args.out_dir:
         raise ValueError("--batch needs --out-dir DIR")
-    enable_compilation_cache()
+    enable_persistent_cache()
 
     def fit_one(target, scene_path):
-        doc, _ = _fit_document([target], _scene_of(scene_path, args), args, free,
-                               lambda *a: None)
+        doc, _ = _fit_document([target], _scene_of(scene_path, args), args, free, monitor)
         return doc
 
     summary = run_batch(args.batch, args.out_dir, fit_one, redo=args.force,
-                        say=lambda m: say(m))
+                        say=monitor.note)
     counts = summary["counts"]
     print("batch: " + ", ".join(f"{v} {k}" for k, v in sorted(counts.items())),
           file=sys.stderr if args.quiet else sys.stdout)
     if summary.get("interrupted"):
-        return _exit_for_signal()
+        return _exit_for_signal(monitor)
     return EXIT_OK if set(counts) <= {"converged", "elsewhere"} else EXIT_NOT_CONVERGED
 
 
-def _exit_for_signal() -> int:
+def _exit_for_signal(monitor) -> int:
     """The shell's convention for a run stopped by a signal: 128 + its number (130 for
     Ctrl-C, 143 for SIGTERM, 129 for SIGHUP)."""
-    from ._solve import _Interrupt
-
-    return 128 + _Interrupt.signum if _Interrupt.signum else EXIT_INTERRUPTED
-
-
-def _summary(doc: dict) -> str:
-    t = doc.get("time_s")
-    lines = [f"{doc['model']}: {doc['status']} after {doc['iterations']} iterations"
-             + (f" ({t['solve']:.2f} s solve, {t['compile']:.2f} s compile)" if t else "")]
-    for i, (lt, sd) in enumerate(zip(doc["lights"], doc["std"])):
-        parts = []
-        for key in ("theta_deg", "phi_deg", "falloff"):
-            if key in lt:
-                s = sd.get(key, "fixed")
-                parts.append(f"{key} {lt[key]:.4g}" + (
-                    "" if key not in sd else " (undetermined)" if s is None else
-                    f" +- {s:.2g}"))
-        if "attenuation" in lt:
-            parts.append("attenuation " + ", ".join(f"{a:.4g}" for a in lt["attenuation"]))
-        lines.append(f"  light {i}: " + "; ".join(parts))
-    m = doc.get("metrics", {})
-    if m:
-        lines.append(f"  RMSE {m['rmse']:.4g}, PSNR {m['psnr']:.1f} dB, SSIM {m['ssim']:.4f}, "
-                     f"mean dE2000 {m['delta_e2000']:.3f}")
-    for u in doc["identifiability"]["unidentified"]:
-        lines.append(f"  undetermined: {u}")
-    if doc["status"] != "converged":
-        lines.append(f"  {doc['message']}")
-    return "\n".join(lines)
-
-
-def enable_compilation_cache() -> None:
-    """JAX's persistent compilation cache, so the first fit of a new process is fast."""
-    import os
-
-    import jax
-
-    path = os.environ.get("DIFFLIGHT_CACHE_DIR",
-                          os.path.join(os.path.expanduser("~"), ".cache", "difflight", "jax"))
-    try:
-        os.makedirs(path, exist_ok=True)
-        jax.config.update("jax_compilation_cache_dir", path)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-        jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
-    except OSError:
-        pass  # a read-only home: fitting works, only slower to start
+    return 128 + monitor.signum if monitor.signum else EXIT_INTERRUPTED
 
 
 def _add_fit_arguments(f: argparse.ArgumentParser) -> None:
-    from ._fit import SOLVERS
     from ._params import FREE_NAMES
 
+    d = FitOptions()
     f.add_argument("targets", nargs="*", metavar="TARGET",
-                   help="target image(s): EXR (linear) or PNG/JPEG (sRGB)")
-    f.add_argument("--scene", help="scene file (.toml) with a first guess")
-    f.add_argument("--model", choices=MODELS + ("all",), default="d3d9",
-                   help="lighting model, or 'all' to rank models by BIC")
-    f.add_argument("--free", default="theta,phi,falloff,attenuation",
+                   help="target image(s): EXR (linear) or PNG/JPEG (sRGB); several are fitted "
+                   "jointly")
+    f.add_argument("--scene", help="scene file (.toml) with the camera, geometry and a first "
+                   "guess of the light (docs/scene-format.md)")
+    f.add_argument("--model", choices=MODELS + ("all",), default=d.model,
+                   help="lighting model, or 'all' to fit each with one and two spots and rank "
+                   "them by BIC")
+    f.add_argument("--free", default=",".join(DEFAULT_FREE),
                    help=f"comma-separated free parameters among {','.join(FREE_NAMES)}")
-    f.add_argument("--solver", choices=SOLVERS, default="lm")
-    f.add_argument("--shading", choices=SHADINGS, default=None)
-    f.add_argument("--mask", default="auto", help="auto | none | MASK.png")
-    f.add_argument("--max-steps", type=_int_in(1, 100_000), default=200)
-    f.add_argument("--multistart", type=_int_in(1, 1000), default=1)
+    f.add_argument("--solver", choices=SOLVERS, default=d.solver,
+                   help="lm: Levenberg-Marquardt; gn: Gauss-Newton; dogleg; bfgs; adam (a "
+                   "first-order baseline)")
+    f.add_argument("--shading", choices=SHADINGS, default=d.shading,
+                   help="vertex (Gouraud, as D3D9) or pixel (default: the scene's [render] "
+                   "shading)")
+    f.add_argument("--mask", default=d.mask,
+                   help="auto (covered, unclipped pixels), none (every pixel) or MASK.png "
+                   "(non-zero = fit)")
+    f.add_argument("--max-steps", type=_int_in(1, 100_000), default=d.max_steps,
+                   help="iteration limit of each solve stage")
+    f.add_argument("--multistart", type=_int_in(1, 1000), default=d.multistart,
+                   help="starts: the first guess plus N-1 perturbed ones; the lowest loss wins")
     f.add_argument("--exposure", action="store_true", help="also fit an exposure gain")
     _sensor_arguments(f)
     f.add_argument("--out", help="result JSON")
@@ -252,8 +251,9 @@ def _add_fit_arguments(f: argparse.ArgumentParser) -> None:
                    help="leave time_s out of the JSON, so equal inputs give equal files")
     f.add_argument("--batch", metavar="LIST",
                    help="fit every 'TARGET SCENE' line of LIST (resumable; needs --out-dir)")
-    f.add_argument("--out-dir", help="folder for --batch results")
+    f.add_argument("--out-dir", help="folder for --batch results (made if its parent exists)")
     f.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    f.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     f.set_defaults(run=_fit)
 
 
@@ -269,6 +269,7 @@ def fit_light_params(argv: list[str] | None = None) -> int:
 def build_parser() -> argparse.ArgumentParser:
     ap = _Parser(prog="difflight", description="Render scenes lit by Direct3D 9 style lights "
                  "and fit light parameters to images.")
+    ap.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     sub = ap.add_subparsers(dest="command", parser_class=_Parser, required=True)
     r = sub.add_parser("render", help="render a TOML scene to an EXR (linear) or PNG (sRGB)")
     r.add_argument("scene", help="scene file (.toml)")
@@ -292,7 +293,7 @@ def run_safely(fn, args, prog: str) -> int:
     except KeyboardInterrupt:
         print(f"{prog}: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
-    except (ImageError, ValueError, OSError, TypeError) as e:
+    except (ImageError, ValueError, OSError) as e:
         msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         print(f"{prog}: error: {msg}", file=sys.stderr)
         return EXIT_BAD_INPUT

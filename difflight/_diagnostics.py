@@ -1,4 +1,6 @@
-"""What a fit can claim: uncertainties, identifiability, image metrics and BIC.
+"""Diagnose (the pipeline's third stage, see :mod:`difflight._fit`): what a fit can claim
+at its solution: uncertainties, identifiability, image metrics and BIC, assembled into a
+:class:`~difflight.FitResult` by :func:`diagnose`.
 
 * Uncertainty: Gauss-Newton covariance ``s^2 (J^T J)^+`` with the noise variance
   ``s^2 = RSS / (n - rank)`` estimated from the residuals. ``J`` is taken with respect to the
@@ -19,9 +21,19 @@ from __future__ import annotations
 import functools
 import math
 
+import equinox as eqx
+import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["identifiability", "image_metrics", "bic"]
+from ._lights import SpotLight
+from ._problem import Setup, _Problem, noise_rows
+from ._result import FitResult, FitStatus, Identifiability, ImageMetrics
+from ._solve import Solution
+
+__all__ = ["bic", "diagnose", "identifiability", "image_metrics"]
+
+_RANK_RTOL = 1e-4
+_MIN_R2 = 0.5  # a converged fit explaining less of the target's variance is "poor_fit"
 
 _INVOLVED = 0.01  # relative image effect above which a null direction involves a parameter
 _GRAM_RTOL = 1e-6  # below this singular-value ratio the Gram matrix is too coarse: SVD of J
@@ -147,7 +159,7 @@ def single_threaded_blas():
     return _blas_controller().limit(limits=1, user_api="blas")
 
 
-def image_metrics(fit: np.ndarray, target: np.ndarray, mask: np.ndarray) -> dict:
+def image_metrics(fit: np.ndarray, target: np.ndarray, mask: np.ndarray) -> ImageMetrics:
     """RMSE/PSNR (linear), SSIM (sRGB) and mean CIEDE2000 over ``mask`` (H, W) pixels."""
     from skimage.color import deltaE_ciede2000, rgb2lab
     from skimage.metrics import structural_similarity
@@ -168,10 +180,142 @@ def image_metrics(fit: np.ndarray, target: np.ndarray, mask: np.ndarray) -> dict
     with np.errstate(all="ignore"):
         # sRGB (D65) -> CIELAB (D65, 2 degree observer) -> CIEDE2000, by scikit-image.
         de = deltaE_ciede2000(rgb2lab(a[m]), rgb2lab(b[m])) if m.any() else np.zeros(0)
-    return {"rmse": rmse, "psnr": psnr, "ssim": ssim,
-            "delta_e2000": float(np.mean(de)) if np.size(de) else math.nan}
+    return ImageMetrics(rmse=rmse, psnr=psnr, ssim=ssim,
+                        delta_e2000=float(np.mean(de)) if np.size(de) else math.nan)
 
 
 def bic(rss: float, n: int, k: int) -> float:
     """Bayesian information criterion for Gaussian residuals."""
     return float(n * math.log(max(rss, 1e-300) / n) + k * math.log(n))
+
+
+def _at_bounds(lights, free_per) -> list[str]:
+    """Free parameters that ended on (or numerically at) the edge of their range: a
+    stationary point there is often the data asking for a different model."""
+    out = []
+    for i, (lt, names) in enumerate(zip(lights, free_per)):
+        if not isinstance(lt, SpotLight):
+            continue
+        th, ph = math.degrees(float(lt.theta)), math.degrees(float(lt.phi))
+        if "phi" in names and ph > 179.5:
+            out.append(f"light{i}.phi_deg = {ph:.2f} (180: the beam is wider than a cone)")
+        if "theta" in names and th < 0.05:
+            out.append(f"light{i}.theta_deg = {th:.3f} (0: no inner cone)")
+        if ("theta" in names or "phi" in names) and ph - th < 0.05:
+            out.append(f"light{i}: theta = phi (a hard-edged cone)")
+        if "falloff" in names and not (0.01 < float(lt.falloff) < 50.0):
+            out.append(f"light{i}.falloff = {float(lt.falloff):.3g} (extreme)")
+    return out
+
+
+@eqx.filter_jit
+def _at_solution(problem: _Problem, u):
+    """Renders, natural values, residuals and Jacobian in natural coordinates at ``u``."""
+    layout = problem.layout
+    nat = layout.natural(u, problem.base)
+    r, jac = problem.residuals_and_jac(nat, lambda v: layout.from_natural(v, problem.base))
+    return problem.renders(u), nat, r, jac
+
+
+def diagnose(setup: Setup, solution: Solution, i: int, targets, *, solver: str,
+             settings: dict) -> FitResult:
+    """The :class:`FitResult` of member ``i`` of ``solution`` (fitted to ``targets``):
+    uncertainties, identifiability and image metrics at its point, and the final status.
+    Eager (Jacobians, Gram matrix, metrics), with numpy's BLAS on one thread (see
+    :func:`single_threaded_blas`)."""
+    with single_threaded_blas():
+        return _diagnose(setup, solution, i, targets, solver, settings)
+
+
+def _nonfinite_identifiability(names: list[str], gauges) -> Identifiability:
+    return Identifiability(
+        rank=0, n_free=len(names), condition_number=math.inf, singular_values=(),
+        unidentified=("the solve did not finish finite",), undetermined=tuple(names),
+        gauges=tuple(gauges), at_bound=(), noise_sigma=math.nan, names=tuple(names),
+        correlation=np.full((len(names),) * 2, np.nan))
+
+
+def _diagnose(setup: Setup, solution: Solution, i: int, targets, solver: str,
+              settings: dict) -> FitResult:
+    problem, u, status = solution.problems[i], solution.u[i], solution.status[i]
+    layout = setup.layout
+    status = FitStatus(status.value)
+    lights, gain = layout.lights(u, problem.base)
+    finite = bool(jnp.all(jnp.isfinite(u)))
+    if finite:
+        imgs, nat, r, J = _at_solution(problem, u)
+        images = [np.asarray(x) for x in imgs]
+    else:
+        images = [np.full_like(t.image, np.nan) for t in targets]
+    rows = [np.asarray(m).reshape(-1) > 0 for m in problem.masks]
+    if problem.tobit:
+        rows += [np.asarray(c).reshape(-1) > 0 for c in problem.censored]
+    keep = np.concatenate(rows)
+    n_plain = sum(int(np.asarray(m).size) for m in problem.masks)
+    nat_keys = layout.natural_names()
+    nat_names = [f"light{j}.{k}" + ("" if c is None else f"[{c}]") if j >= 0 else k
+                 for j, k, c in nat_keys]
+    if finite:
+        r = np.asarray(r)[keep]
+        J = np.asarray(J)[keep]
+        finite = bool(np.all(np.isfinite(J)) and np.all(np.isfinite(r)))
+    n = int(keep.sum())
+    if finite:
+        # Directions weaker than _RANK_RTOL of the strongest count as undetermined, in float32
+        # and float64 alike: it is the data, not the arithmetic, that cannot fix them (with
+        # 8-bit noise they would need ~1e4 times the signal of the best-determined one).
+        fit_all = np.concatenate([np.asarray(x).reshape(-1) for x in images])
+        plain = (np.arange(keep.size) < n_plain)[keep]
+        fit_rows = np.concatenate([fit_all, np.zeros(keep.size - n_plain)])[keep]
+        noise_mask = plain & noise_rows(r[plain], fit_rows)
+        ident = identifiability(J, layout.gauge_vectors(np.asarray(nat, np.float64)), r,
+                                nat_names, setup.model, _RANK_RTOL, noise_mask=noise_mask)
+        at_bound = _at_bounds(lights, setup.free)
+        record = Identifiability(
+            rank=ident["rank"], n_free=ident["n_free"],
+            condition_number=ident["condition_number"],
+            singular_values=tuple(ident["singular_values"]),
+            unidentified=tuple(ident["unidentified"]),
+            undetermined=tuple(nat_names[j] for j in ident["undetermined"]),
+            gauges=tuple(layout.gauges), at_bound=tuple(at_bound),
+            noise_sigma=ident["noise_sigma"], names=tuple(nat_names),
+            correlation=np.asarray(ident["correlation"]))
+        rss, stds, undetermined = ident["rss"], ident["std"], set(ident["undetermined"])
+    else:
+        record = _nonfinite_identifiability(nat_names, layout.gauges)
+        rss, stds, undetermined = math.inf, None, set(range(len(nat_names)))
+    std_lists: list[dict] = [{} for _ in problem.base]
+    for j, (li, k, c) in enumerate(nat_keys):
+        val = None if j in undetermined or not finite else float(stds[j])
+        slot = std_lists[li] if li >= 0 else std_lists[0]
+        if c is None:
+            slot[k] = val
+        else:
+            slot.setdefault(k, [None, None, None])[c] = val
+    if status is FitStatus.CONVERGED and not finite:
+        status = FitStatus.NONFINITE
+    if status is FitStatus.CONVERGED and record.rank == 0:
+        status = FitStatus.UNDETERMINED
+    metrics = None
+    if finite:
+        tgt = np.concatenate([t.image[t.mask].reshape(-1) for t in targets])
+        fit_px = np.concatenate([img[t.mask].reshape(-1) for img, t in zip(images, targets)])
+        tss = float(np.sum((tgt - tgt.mean()) ** 2))
+        r2 = 1.0 - float(np.sum((fit_px - tgt) ** 2)) / max(tss, 1e-300)
+        if status is FitStatus.CONVERGED and r2 < _MIN_R2:
+            status = FitStatus.POOR_FIT
+        per = [image_metrics(img, t.image, t.mask) for img, t in zip(images, targets)]
+        mean = {k: float(np.mean([getattr(p, k) for p in per]))
+                for k in ("rmse", "psnr", "ssim", "delta_e2000")}
+        metrics = ImageMetrics(**mean, r2=r2, per_target=tuple(per) if len(per) > 1 else ())
+    message = status.message
+    if record.at_bound:
+        message += "; at a bound: " + "; ".join(record.at_bound)
+    if record.unidentified:
+        message += "; undetermined: " + "; ".join(record.unidentified)
+    return FitResult(
+        model=setup.model, status=status, message=message, iterations=solution.steps[i],
+        loss_history=solution.history[i], time_s={}, lights=lights, gain=float(gain),
+        std=std_lists, identifiability=record, metrics=metrics, n_residuals=n,
+        rss=float(rss), solver=solver, free=tuple(setup.free), settings=settings,
+        initial_lights=list(setup.base), images=images, targets=list(targets))

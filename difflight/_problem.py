@@ -1,5 +1,10 @@
-"""The least-squares problem of a fit: residuals of the renders against the targets, and
-their Jacobian in one pass (the fitter's inner loop; see :mod:`difflight._fit`).
+"""Build the least-squares problem of a fit (the pipeline's first stage, see
+:mod:`difflight._fit`): residuals of the renders against the targets, and their Jacobian in
+one pass (the fitter's inner loop).
+
+:func:`build_problem` reads and checks the targets (:mod:`difflight._targets`), lays out the
+free parameters (:mod:`difflight._params`) and gives one :class:`_Problem` per target group,
+Jacobi-preconditioned at the first guess.
 
 The residuals are ``gain * render(lights) - target`` in linear radiance over the fitted
 pixels, with the fragments of each target's scene computed once (geometry and camera are
@@ -10,16 +15,24 @@ are mapped through smooth bounded transforms (:mod:`difflight._params`).
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Sequence
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 
-from ._params import ParamLayout
+from ._options import FitOptions
+from ._params import ParamLayout, parse_free
 from ._renderer import apply_vertex_map, light_vertices, lighting_options, render
 from ._scene import Scene
-from ._shading import VertexMap
+from ._shading import VertexMap, vertex_map
+from ._targets import Target, prepare_targets, scene_extra
+
+# Jacobi preconditioning: the solver coordinates' Jacobian columns have this norm at the
+# first guess (see :meth:`Setup.problem`).
+COLUMN_NORM = 30.0
 
 
 class _Problem(eqx.Module):
@@ -123,11 +136,159 @@ def _merge(problem: _Problem, fields) -> _Problem:
     return dataclasses.replace(problem, **dict(zip(_BATCHED, fields)))
 
 
-def _stack(problems: Sequence[_Problem]) -> _Problem:
+def stack(problems: Sequence[_Problem]) -> _Problem:
     fields = [jax.tree.map(lambda *xs: jnp.stack(xs), *[getattr(p, k) for p in problems])
               for k in _BATCHED]
     return _merge(problems[0], fields)
 
 
-def _unstack(problem: _Problem, i: int) -> _Problem:
+def unstack(problem: _Problem, i: int) -> _Problem:
     return _merge(problem, jax.tree.map(lambda x: x[i], _fields(problem)))
+
+
+def noise_rows(residual: np.ndarray, fit_values: np.ndarray) -> np.ndarray:
+    """The residuals to estimate the noise level from: where the fit is clearly above black
+    (more than 3 times the residuals' RMS). Residuals where image or model sit at the black
+    level are censored (noise clipped at 0 has a third of the variance), so pooling them
+    would understate the noise. One rule for the censored stage and the diagnostics."""
+    r = np.asarray(residual, np.float64)
+    rough = math.sqrt(float(np.mean(r**2))) if r.size else 0.0
+    return np.asarray(fit_values) > 3 * rough
+
+
+def with_censoring(problem: _Problem, u) -> _Problem:
+    """The problem with censored residuals switched on, the noise level estimated from the
+    plain residuals at ``u`` (see :func:`noise_rows`), and ``u`` as the start."""
+    r, imgs = evaluate(problem, u)
+    r = np.asarray(r)
+    fit_vals = np.concatenate([np.asarray(x).reshape(-1) for x in imgs])
+    used = np.concatenate([np.asarray(m).reshape(-1) for m in problem.masks]) > 0
+    ok = noise_rows(r[used], fit_vals[used])
+    sigma = (math.sqrt(float(np.mean(r[used][ok] ** 2))) if ok.sum() > 10
+             else math.sqrt(float(np.mean(r[used] ** 2))))
+    return dataclasses.replace(problem, tobit=True, u0=u,
+                               sigma=jnp.asarray(max(sigma, 1e-6), u.dtype))
+
+
+@eqx.filter_jit
+def evaluate(problem: _Problem, u):
+    """(residuals, renders) at ``u``."""
+    imgs = problem.renders(u)
+    return problem.residuals_of(imgs), imgs
+
+
+@eqx.filter_jit
+def _first_look(problem: _Problem, u0):
+    """At the first guess: the brightest fitted pixel of each target's render, and the
+    Jacobian's column norms (one compiled call; cacheable)."""
+    peaks = jnp.stack([jnp.max(img * m) for img, m in zip(problem.renders(u0), problem.masks)])
+    return peaks, jnp.linalg.norm(problem.residuals_and_jac(u0)[1], axis=0)
+
+
+def _render_cache(target: Target, shading: str):
+    """Fixed-geometry render cache: the VertexMap for Gouraud, else the fragments (which
+    prepare_targets already rasterized)."""
+    frags = target.fragments
+    if shading != "vertex":
+        return frags
+    return scene_extra(target.scene, "vertex_map",
+                       lambda: vertex_map(frags, target.scene.mesh.faces, transpose=False,
+                                          samples=target.scene.raster.samples))
+
+
+@dataclasses.dataclass
+class Setup:
+    """The checked inputs of a fit: the prepared targets, the parameter layout, the first
+    guess (``base``), the free names per light and the resolved render settings.
+    :meth:`problem` builds the preconditioned problem of a group of its targets."""
+
+    targets: list[Target]
+    layout: ParamLayout
+    base: list
+    free: list[tuple[str, ...]]
+    model: str
+    shading: str
+    saturate: bool
+    _caches: dict = dataclasses.field(default_factory=dict, repr=False)
+
+    @property
+    def censored(self) -> bool:
+        """Whether any target has channels at the black level (the censored stage runs)."""
+        return any(t.censored.any() for t in self.targets)
+
+    def settings(self, options: FitOptions) -> dict:
+        """Everything that shaped the fit, resolved (JSON values)."""
+        first = self.targets[0].scene
+        return options.settings() | {
+            "shading": self.shading, "saturate": self.saturate,
+            "ftol": options.ftol if options.ftol is not None else (
+                1e-6 if self.layout_dtype() == jnp.float32 else 1e-10),
+            "free": [list(f) for f in self.free], "samples": first.raster.samples,
+            "psf_sigma_px": first.raster.psf_sigma_px}
+
+    def layout_dtype(self):
+        return self.layout.initial(self.base).dtype
+
+    def _cache_of(self, t: Target):
+        key = id(t.fragments)  # targets of one scene share its fragments: one render cache
+        if key not in self._caches:
+            self._caches[key] = _render_cache(t, self.shading)
+        return self._caches[key]
+
+    def problem(self, group: Sequence[Target]) -> _Problem:
+        """The preconditioned problem of fitting ``group`` jointly (see
+        :func:`precondition`)."""
+        u0 = self.layout.initial(self.base)
+        problem = _Problem(
+            u0=u0, scale=jnp.ones_like(u0), scenes=tuple(t.scene.content() for t in group),
+            fragments=tuple(self._cache_of(t) for t in group),
+            targets=tuple(jnp.asarray(t.image) for t in group),
+            masks=tuple(jnp.asarray(t.mask[..., None] & ~t.censored, jnp.float32)
+                        for t in group),
+            censored=tuple(jnp.asarray(t.censored, jnp.float32) for t in group),
+            black=tuple(jnp.asarray(t.black, jnp.float32) for t in group),
+            sigma=jnp.asarray(1.0), base=tuple(self.base), layout=self.layout,
+            model=self.model, shading=self.shading, saturate=bool(self.saturate))
+        return precondition(problem, [t.source for t in group])
+
+
+def free_lists(free, n_lights: int) -> list[tuple[str, ...]]:
+    """``free`` (names, a comma-separated string, or one such per light) as one tuple of
+    names per light."""
+    if isinstance(free, str) or (free and isinstance(free[0], str)):
+        return [parse_free(free)] * n_lights
+    free_per = [parse_free(f) for f in free]
+    if len(free_per) != n_lights:
+        raise ValueError(f"free lists {len(free_per)} lights but there are {n_lights}")
+    return free_per
+
+
+def build_problem(targets, scene, options: FitOptions, *, free, lights=None) -> Setup:
+    """Read and check the targets and lay out the free parameters (see :class:`Setup`)."""
+    prepared = prepare_targets(targets, scene, options.mask, options.levels)
+    first_scene = prepared[0].scene
+    shading = first_scene.shading if options.shading is None else options.shading
+    base = list(first_scene.lights if lights is None else lights)
+    if not base:
+        raise ValueError("the scene has no [[lights]]: give a first guess of the light to fit")
+    free_per = free_lists(free, len(base))
+    layout = ParamLayout.build(base, free_per, options.exposure)
+    saturate = first_scene.saturate if options.saturate is None else options.saturate
+    return Setup(targets=prepared, layout=layout, base=base, free=free_per,
+                 model=options.model, shading=shading, saturate=bool(saturate))
+
+
+def precondition(problem: _Problem, sources) -> _Problem:
+    """Jacobi preconditioning: scale each coordinate so the Jacobian's columns have equal norm
+    at the first guess (Marquardt's scaling; optimistix damps with the identity). The norm
+    COLUMN_NORM sets optimistix LM's initial damping (lambda = 1) to 1 / COLUMN_NORM^2 of
+    the Gauss-Newton curvature, so the first steps are close to Gauss-Newton steps."""
+    peaks, col = _first_look(problem, problem.u0)
+    if float(jnp.max(peaks)) <= 1e-6:
+        where = "" if len(sources) != 1 else f"{sources[0]}: "
+        raise ValueError(f"{where}the first-guess light lights none of the fitted pixels: it "
+                         "points away, is outside the view, or its cone falls between the "
+                         "vertices of a coarse mesh (more subdivisions or --shading pixel)")
+    fallback = jnp.where(jnp.max(col) > 0, jnp.max(col), 1.0)  # no gradient at all: unit scale
+    col = jnp.where(col > 1e-8 * jnp.max(col), col, fallback) / COLUMN_NORM
+    return dataclasses.replace(problem, scale=col)

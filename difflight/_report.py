@@ -49,9 +49,11 @@ def save_report(result, path: str, *, overwrite: bool = True) -> None:
         ax[3].set_ylabel("linear radiance")
         ax[3].legend()
     m = result.metrics
-    fig.suptitle(f"RMSE {m.get('rmse', float('nan')):.4g}  PSNR {m.get('psnr', float('nan')):.1f}"
-                 f" dB  SSIM {m.get('ssim', float('nan')):.4f}  dE2000 "
-                 f"{m.get('delta_e2000', float('nan')):.3f}  iterations {result.iterations}")
+    nan = float("nan")
+    rmse, psnr, ssim, de = ((m.rmse, m.psnr, m.ssim, m.delta_e2000) if m is not None
+                            else (nan,) * 4)
+    fig.suptitle(f"RMSE {rmse:.4g}  PSNR {psnr:.1f} dB  SSIM {ssim:.4f}  dE2000 {de:.3f}  "
+                 f"iterations {result.iterations}")
     fig.tight_layout()
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=80)

@@ -7,18 +7,22 @@ earns nothing; the smallest model the data supports wins.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import equinox as eqx
 import jax.numpy as jnp
 
 from ._diagnostics import bic
-from ._fit import FitResult, fit
+from ._fit import fit
 from ._lighting import MODELS
 from ._lights import SpotLight
+from ._monitor import Monitor
+from ._options import DEFAULT_FREE, FitOptions
 from ._params import parse_free
+from ._result import FitResult
 
-__all__ = ["select_model", "spill_guess"]
+__all__ = ["Candidate", "Selection", "select_model", "spill_guess"]
 
 
 def spill_guess(light: SpotLight) -> SpotLight:
@@ -29,20 +33,63 @@ def spill_guess(light: SpotLight) -> SpotLight:
                         jnp.asarray(0.3 * phi, light.theta.dtype), 0.3 * light.diffuse))
 
 
-def select_model(targets, scene, *, models=MODELS, max_lights: int = 2,
-                 free=("theta", "phi", "falloff", "attenuation"), **kwargs
-                 ) -> tuple[FitResult, list[dict]]:
-    """Fit every (model, number of spots) candidate; return (best result, table best first).
+@dataclasses.dataclass(frozen=True)
+class Candidate:
+    """One (model, number of spots) fit of a selection and its score."""
 
-    Each table row: model, lights, status, rmse, rss, n, n_params (identifiable), bic.
+    model: str
+    lights: int
+    result: FitResult
+    n_params: int  # identifiable parameters (the Jacobian's rank)
+    bic: float
+
+    def row(self) -> dict:
+        r = self.result
+        return {"model": self.model, "lights": self.lights, "status": r.status.value,
+                "rmse": None if r.metrics is None else r.metrics.rmse, "rss": r.rss,
+                "n": r.n_residuals, "n_params": self.n_params, "bic": self.bic}
+
+
+@dataclasses.dataclass(frozen=True)
+class Selection:
+    """Every candidate of a model selection, best (lowest BIC, then fewest parameters)
+    first. ``best`` is the winner's :class:`~difflight.FitResult`."""
+
+    candidates: tuple[Candidate, ...]
+
+    @property
+    def best(self) -> FitResult:
+        return self.candidates[0].result
+
+    def table(self) -> list[dict]:
+        """One row per candidate, best first (the JSON result's ``models``)."""
+        return [c.row() for c in self.candidates]
+
+    def get(self, model: str, lights: int = 1) -> Candidate:
+        for c in self.candidates:
+            if c.model == model and c.lights == lights:
+                return c
+        raise KeyError(f"no candidate {model!r} with {lights} light(s)")
+
+
+def select_model(targets, scene, options: FitOptions = FitOptions(), *, models=MODELS,
+                 max_lights: int = 2, free=DEFAULT_FREE, monitor: Monitor | None = None
+                 ) -> Selection:
+    """Fit every (model, number of spots) candidate with ``options`` (its ``model`` is
+    replaced by each candidate's) and rank them by BIC.
+
     The two-spot candidate also frees the second spot's ``diffuse`` (its share of the light).
     """
     free = parse_free(free)
+    monitor = Monitor() if monitor is None else monitor
     first = scene if not isinstance(scene, (list, tuple)) else scene[0]
     spots = [lt for lt in first.lights if isinstance(lt, SpotLight)]
     if not spots:
         raise ValueError("model selection needs a spot light as first guess")
-    rows, results = [], []
+    for m in models:
+        if m not in MODELS:
+            raise ValueError(f"unknown model {m!r}; expected one of {', '.join(MODELS)}")
+    candidates = []
     for model in models:
         for n_lights in range(1, max_lights + 1):
             if n_lights == 1:
@@ -50,12 +97,15 @@ def select_model(targets, scene, *, models=MODELS, max_lights: int = 2,
             else:
                 lights = [spots[0], spill_guess(spots[0])]
                 free_per = [free, tuple(dict.fromkeys(free + ("diffuse",)))]
-            res = fit(targets, scene, model=model, free=free_per, lights=lights, **kwargs)
-            k = int(res.identifiability["rank"])
+            monitor.stage(f"candidate {model}, {n_lights} spot(s)")
+            res = fit(targets, scene, options.replace(model=model), free=free_per,
+                      lights=lights, monitor=monitor)
+            k = int(res.identifiability.rank)
             score = bic(res.rss, res.n_residuals, k) if math.isfinite(res.rss) else math.inf
-            rows.append({"model": model, "lights": n_lights, "status": res.status.value,
-                         "rmse": res.metrics.get("rmse"), "rss": res.rss, "n": res.n_residuals,
-                         "n_params": k, "bic": score})
-            results.append(res)
-    order = sorted(range(len(rows)), key=lambda i: (rows[i]["bic"], rows[i]["n_params"]))
-    return results[order[0]], [rows[i] for i in order]
+            candidates.append(Candidate(model, n_lights, res, k, score))
+            if res.status.value == "interrupted":
+                break
+        if candidates and candidates[-1].result.status.value == "interrupted":
+            break
+    candidates.sort(key=lambda c: (c.bic, c.n_params))
+    return Selection(tuple(candidates))

@@ -1,420 +1,191 @@
-"""The solve: an optimistix least-squares solver (or optax's Adam) stepped inside a jitted
-``while_loop``, compiled once per problem structure, run in chunks of iterations.
+"""Solve (the pipeline's second stage, see :mod:`difflight._fit`): run the compiled loop
+(:mod:`difflight._solve_loop`) from each start, keep the best, then the censored stage.
 
-The loop has no host callbacks, so both halves (start, steps) reach JAX's persistent
-compilation cache; Ctrl-C and progress lines are handled between chunks (:func:`_run`).
-Besides the solvers' own step tolerances it stops at a stationary point (the Gauss-Newton
-step left is under 0.01 standard errors or a few float ulps), after a flat stretch of
-accepted steps (ftol), or after a run of rejected steps at the float floor.
+The compiled loop has no host callbacks: it runs in chunks of iterations, and between chunks
+the :class:`~difflight.Monitor` gets the progress and may stop the solve at its current
+(accepted, so best so far) point. Multistart and the censored second stage live here only;
+a vectorized batch (:func:`~difflight.fit_batch`) runs the same code with a leading batch
+axis.
 """
 
 from __future__ import annotations
 
-import collections
-import contextlib
 import dataclasses
-import signal
-import sys
-import threading
+import enum
+import math
 import time
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
-import lineax as lx
 import numpy as np
-import optimistix as optx
 
-from ._problem import _fields, _merge, _Problem
+from ._monitor import Monitor
+from ._options import FitOptions
+from ._problem import _Problem, stack, unstack, with_censoring
+from ._solve_loop import _Compiled, _Config, compile_solve, config
 
-SOLVERS: tuple[str, ...] = ("lm", "gn", "dogleg", "bfgs", "adam")
-_COLUMN_NORM = 30.0
-_FTOL_WINDOW = 5
-_REJECT_WINDOW = 10
-# Stationarity stop (LM, GN, Dogleg): the Gauss-Newton step left is shorter than
-# _STATIONARY_STD standard errors of the parameters, or than _STATIONARY_ULPS float ulps of
-# every coordinate. At the rounding floor of a noise-free fit, the residuals' rounding alone
-# moves the Gauss-Newton solution by a few ulps (measured up to 4.7 at 256^2, 131072 faces).
-_STATIONARY_STD = 0.01
-_STATIONARY_ULPS = 16.0
-# The damped Gauss-Newton system [J; sqrt(lambda) I] dz = [r; 0] is solved through its normal
-# equations (p x p, Cholesky) rather than a QR of the (n + p) x p matrix: XLA's QR of a tall
-# matrix costs ~8 ms at n = 196608, p = 6 on 2 CPU cores, the normal equations well under 1.
-# The Jacobi scaling of the coordinates keeps J^T J well conditioned.
-_LM_LINEAR_SOLVER = lx.Normal(lx.Cholesky())
-
-
-def _make_solver(name: str, rtol: float, atol: float):
-    if name == "lm":
-        return optx.LevenbergMarquardt(rtol=rtol, atol=atol, linear_solver=_LM_LINEAR_SOLVER)
-    if name == "gn":
-        return optx.GaussNewton(rtol=rtol, atol=atol)
-    if name == "dogleg":
-        return optx.Dogleg(rtol=rtol, atol=atol)
-    if name == "bfgs":
-        return optx.BFGS(rtol=rtol, atol=atol)
-    raise ValueError(f"unknown solver {name!r}; expected one of {', '.join(SOLVERS)}")
-
-
-def _state_loss(state, fallback):
-    """Loss at the accepted point, read from the solver state when it holds it."""
-    info = getattr(state, "f_info", None)
-    if isinstance(info, optx.FunctionInfo.ResidualJac):
-        return 0.5 * jnp.sum(info.residual**2)
-    if hasattr(info, "f"):
-        return info.f
-    return fallback()
-
-
-def _progress(step, loss):
-    print(f"  iter {int(step):4d}  loss {float(loss):.6e}", file=sys.stderr, flush=True)
-
-
-class _Interrupt:
-    """Ctrl-C (or SIGTERM, SIGHUP) during a solve: the handler sets ``requested`` and
-    ``signum``; the solve runs in chunks of iterations (see :func:`_run`) and stops after the
-    current chunk, at the current (accepted, so best so far) point, which the fit then reports
-    with status "interrupted"."""
-
-    requested = False
-    signum = 0
-
-
-# The signals that stop a solve at its best point: Ctrl-C, a scheduler's or `kill`'s SIGTERM,
-# a closed terminal's SIGHUP (where the platform has them).
-_STOP_SIGNALS = tuple(getattr(signal, n) for n in ("SIGINT", "SIGTERM", "SIGHUP")
-                      if hasattr(signal, n))
-
-
-class _Config(eqx.Module):
-    """Static solve settings (hashable: part of the compiled functions' cache key)."""
-
-    solver: str = eqx.field(static=True)
-    max_steps: int = eqx.field(static=True)
-    rtol: float = eqx.field(static=True)
-    atol: float = eqx.field(static=True)
-    ftol: float = eqx.field(static=True)
-    lr: float = eqx.field(static=True)
-
-
-def _loop(problem: _Problem, z_like, cfg: _Config):
-    """The solver as ``(start(z0) -> carry, step(carry) -> carry)``, built inside a trace.
-
-    ``carry = (step, z, solver_state, done, history, extra)``. Both functions are pure, with no
-    host callbacks, so the compiled code goes to JAX's persistent compilation cache.
-    """
-
-    def loss_of(z):
-        r = problem.residuals(problem.to_u(z))
-        return 0.5 * jnp.sum(r * r)
-
-    if cfg.solver == "adam":
-        # lr is in unit-column coordinates (each step changes the image by about lr); the
-        # solver coordinates z have columns of norm _COLUMN_NORM.
-        import optax  # only here: importing it costs ~0.17 s of every fresh process
-
-        opt = optax.adam(cfg.lr / _COLUMN_NORM)
-        vg = jax.value_and_grad(loss_of)
-
-        def start(z0):
-            return opt.init(z0), jnp.asarray(False), ()
-
-        def step(c):
-            i, z, state, _, hist, extra = c
-            _, g = vg(z)
-            upd, state = opt.update(g, state, z)
-            z_new = optax.apply_updates(z, upd)
-            new_loss = loss_of(z_new)
-            hist = hist.at[i + 1].set(new_loss)
-            prev = hist[jnp.maximum(i - 9, 0)]
-            done = (i >= 10) & (jnp.abs(prev - new_loss) <= cfg.rtol * jnp.abs(prev) + cfg.atol)
-            return i + 1, z_new, state, done | ~jnp.isfinite(new_loss), hist, extra
-
-        return loss_of, start, step
-
-    solver = _make_solver(cfg.solver, cfg.rtol, cfg.atol)
-    options: dict = {}
-    tags = frozenset()
-
-    # The residuals with their Jacobian materialised once per linearisation (n x p, p small):
-    # optimistix linearises fn and then applies the linear map p + 1 times per step (to
-    # build the damped system and to predict the reduction); with this rule each application
-    # is a small matmul instead of a pass through the renderer.
-    @jax.custom_jvp
-    def residuals_z(z):
-        return problem.residuals(problem.to_u(z))
-
-    @residuals_z.defjvp
-    def _residuals_z_jvp(primals, tangents):
-        (z,), (dz,) = primals, tangents
-
-        r, jac = problem.residuals_and_jac(problem.to_u(z))  # one pass: both
-        return r, (jac / problem.scale) @ dz
-
-    # BFGS's line search may sit on one point for several steps: no ftol test there.
-    use_ftol = cfg.solver != "bfgs"
-    if cfg.solver == "bfgs":
-        fn = lambda z, a: (loss_of(z), None)  # noqa: E731
-    else:
-        fn = lambda z, a: (residuals_z(z), None)  # noqa: E731
-    # As optimistix's own iterate loop: closure-convert fn so the solver state holds the same
-    # static jaxprs on every step, and carry only the state's arrays.
-    fn = eqx.filter_closure_convert(fn, z_like, None)
-    f_struct, aux_struct = fn.out_struct
-    static_state = eqx.partition(
-        solver.init(fn, z_like, None, options, f_struct, aux_struct, tags), eqx.is_array)[1]
-
-    def start(z0):
-        state = solver.init(fn, z0, None, options, f_struct, aux_struct, tags)
-        done0, _ = solver.terminate(fn, z0, None, options, state, tags)
-        acc0 = jnp.full((_FTOL_WINDOW,), loss_of(z0))
-        return (eqx.partition(state, eqx.is_array)[0], jnp.asarray(done0),
-                (acc0, jnp.asarray(0), jnp.asarray(0)))
-
-    eps = jnp.finfo(z_like.dtype).eps
-
-    def stationary(f_info, z, loss):
-        # The Gauss-Newton step left at the accepted point z: shorter than _STATIONARY_STD
-        # standard errors of the parameters (what the data can tell), or than a few float
-        # ulps of the parameters in every coordinate (what float arithmetic can tell).
-        pred, x = _gauss_newton_step(f_info)
-        # Float resolution of u = u0 + z / scale, in z units. The transforms make every
-        # coordinate of u order one (angles through sigmoids, log intensities, metres,
-        # direction offsets), so a step below eps max(|u|, 1) moves the image by rounding.
-        u = problem.to_u(z)
-        ulp = eps * (jnp.abs(z) + problem.scale * (jnp.abs(problem.u0)
-                                                   + jnp.maximum(jnp.abs(u), 1.0)))
-        return ((pred <= _STATIONARY_STD**2 * loss / f_info.residual.size)
-                | jnp.all(jnp.abs(x) <= _STATIONARY_ULPS * ulp))
-
-    use_stationary = cfg.solver in ("lm", "gn", "dogleg")
-
-    def step(c):
-        i, z, dyn, _, hist, (acc, n_acc, n_rej) = c
-        state = eqx.combine(static_state, dyn)
-        z_new, state, _ = solver.step(fn, z, None, options, state, tags)
-        done, result = solver.terminate(fn, z, None, options, state, tags)
-        loss = _state_loss(state, lambda: loss_of(z_new))
-        hist = hist.at[i + 1].set(loss)
-        # MINPACK-style ftol: the sum of squares fell by less than ftol (relative) over the
-        # last _FTOL_WINDOW accepted steps, i.e. the solve sits at its precision floor or in
-        # a flat valley (a direction the data cannot determine, reported by the diagnostics).
-        # Counted over *accepted* steps only (acc: the losses of the last _FTOL_WINDOW
-        # accepted steps): rejected LM steps while it raises its damping are not convergence.
-        accepted = loss < hist[i]
-        acc = jnp.where(accepted, jnp.roll(acc, 1).at[0].set(loss), acc)
-        n_acc = n_acc + accepted
-        oldest = acc[-1]
-        flat = (accepted & (n_acc >= _FTOL_WINDOW) & (oldest - loss <= cfg.ftol * oldest)
-                & use_ftol)
-        # xtol at the precision floor: after _REJECT_WINDOW rejections in a row the trust
-        # region has shrunk by 0.25^_REJECT_WINDOW ~ 1e-6 and even a step that short along
-        # the gradient does not lower the loss in floating point: a stationary point.
-        # (optimistix tests its own step tolerances on accepted steps only.)
-        n_rej = jnp.where(accepted, 0, n_rej + 1)
-        stuck = (n_rej >= _REJECT_WINDOW) & use_ftol
-        if use_stationary:  # at accepted points only (a rejected one was tested already)
-            flat = flat | (accepted & jax.lax.cond(
-                accepted, lambda: stationary(state.f_info, z_new, loss),
-                lambda: jnp.asarray(False)))
-        done = done | flat | stuck | (result != optx.RESULTS.successful) | ~jnp.isfinite(loss)
-        return (i + 1, z_new, eqx.partition(state, eqx.is_array)[0], done, hist,
-                (acc, n_acc, n_rej))
-
-    return loss_of, start, step
-
-
-def _gauss_newton_step(f_info) -> tuple[jax.Array, jax.Array]:
-    """``0.5 g^T (J^T J)^-1 g`` with ``g = J^T r``: the reduction of the loss the undamped
-    Gauss-Newton step predicts at ``f_info``'s point, i.e. half the squared projection of
-    the residuals onto the Jacobian's columns (a relative ridge of 1e-6 keeps directions
-    the data does not determine from dividing by rounding). Computed from ``J^T r``, not from
-    a difference of losses, so it is accurate far below the loss's own float precision."""
-    jac = f_info.jac.as_matrix()  # (n, p): the Jacobian the step just materialised
-    g = jac.T @ f_info.residual
-    a = jac.T @ jac
-    ridge = 1e-6 * jnp.max(jnp.diag(a)) + jnp.finfo(a.dtype).tiny
-    x = jax.scipy.linalg.solve(a + ridge * jnp.eye(a.shape[0], dtype=a.dtype), g,
-                               assume_a="pos")
-    return 0.5 * jnp.dot(g, x), x
-
-
-def _start_impl(problem: _Problem, z0, cfg: _Config):
-    """The solve's initial carry (see :func:`_loop`)."""
-    loss_of, start, _ = _loop(problem, z0, cfg)
-    history = jnp.full((cfg.max_steps + 1,), jnp.nan, z0.dtype).at[0].set(loss_of(z0))
-    state, done, extra = start(z0)
-    return jnp.asarray(0), z0, state, done, history, extra
-
-
-def _steps_impl(problem: _Problem, carry, until, cfg: _Config):
-    """Iterate until the solver is done, ``max_steps`` or step ``until`` (a traced int, so
-    chunks of any length share one compiled loop)."""
-    _, _, step = _loop(problem, carry[1], cfg)
-    stop_at = jnp.minimum(until, cfg.max_steps)
-    return jax.lax.while_loop(lambda c: (~c[3]) & (c[0] < stop_at), step, carry)
-
-
-_solve_start = eqx.filter_jit(_start_impl)
-_solve_steps = eqx.filter_jit(_steps_impl)
-
-
-@dataclasses.dataclass
-class _Compiled:
-    """The two compiled halves of a solve (``jax.stages.Compiled`` of start and steps), and
-    the seconds per iteration its last solve took (sizes the chunks of the next one)."""
-
-    start: object
-    steps: object
-    step_s: float | None = None
-
-
-_COMPILED: collections.OrderedDict = collections.OrderedDict()  # LRU of _Compiled
-_COMPILED_MAX = 16
-
-
-def _compile_key(problem: _Problem, z0, cfg: _Config, batched: bool):
-    """What the compiled solve depends on: the problem's structure (static fields included),
-    its arrays' shapes and dtypes, and the settings. None if something is unhashable."""
-    leaves, treedef = jax.tree.flatten((problem, z0))
-    spec = tuple((tuple(x.shape), str(x.dtype)) if hasattr(x, "shape") else x for x in leaves)
-    key = (treedef, spec, cfg, batched)
-    try:
-        hash(key)
-    except TypeError:
-        return None
-    return key
-
-
-def _compile_solve(problem: _Problem, z0, cfg: _Config, batched: bool = False) -> _Compiled:
-    """Trace and compile both halves ahead of time (timed as the fit's compile time); a
-    later fit of the same structure in this process reuses them (no tracing)."""
-    key = _compile_key(problem, z0, cfg, batched)
-    if key is not None and key in _COMPILED:
-        _COMPILED.move_to_end(key)
-        return _COMPILED[key]
-    compiled = _trace_and_compile(problem, z0, cfg, batched)
-    if key is not None:
-        _COMPILED[key] = compiled
-        while len(_COMPILED) > _COMPILED_MAX:
-            _COMPILED.popitem(last=False)
-    return compiled
-
-
-def _trace_and_compile(problem: _Problem, z0, cfg: _Config, batched: bool) -> _Compiled:
-    if batched:
-        start, steps = _solve_start_batch, _solve_steps_batch
-        c_start = start.lower(problem, z0, cfg).compile()
-        carry = c_start(problem, z0, cfg)
-        c_steps = steps.lower(problem, carry, jnp.asarray(1), cfg).compile()
-    else:
-        c_start = _solve_start.lower(problem, z0, cfg).compile()
-        carry = c_start(problem, z0, cfg)
-        c_steps = _solve_steps.lower(problem, carry, jnp.asarray(1), cfg).compile()
-    return _Compiled(start=c_start, steps=c_steps)
-
+__all__ = ["Solution", "SolveStatus", "solve"]
 
 _CHUNK_SECONDS = 0.1  # target wall time of one chunk: the Ctrl-C latency
 _FIRST_CHUNK = 4  # iterations in the first chunk when nothing is known of their cost
 
 
-def _run(compiled: _Compiled, problem, z0, cfg: _Config, verbose: bool):
-    """One compiled solve, run in chunks of iterations so that Ctrl-C (between chunks) and
-    progress lines need no host callback inside the compiled loop. Each call costs a few
-    milliseconds of its own (the loop state, Jacobian included, goes in and out), so chunks
-    are sized to take about _CHUNK_SECONDS: from the previous solve's seconds per iteration,
-    else _FIRST_CHUNK iterations, doubling while a chunk takes less.
+class SolveStatus(enum.Enum):
+    """How the solve itself ended (the diagnostics may still find the fit undetermined or
+    poor); the values are :class:`~difflight.FitStatus` values."""
+
+    CONVERGED = "converged"
+    MAX_STEPS = "max_steps"
+    NONFINITE = "nonfinite"
+    DIVERGED = "diverged"
+    INTERRUPTED = "interrupted"
+
+
+@dataclasses.dataclass
+class Solution:
+    """The solve's outcome for each member of the batch (one member for :func:`fit`):
+    ``problems[i]`` the problem it ended on (the censored one after stage 2), ``u[i]`` its
+    unconstrained parameters, ``history[i]`` the loss per iteration (stages joined),
+    ``steps[i]`` the iterations, ``status[i]``; ``compile_s`` and ``solve_s`` the times."""
+
+    problems: list[_Problem]
+    u: list[jax.Array]
+    steps: list[int]
+    history: list[list[float]]
+    status: list[SolveStatus]
+    compile_s: float
+    solve_s: float
+
+
+def _run(compiled: _Compiled, problem, z0, cfg: _Config, monitor: Monitor, batched: bool):
+    """One compiled solve, run in chunks of iterations so that the monitor's progress and
+    stop requests (between chunks) need no host callback inside the compiled loop. Each call
+    costs a few milliseconds of its own (the loop state, Jacobian included, goes in and out),
+    so chunks are sized to take about _CHUNK_SECONDS: from the previous solve's seconds per
+    iteration, else _FIRST_CHUNK iterations, doubling while a chunk takes less.
 
     A runtime error inside it (a numerically extreme step) ends the solve as non-finite
-    instead of crashing. Returns (z, steps, done, history); batched carries give arrays."""
+    instead of crashing. Returns (z, steps, done, history) with a leading batch axis (of 1
+    when not ``batched``) and whether the monitor stopped it."""
+    lead = (lambda x: np.array(x)) if batched else (lambda x: np.array(x)[None])
+    stopped = False
     try:
         carry = compiled.start(problem, z0, cfg)
-        hist = np.asarray(carry[4])
-        if verbose:
-            for h in np.atleast_2d(hist):
-                _progress(0, h[0])
+        hist = lead(carry[4])
+        monitor.progress(0, float(np.nanmin(hist[:, 0])))
         chunk, shown = _FIRST_CHUNK, 0
         if compiled.step_s:
             chunk = max(1, int(_CHUNK_SECONDS / compiled.step_s))
-        t_loop, step0 = time.perf_counter(), 0
+        t_loop = time.perf_counter()
         while True:
             step = int(np.max(np.asarray(carry[0])))
             if bool(np.all(np.asarray(carry[3]))) or step >= cfg.max_steps:
                 break
-            if _Interrupt.requested:
+            if monitor.should_stop():
+                stopped = True
                 break
             t0 = time.perf_counter()
             carry = jax.block_until_ready(compiled.steps(problem, carry, jnp.asarray(
                 step + chunk), cfg))
             dt = time.perf_counter() - t0
-            if verbose:
-                now = int(np.max(np.asarray(carry[0])))
-                hist = np.atleast_2d(np.asarray(carry[4]))
-                for k in range(shown + 1, now + 1):
-                    _progress(k, np.nanmin(hist[:, k]) if hist.shape[0] > 1 else hist[0, k])
-                shown = now
+            now = int(np.max(np.asarray(carry[0])))
+            hist = lead(carry[4])
+            for k in range(shown + 1, now + 1):
+                monitor.progress(k, float(np.nanmin(hist[:, k])))
+            shown = now
             chunk = chunk * 2 if dt < _CHUNK_SECONDS else max(chunk // 2, 1)
         steps, z, _, done, history, _ = carry
-        n = int(np.max(np.asarray(steps))) - step0
+        n = int(np.max(np.asarray(steps)))
         if n > 0:
             compiled.step_s = (time.perf_counter() - t_loop) / n
-        return z, steps, np.asarray(done) | _Interrupt.requested, np.asarray(history)
+        return (lead(z), lead(steps), lead(done) | stopped, lead(history)), stopped
     except (RuntimeError, ValueError) as e:  # JaxRuntimeError, EquinoxRuntimeError
-        print(f"solve stopped: {str(e).strip().splitlines()[0][:200]}", file=sys.stderr)
-        hist = np.full(np.shape(z0)[:-1] + (cfg.max_steps + 1,), np.nan)
-        return z0 * jnp.nan, np.zeros(np.shape(z0)[:-1], int), np.ones(np.shape(z0)[:-1],
-                                                                        bool), hist
+        monitor.note(f"solve stopped: {str(e).strip().splitlines()[0][:200]}")
+        b = np.shape(z0)[0] if batched else 1
+        z = np.full((b, np.shape(z0)[-1]), np.nan)
+        hist = np.full((b, cfg.max_steps + 1), np.nan)
+        return (z, np.zeros(b, int), np.ones(b, bool), hist), monitor.should_stop()
 
 
-@contextlib.contextmanager
-def _interrupt_handler():
-    """While solving, the first Ctrl-C, SIGTERM or SIGHUP asks the solver to stop at its
-    current point (see _Interrupt); a second one interrupts at once. Outside the main thread,
-    nothing changes."""
-    _Interrupt.requested = False
-    _Interrupt.signum = 0
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-
-    def handler(signum, frame):
-        if _Interrupt.requested:
-            raise KeyboardInterrupt
-        _Interrupt.requested = True
-        _Interrupt.signum = signum
-        print(f"interrupt ({signal.Signals(signum).name}): stopping at the current point "
-              "(again to abort)", file=sys.stderr, flush=True)
-
-    previous = {s: signal.signal(s, handler) for s in _STOP_SIGNALS}
-    try:
-        yield
-    finally:
-        for s, h in previous.items():
-            signal.signal(s, h)
+def _status_of(final: float, u, done: bool, first_loss: float) -> SolveStatus:
+    if not (math.isfinite(final) and bool(np.all(np.isfinite(np.asarray(u))))):
+        return SolveStatus.NONFINITE
+    if final > first_loss * (1 + 1e-6):
+        return SolveStatus.DIVERGED
+    if not done:
+        return SolveStatus.MAX_STEPS
+    return SolveStatus.CONVERGED
 
 
-def _check_solver_args(solver: str, max_steps: int) -> None:
-    """Checked before any target is read."""
-    if solver not in SOLVERS:
-        raise ValueError(f"unknown solver {solver!r}; expected one of {', '.join(SOLVERS)}")
-    if int(max_steps) < 1:
-        raise ValueError("max_steps must be >= 1")
+def _starts(z0, scale, options: FitOptions) -> list:
+    """The first guess (z = 0) and ``multistart - 1`` perturbed starts (normal, 0.5 in
+    unit-column coordinates)."""
+    rng = np.random.default_rng(options.seed)
+    return [jnp.zeros_like(z0)] + [
+        jnp.asarray(rng.normal(0.0, 0.5, z0.shape), z0.dtype) * scale
+        for _ in range(options.multistart - 1)]
 
 
-def _config(u0, solver, max_steps, rtol, atol, ftol, learning_rate) -> _Config:
-    if ftol is None:  # a few float32 ulps of the loss, or tighter in float64
-        ftol = 1e-6 if u0.dtype == jnp.float32 else 1e-10
-    return _Config(solver=solver, max_steps=int(max_steps), rtol=float(rtol),
-                   atol=float(atol), ftol=float(ftol), lr=float(learning_rate))
-
-
-@eqx.filter_jit
-def _solve_start_batch(problem: _Problem, z0, cfg: _Config):
-    return jax.vmap(lambda f, z: _start_impl(_merge(problem, f), z, cfg))(
-        _fields(problem), z0)
-
-
-@eqx.filter_jit
-def _solve_steps_batch(problem: _Problem, carry, until, cfg: _Config):
-    return jax.vmap(lambda f, c: _steps_impl(_merge(problem, f), c, until, cfg))(
-        _fields(problem), carry)
+def solve(problem: _Problem, options: FitOptions, monitor: Monitor, *, censored: bool,
+          batched: bool = False) -> Solution:
+    """Solve ``problem`` (a stacked batch when ``batched``): every start, the best kept,
+    then, when ``censored`` (some channel sits at the black level), a second stage with the
+    noise level from the first and those channels as censored observations (without them,
+    noise clipped at 0 biases the cone edges outward)."""
+    if batched and options.multistart > 1:
+        raise ValueError("multistart is not available in a vectorized batch; use "
+                         "FitOptions(vectorize=False)")
+    cfg = config(problem.u0, options)
+    z0 = jnp.zeros_like(problem.u0)
+    t0 = time.perf_counter()
+    compiled = compile_solve(problem, z0, cfg, batched)
+    t_compile = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    best, stopped = None, False
+    starts = [z0] if batched else _starts(problem.u0, problem.scale, options)
+    for k, zs in enumerate(starts):
+        if len(starts) > 1:
+            monitor.stage(f"start {k + 1}/{len(starts)}")
+        run, stopped = _run(compiled, problem, zs, cfg, monitor, batched)
+        final = float(run[3][0, run[1][0]])
+        if best is None or (math.isfinite(final) and final < best[1]) or not math.isfinite(
+                best[1]):
+            best = (run, final)
+        if stopped:
+            break
+    z, steps, done, hist = best[0]
+    n = z.shape[0]
+    histories = [hist[i, : steps[i] + 1] for i in range(n)]
+    members = [unstack(problem, i) for i in range(n)] if batched else [problem]
+    stage_start: list = [None] * n
+    finals = np.array([h[-1] for h in histories])
+    if not stopped and censored and np.all(np.isfinite(finals)):
+        monitor.stage("censored stage (channels at the black level)")
+        censored_members = [with_censoring(m, m.to_u(jnp.asarray(z[i], m.u0.dtype)))
+                            for i, m in enumerate(members)]
+        problem2 = stack(censored_members) if batched else censored_members[0]
+        t1 = time.perf_counter()
+        compiled2 = compile_solve(problem2, z0, cfg, batched)
+        t_compile += time.perf_counter() - t1
+        (z2, steps2, done2, hist2), stopped = _run(compiled2, problem2, z0, cfg, monitor,
+                                                   batched)
+        for i in range(n):
+            h2 = hist2[i, : steps2[i] + 1]
+            if stopped and not np.isfinite(h2[-1]):
+                continue  # stopped in stage 2 before a finite point: keep stage 1's
+            members[i] = censored_members[i]
+            histories[i] = np.concatenate([histories[i], h2[1:]])
+            stage_start[i] = float(h2[0])  # stage 2 minimises its own objective
+            z[i], steps[i], done[i] = z2[i], steps[i] + steps2[i], done2[i]
+    t_solve = time.perf_counter() - t0
+    us, statuses = [], []
+    for i, m in enumerate(members):
+        u = m.to_u(jnp.asarray(z[i], m.u0.dtype))
+        history = [float(x) for x in histories[i]]
+        first = history[0] if stage_start[i] is None else stage_start[i]
+        us.append(u)
+        statuses.append(SolveStatus.INTERRUPTED if stopped else
+                        _status_of(history[-1], u, bool(done[i]), first))
+    return Solution(problems=members, u=us, steps=[int(s) for s in steps],
+                    history=[[float(x) for x in h] for h in histories], status=statuses,
+                    compile_s=t_compile, solve_s=t_solve)

@@ -61,43 +61,40 @@ def test_unknown_parameter_name():
 def test_recovers_cone_angles_noise_free(solver):
     scene = _scene(TRUE)
     target = np.asarray(dl.render(scene))
-    res = dl.fit(target, scene, lights=[GUESS], free="theta,phi,falloff", solver=solver,
-                 max_steps=300)
+    res = dl.fit(target, scene, dl.FitOptions(solver=solver, max_steps=300), lights=[GUESS], free="theta,phi,falloff")
     assert res.status is dl.FitStatus.CONVERGED, res.message
     (lt,) = res.lights
     assert abs(math.degrees(float(lt.theta)) - 25) < 0.01
     assert abs(math.degrees(float(lt.phi)) - 50) < 0.01
-    assert res.metrics["rmse"] < 1e-5 and res.identifiability["rank"] == 3
+    assert res.metrics.rmse < 1e-5 and res.identifiability.rank == 3
     assert res.loss_history[-1] < res.loss_history[0]
 
 
 def test_max_steps_status_has_a_message():
     scene = _scene(TRUE)
-    res = dl.fit(np.asarray(dl.render(scene)), scene, lights=[GUESS], free="theta,phi",
-                 max_steps=1)
+    res = dl.fit(np.asarray(dl.render(scene)), scene, dl.FitOptions(max_steps=1), lights=[GUESS], free="theta,phi")
     assert res.status is dl.FitStatus.MAX_STEPS and "max-steps" in res.message
 
 
 def test_paper_theta_only_scales_brightness():
     scene = _scene(TRUE)
     target = np.asarray(dl.render(scene, model="paper", saturate=False))
-    res = dl.fit(target, scene, model="paper", free="theta,phi,diffuse", lights=[GUESS],
-                 saturate=False, max_steps=100)
+    res = dl.fit(target, scene, dl.FitOptions(model="paper", saturate=False, max_steps=100), free="theta,phi,diffuse", lights=[GUESS])
     ident = res.identifiability
-    assert ident["rank"] < ident["n_free"]
-    assert any("theta only scales brightness" in u for u in ident["unidentified"])
+    assert ident.rank < ident.n_free
+    assert any("theta only scales brightness" in u for u in ident.unidentified)
     assert res.std[0]["theta_deg"] is None  # reported as undetermined, not a number
 
 
 def test_opengl_has_no_inner_cone():
     scene = _scene(TRUE)
     target = np.asarray(dl.render(scene, model="opengl"))
-    res = dl.fit(target, scene, model="opengl", free="theta,phi", lights=[GUESS])
+    res = dl.fit(target, scene, dl.FitOptions(model="opengl"), free="theta,phi", lights=[GUESS])
     assert any("theta does not enter the opengl model" in u
-               for u in res.identifiability["unidentified"])
+               for u in res.identifiability.unidentified)
     assert res.std[0]["theta_deg"] is None
     # The OpenGL cutoff is a hard edge: phi has no gradient, and the report says so.
-    assert any("hard edge" in u for u in res.identifiability["unidentified"])
+    assert any("hard edge" in u for u in res.identifiability.unidentified)
 
 
 def test_bad_targets():
@@ -167,7 +164,7 @@ def test_other_least_squares_solvers(solver):
     target = np.asarray(dl.render(scene))
     near = dl.SpotLight((0.0, -1.2, 0.0), (0.0, 1.0, 0.0), theta=math.radians(23),
                         phi=math.radians(52), falloff=1.0, attenuation=(0.2, 0.0, 1.0))
-    res = dl.fit(target, scene, lights=[near], free="theta,phi", solver=solver)
+    res = dl.fit(target, scene, dl.FitOptions(solver=solver), lights=[near], free="theta,phi")
     assert res.status is dl.FitStatus.CONVERGED, res.message
     assert abs(math.degrees(float(res.lights[0].theta)) - 25) < 0.01
     assert abs(math.degrees(float(res.lights[0].phi)) - 50) < 0.01
@@ -175,8 +172,7 @@ def test_other_least_squares_solvers(solver):
 
 def test_adam_baseline_reduces_the_loss():
     scene = _scene(TRUE)
-    res = dl.fit(np.asarray(dl.render(scene)), scene, lights=[GUESS], free="theta,phi",
-                 solver="adam", max_steps=150, learning_rate=0.05)
+    res = dl.fit(np.asarray(dl.render(scene)), scene, dl.FitOptions(solver="adam", max_steps=150, learning_rate=0.05), lights=[GUESS], free="theta,phi")
     assert res.loss_history[-1] < 0.01 * res.loss_history[0]
     assert res.status in (dl.FitStatus.CONVERGED, dl.FitStatus.MAX_STEPS)
 
@@ -184,7 +180,7 @@ def test_adam_baseline_reduces_the_loss():
 def test_exposure_gain_is_a_nuisance():
     scene = _scene(TRUE)
     target = 0.6 * np.asarray(dl.render(scene))
-    res = dl.fit(target, scene, lights=[GUESS], free="theta,phi,falloff", exposure=True)
+    res = dl.fit(target, scene, dl.FitOptions(exposure=True), lights=[GUESS], free="theta,phi,falloff")
     assert res.converged, res.message
     assert abs(res.gain - 0.6) < 1e-3
     assert abs(math.degrees(float(res.lights[0].theta)) - 25) < 0.01
@@ -193,9 +189,11 @@ def test_exposure_gain_is_a_nuisance():
 def test_model_selection_prefers_the_smallest_model_that_fits():
     scene = _scene(TRUE, res=32, subdiv=12)
     target = np.asarray(dl.render(scene))
-    best, table = dl.select_model(target, scene, free="theta,phi,falloff",
-                                  models=("d3d9", "opengl"))
+    selection = dl.select_model(target, scene, free="theta,phi,falloff",
+                                models=("d3d9", "opengl"))
+    best, table = selection.best, selection.table()
     assert best.model == "d3d9"
+    assert len(selection.candidates) == 4 and selection.get("opengl", 2).result.model == "opengl"
     assert (table[0]["model"], table[0]["lights"]) == ("d3d9", 1)
     assert [r["bic"] for r in table] == sorted(r["bic"] for r in table)
 
@@ -237,7 +235,7 @@ def test_fit_batch_matches_one_fit_per_image():
         lt = dl.SpotLight(TRUE.position, TRUE.direction, theta=math.radians(th),
                           phi=math.radians(ph), falloff=1.0, attenuation=(0.2, 0.0, 1.0))
         targets.append(np.asarray(dl.render(scene, lt)))
-    batch = dl.fit_batch(targets, scene, free="theta,phi", lights=[GUESS], vectorize=True)
+    batch = dl.fit_batch(targets, scene, dl.FitOptions(vectorize=True), free="theta,phi", lights=[GUESS])
     assert len(batch) == len(targets)
     for (th, ph), b, t in zip(truths, batch, targets):
         one = dl.fit(t, scene, free="theta,phi", lights=[GUESS])
@@ -255,8 +253,7 @@ def test_fit_batch_bad_input():
     img = np.asarray(dl.render(_scene(TRUE)))
     with pytest.raises(ValueError, match="camera is 40x40"):
         dl.fit_batch([img, img[:20]], _scene(TRUE), free="theta,phi", lights=[GUESS])
-    seq = dl.fit_batch([img, img], _scene(TRUE), free="theta,phi", lights=[GUESS],
-                       vectorize=False)
+    seq = dl.fit_batch([img, img], _scene(TRUE), dl.FitOptions(vectorize=False), free="theta,phi", lights=[GUESS])
     assert [r.status for r in seq] == [dl.FitStatus.CONVERGED] * 2
 
 
@@ -268,10 +265,9 @@ def test_fit_batch_censored_stage_matches_fit():
     targets = [np.maximum(clean + rng.normal(0.0, 0.004, clean.shape), 0.0).astype(np.float32)
                for _ in range(2)]
     levels = (0.001, 10.0)
-    batch = dl.fit_batch(targets, scene, free="theta,phi", lights=[GUESS], levels=levels,
-                         vectorize=True)
+    batch = dl.fit_batch(targets, scene, dl.FitOptions(levels=levels, vectorize=True), free="theta,phi", lights=[GUESS])
     for b, t in zip(batch, targets):
-        one = dl.fit(t, scene, free="theta,phi", lights=[GUESS], levels=levels)
+        one = dl.fit(t, scene, dl.FitOptions(levels=levels), free="theta,phi", lights=[GUESS])
         assert b.targets[0].censored.any()
         assert b.iterations > 0 and b.status is one.status
         assert float(b.lights[0].phi) == pytest.approx(float(one.lights[0].phi), abs=1e-4)
@@ -285,7 +281,7 @@ def test_fast_jacobian_matches_jacfwd(tobit, sensor):
     light, an exposure gain and (tobit) censored rows."""
     import dataclasses
 
-    from difflight import _fit
+    from difflight import _problem
 
     base = _scene(TRUE, res=24, subdiv=8)
     scene = dataclasses.replace(base, background=jnp.asarray([0.05, 0.1, 0.02]), specular=True)
@@ -296,11 +292,11 @@ def test_fast_jacobian_matches_jacfwd(tobit, sensor):
         samples=2 if sensor else 1, psf_sigma_px=0.7 if sensor else 0.0))
     other = dl.plan_scene(other)
     imgs = [np.asarray(dl.render(s, TRUE)) for s in (scene, other)]
-    _, problem_of, _, _, _ = _fit._setup(
-        imgs, [scene, other], model="d3d9", free="theta,phi,falloff,attenuation,diffuse,"
-        "position,direction", shading="vertex", mask="auto", lights=[GUESS], exposure=True,
-        saturate=None, levels=(0.002, 10.0) if tobit else None)
-    problem = problem_of(_fit.prepare_targets(imgs, [scene, other], "auto", None))
+    setup = _problem.build_problem(
+        imgs, [scene, other], dl.FitOptions(shading="vertex", exposure=True,
+                                            levels=(0.002, 10.0) if tobit else None),
+        free="theta,phi,falloff,attenuation,diffuse,position,direction", lights=[GUESS])
+    problem = setup.problem(setup.targets)
     problem = dataclasses.replace(problem, tobit=tobit, sigma=jnp.asarray(0.01))
     u = problem.u0 + 0.05 * jnp.arange(problem.u0.size) / problem.u0.size
     r, jac = problem.residuals_and_jac(u)

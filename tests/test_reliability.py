@@ -247,16 +247,17 @@ def test_caches_are_released_near_the_map_limit(folder):
     """Above the high-water mark of memory maps every compiled program and cached fragment
     set is freed (a long run over many problem structures would otherwise crash in LLVM)."""
     import difflight as dl
-    from difflight import _cache, _solve, _targets
+    from difflight import _cache
 
     dl.fit(os.path.join(folder, "t.png"), dl.load_scene(os.path.join(folder, "s.toml")),
            free="theta,phi")
-    assert _solve._COMPILED and _targets._FRAGMENTS
+    sizes = _cache.cache_sizes()
+    assert sizes["compiled solves"] and sizes["scene fragments"]
     assert _cache.memory_maps() > 100
     assert not _cache.release_if_crowded(limit=10**9)
-    assert _solve._COMPILED
+    assert _cache.cache_sizes()["compiled solves"]
     assert _cache.release_if_crowded(limit=0)
-    assert not _solve._COMPILED and not _targets._FRAGMENTS
+    assert not any(_cache.cache_sizes().values())
 
 
 def test_every_status_is_written_as_strict_json(folder, tmp_path):
@@ -267,7 +268,7 @@ def test_every_status_is_written_as_strict_json(folder, tmp_path):
     import math
 
     import difflight as dl
-    from difflight._fit import FitStatus, result_to_json
+    from difflight import FitStatus
     from difflight._io import json_bytes
 
     result = dl.fit(os.path.join(folder, "t.png"),
@@ -279,11 +280,12 @@ def test_every_status_is_written_as_strict_json(folder, tmp_path):
     for status in FitStatus:
         bad = dataclasses.replace(
             result, status=status,
-            identifiability=dict(result.identifiability, condition_number=math.inf),
+            identifiability=dataclasses.replace(result.identifiability,
+                                                condition_number=math.inf),
             loss_history=list(result.loss_history) + [math.nan],
-            metrics=dict(result.metrics, r2=-math.inf))
+            metrics=dataclasses.replace(result.metrics, r2=-math.inf))
         path = tmp_path / f"{status.value}.json"
-        path.write_bytes(json_bytes(result_to_json(bad)))
+        path.write_bytes(json_bytes(bad.to_json()))
         doc = json.loads(path.read_text(), parse_constant=strict)
         assert doc["status"] == status.value
         assert doc["identifiability"]["condition_number"] is None

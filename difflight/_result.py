@@ -1,0 +1,267 @@
+"""What a fit returns: :class:`FitResult` with typed :class:`Identifiability` and
+:class:`ImageMetrics` records, its JSON form (:meth:`FitResult.to_json`), one flat table
+row (:meth:`FitResult.row`) and a readable summary in the user's units (degrees)."""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import math
+from typing import Any
+
+import numpy as np
+
+from ._lights import SpotLight
+
+__all__ = ["FitResult", "FitStatus", "Identifiability", "ImageMetrics", "light_json"]
+
+
+class FitStatus(enum.Enum):
+    """How a fit ended; ``message`` tells the user what to do next."""
+
+    CONVERGED = "converged"
+    MAX_STEPS = "max_steps"
+    NONFINITE = "nonfinite"
+    DIVERGED = "diverged"
+    UNDETERMINED = "undetermined"
+    POOR_FIT = "poor_fit"
+    INTERRUPTED = "interrupted"
+
+    @property
+    def message(self) -> str:
+        return {
+            "converged": "the solver met its tolerance",
+            "max_steps": "the solver stopped at max_steps before meeting its tolerance; raise "
+                         "--max-steps, start closer (edit the scene's first guess) or free fewer "
+                         "parameters",
+            "nonfinite": "the solve produced a non-finite loss or parameter; check the target "
+                         "for NaN/inf and start from a first guess that lights the wall",
+            "diverged": "the solver failed to reduce the loss (it diverged or stalled); try "
+                        "--solver lm, a better first guess or fewer free parameters",
+            "undetermined": "the image determines none of the free parameters: check that the "
+                            "scene matches the photo (camera, wall, light roughly in place) "
+                            "and that the light's cone and penumbra fall on the geometry",
+            "poor_fit": "the solver converged but the fit explains less than half of the "
+                        "target's variation (R^2 < 0.5): the scene, the light type or the "
+                        "model does not match the image",
+            "interrupted": "interrupted by the user; the result is the best point so far",
+        }[self.value]
+
+
+@dataclasses.dataclass(frozen=True)
+class Identifiability:
+    """What the image determines, at the solution (see :mod:`difflight._diagnostics`).
+
+    ``rank`` of the Jacobian beyond the known gauges out of ``n_free`` directions;
+    ``condition_number`` and ``singular_values`` of the column-scaled Jacobian;
+    ``unidentified`` one sentence per undetermined combination; ``undetermined`` the
+    parameter names it involves; ``gauges`` the fixed gauge choices; ``at_bound`` free
+    parameters that ended at the edge of their range; ``noise_sigma`` the noise level
+    estimated from the residuals; ``names`` and ``correlation`` the parameters' correlation
+    matrix (NaN rows for undetermined ones).
+    """
+
+    rank: int
+    n_free: int
+    condition_number: float
+    singular_values: tuple[float, ...]
+    unidentified: tuple[str, ...]
+    undetermined: tuple[str, ...]
+    gauges: tuple[str, ...]
+    at_bound: tuple[str, ...]
+    noise_sigma: float
+    names: tuple[str, ...]
+    correlation: np.ndarray = dataclasses.field(repr=False)
+
+    def to_json(self) -> dict:
+        return {"rank": self.rank, "n_free": self.n_free,
+                "condition_number": self.condition_number,
+                "unidentified": list(self.unidentified),
+                "singular_values": list(self.singular_values),
+                "noise_sigma": self.noise_sigma, "undetermined": list(self.undetermined),
+                "gauges": list(self.gauges), "at_bound": list(self.at_bound)}
+
+    def correlation_json(self) -> dict:
+        return {"names": list(self.names),
+                "matrix": [[None if not np.isfinite(x) else float(x) for x in row]
+                           for row in np.asarray(self.correlation)]}
+
+
+@dataclasses.dataclass(frozen=True)
+class ImageMetrics:
+    """Image errors of the fit over the fitted pixels: RMSE and PSNR (dB) in linear
+    radiance, SSIM on the sRGB images, mean CIEDE2000, and R^2 (the share of the target's
+    variance the fit explains). ``per_target`` holds each target's own, for joint fits."""
+
+    rmse: float
+    psnr: float
+    ssim: float
+    delta_e2000: float
+    r2: float = math.nan
+    per_target: tuple[ImageMetrics, ...] = ()
+
+    def to_json(self) -> dict:
+        d = {"rmse": self.rmse, "psnr": self.psnr, "ssim": self.ssim,
+             "delta_e2000": self.delta_e2000, "r2": self.r2}
+        if self.per_target:
+            d["per_target"] = [{k: v for k, v in m.to_json().items() if k != "r2"}
+                               for m in self.per_target]
+        return d
+
+
+def light_json(light) -> dict:
+    """A light as JSON values in the user's units (angles in degrees)."""
+    d: dict = {"type": {"SpotLight": "spot", "PointLight": "point",
+                        "DirectionalLight": "directional"}[type(light).__name__]}
+    for k in ("position", "direction", "diffuse", "ambient"):
+        if hasattr(light, k):
+            d[k] = [float(x) for x in np.asarray(getattr(light, k))]
+    if isinstance(light, SpotLight):
+        d["theta_deg"] = math.degrees(float(light.theta))
+        d["phi_deg"] = math.degrees(float(light.phi))
+        d["falloff"] = float(light.falloff)
+    if hasattr(light, "attenuation"):
+        d["attenuation"] = [float(x) for x in np.asarray(light.attenuation)]
+        r = float(light.range)
+        d["range"] = None if math.isinf(r) else r
+    return d
+
+
+def _fmt(x: Any, digits: int = 4) -> str:
+    return "n/a" if x is None else f"{x:.{digits}g}"
+
+
+@dataclasses.dataclass
+class FitResult:
+    """Everything a fit reports.
+
+    ``lights`` the fitted lights (difflight light modules, radians); ``light_dicts()`` the
+    same in the user's units; ``std`` one dict per light of standard deviations keyed like
+    the JSON result (degrees for angles, ``None`` where the data cannot determine the
+    parameter); ``identifiability`` and ``metrics`` typed records; ``images`` the fitted
+    renders (one per target); ``options``, ``initial_lights`` and ``scene`` what produced it.
+    ``print(result)`` shows :meth:`summary`.
+    """
+
+    model: str
+    status: FitStatus
+    message: str
+    iterations: int
+    loss_history: list[float]
+    time_s: dict[str, float]
+    lights: list
+    gain: float
+    std: list[dict]
+    identifiability: Identifiability
+    metrics: ImageMetrics | None
+    n_residuals: int
+    rss: float
+    solver: str
+    free: tuple[tuple[str, ...], ...]
+    settings: dict = dataclasses.field(default_factory=dict, repr=False)
+    initial_lights: list = dataclasses.field(default_factory=list, repr=False)
+    images: list[np.ndarray] = dataclasses.field(default_factory=list, repr=False)
+    targets: list = dataclasses.field(default_factory=list, repr=False)
+
+    @property
+    def converged(self) -> bool:
+        return self.status is FitStatus.CONVERGED
+
+    @property
+    def gauges(self) -> tuple[str, ...]:
+        return self.identifiability.gauges
+
+    @property
+    def scene(self) -> str | None:
+        """The path of the (first target's) scene file, if it came from one."""
+        return self.targets[0].scene.source if self.targets else None
+
+    def light_dicts(self) -> list[dict]:
+        """The fitted lights in the user's units (degrees), as in the JSON result."""
+        return [light_json(lt) for lt in self.lights]
+
+    def to_json(self, *, timings: bool = True) -> dict:
+        """The JSON-ready dictionary of the result (angles in degrees). Non-finite numbers
+        are kept here as floats; :func:`difflight._io.json_bytes` writes them as ``null``
+        and lists them under ``"nonfinite"``. ``timings=False`` leaves out ``time_s``, the
+        one part that differs between runs on the same inputs."""
+        from ._version import __version__
+
+        doc = {
+            "version": __version__,
+            "model": self.model, "status": self.status.value, "message": self.message,
+            "iterations": self.iterations, "solver": self.solver,
+            "time_s": {k: round(v, 4) for k, v in self.time_s.items()},
+            "lights": self.light_dicts(),
+            "std": self.std,
+            "exposure_gain": self.gain,
+            "identifiability": self.identifiability.to_json(),
+            "correlation": self.identifiability.correlation_json(),
+            "metrics": {} if self.metrics is None else self.metrics.to_json(),
+            "loss_history": self.loss_history,
+            "free": [list(f) for f in self.free],
+            "scene": self.scene,
+            "settings": self.settings,
+            "initial_lights": [light_json(lt) for lt in self.initial_lights],
+            "targets": [t.source for t in self.targets],
+            "fitted_pixels": [int(t.mask.sum()) for t in self.targets],
+            "clipped_pixels": [t.clipped for t in self.targets],
+        }
+        if not timings:
+            del doc["time_s"]
+        return doc
+
+    def row(self, light: int = 0) -> dict:
+        """One flat row for experiment tables: status, iterations, times, the light's fitted
+        values (degrees) and standard deviations, rank, condition number and image errors."""
+        lt = light_json(self.lights[light]) if self.lights else {}
+        sd = self.std[light] if self.std else {}
+        row: dict = {"model": self.model, "status": self.status.value,
+                     "iterations": self.iterations,
+                     "solve_s": self.time_s.get("solve"), "total_s": self.time_s.get("total")}
+        for key in ("theta_deg", "phi_deg", "falloff"):
+            if key in lt:
+                row[key] = lt[key]
+                row[f"std_{key}"] = sd.get(key)
+        for k, a in enumerate(lt.get("attenuation", ())):
+            row[f"att{k}"] = a
+        m = self.metrics
+        row.update(rank=self.identifiability.rank,
+                   condition_number=self.identifiability.condition_number,
+                   rmse=None if m is None else m.rmse, psnr=None if m is None else m.psnr,
+                   r2=None if m is None else m.r2, rss=self.rss, n=self.n_residuals)
+        return row
+
+    def summary(self) -> str:
+        """A few lines in the user's units: status, each light's values +- standard
+        deviation, image errors and what the image cannot determine."""
+        t = self.time_s
+        lines = [f"{self.model}: {self.status.value} after {self.iterations} iterations"
+                 + (f" ({t['solve']:.2f} s solve, {t['compile']:.2f} s compile)"
+                    if "solve" in t and "compile" in t else "")]
+        for i, (lt, sd) in enumerate(zip(self.light_dicts(), self.std)):
+            parts = []
+            for key in ("theta_deg", "phi_deg", "falloff"):
+                if key in lt:
+                    s = sd.get(key, "fixed")
+                    parts.append(f"{key} {lt[key]:.4g}" + (
+                        "" if key not in sd else " (undetermined)" if s is None else
+                        f" +- {s:.2g}"))
+            if "attenuation" in lt:
+                parts.append("attenuation " + ", ".join(f"{a:.4g}" for a in lt["attenuation"]))
+            lines.append(f"  light {i} ({lt['type']}): " + "; ".join(parts))
+        m = self.metrics
+        if m is not None:
+            lines.append(f"  RMSE {_fmt(m.rmse)}, PSNR {m.psnr:.1f} dB, SSIM {m.ssim:.4f}, "
+                         f"mean dE2000 {m.delta_e2000:.3f}")
+        for u in self.identifiability.unidentified:
+            lines.append(f"  undetermined: {u}")
+        if self.status is not FitStatus.CONVERGED:
+            lines.append(f"  {self.message}")
+        return "\n".join(lines)
+
+    def __str__(self) -> str:
+        return self.summary()
+
+    def __repr__(self) -> str:
+        return f"FitResult(\n{self.summary()}\n)"
