@@ -31,7 +31,7 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
-from ._lights import DirectionalLight, Material, PointLight, SpotLight, as_light_list
+from ._lights import DirectionalLight, Material, PointLight, SpotLight, as_light_list, domain_rules
 
 __all__ = ["shade_vertices", "spot_factor", "attenuation_factor", "MODELS"]
 
@@ -120,30 +120,18 @@ def attenuation_factor(distance: Array, attenuation: Array, light_range: Array,
     return att
 
 
-_DOMAIN_MESSAGES = ("light direction must be finite and nonzero",
-                    "light attenuation must be >= 0 and not all zero, and range > 0",
-                    "spot light needs 0 <= theta <= phi < pi and falloff >= 0")
-
-
 def _check_domain(light: SpotLight | PointLight | DirectionalLight, model: Model):
-    """Guards for traced light values (concrete ones were checked at construction): one
-    ``eqx.branched_error_if`` per light, naming the first violated condition (one
-    conditional in the compiled code rather than one per condition; on a GPU each is a
-    synchronisation point)."""
-    bad = [jnp.asarray(False)] * 3
-    if isinstance(light, (DirectionalLight, SpotLight)):
-        d = light.direction
-        bad[0] = ~jnp.all(jnp.isfinite(d)) | (jnp.sum(d * d, -1) < 1e-24)
-    if not isinstance(light, DirectionalLight):
-        bad[1] = (jnp.any(light.attenuation < 0) | jnp.all(light.attenuation == 0)
-                  | ~(light.range > 0))
-    if isinstance(light, SpotLight):
-        b = (light.theta > light.phi) | (light.theta < 0) | (light.phi >= jnp.pi)
-        b = b | (light.falloff < 0) | ~jnp.isfinite(light.theta) | ~jnp.isfinite(light.phi)
-        bad[2] = b | ~jnp.isfinite(light.falloff)
-    bad = jnp.stack(bad)
+    """Guards for traced light values (concrete ones were checked at construction): the
+    rules of :data:`difflight._lights.RULES` as one ``eqx.branched_error_if`` per light,
+    naming the first broken rule (one conditional in the compiled code rather than one per
+    rule; on a GPU each is a synchronisation point)."""
+    kind = type(light).__name__
+    rules = domain_rules(kind)
+    bad = jnp.stack([jnp.any(rule.broken(jnp, *(getattr(light, f) for f in rule.fields)))
+                     for rule in rules])
+    messages = tuple(f"{kind} {rule.say()}" for rule in rules)
     # The guarded values are the light's arrays: the check runs before any use of them.
-    return eqx.branched_error_if(light, jnp.any(bad), jnp.argmax(bad), _DOMAIN_MESSAGES)
+    return eqx.branched_error_if(light, jnp.any(bad), jnp.argmax(bad), messages)
 
 
 def _light_terms(light, positions: Array, normals: Array, model: Model, eye_dir: Array | None,

@@ -3,8 +3,9 @@
 All vectors are in world space (right-handed). Angles are radians and are *full* cone
 angles, as in D3D9: ``theta`` is the inner cone, ``phi`` the outer cone, ``0 <= theta <= phi
 < pi``. Colours are linear RGB. Every field is a JAX array so lights can be differentiated,
-``vmap``-ed and passed through ``jit``; the checks in ``__check_init__`` run only on concrete
-values (inside a trace the lighting code guards the domain with ``eqx.error_if``).
+``vmap``-ed and passed through ``jit``. The parameter domains are defined once, in
+:data:`RULES`: ``__check_init__`` checks them on concrete values, the lighting code inside a
+trace (``eqx.error_if``), and the scene-file reader in the file's own names and units.
 
 Fields may carry leading batch dimensions (for ``vmap``); the trailing shape is what the
 annotations give.
@@ -13,6 +14,8 @@ annotations give.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
+from typing import Any, NamedTuple
 
 import equinox as eqx
 import jax
@@ -44,15 +47,118 @@ def _concrete(*xs) -> list[np.ndarray] | None:
     return [np.asarray(x) for x in xs]
 
 
-def _check_direction(direction: Array, kind: str) -> None:
-    vals = _concrete(direction)
-    if vals is None:
-        return
-    (d,) = vals
-    if not np.all(np.isfinite(d)):
-        raise ValueError(f"{kind} direction must be finite, got {d.tolist()}")
-    if np.any(np.linalg.norm(d, axis=-1) < 1e-12):
-        raise ValueError(f"{kind} direction has zero length: {d.tolist()}")
+# ----------------------------------------------------------------------------------------
+# The parameter domains: one definition, used by the constructors below (concrete values),
+# by the lighting code inside a trace (difflight._lighting) and by the scene-file reader
+# (difflight._scene_file, which names the keys as the file does).
+# ----------------------------------------------------------------------------------------
+
+
+class Rule(NamedTuple):
+    """One domain rule of a light or material parameter.
+
+    ``broken(xp, *values)``: True where the values of ``fields`` break the rule (per
+    element; ``xp`` is ``numpy`` for concrete values, ``jax.numpy`` inside a trace).
+    ``message``: the rule in one line, as a template (see :meth:`say`).
+    """
+
+    fields: tuple[str, ...]
+    broken: Callable[..., Any]
+    message: str
+
+    def say(self, name: Callable[[str], str] = str, value: Callable[[str], str] | None = None,
+            pi: str = "pi") -> str:
+        """The message: ``{x}`` is field ``x`` as ``name`` calls it, ``{pi}`` half a turn as
+        ``pi`` writes it; the values, as ``value`` writes them, go in ``{got}`` (", got v")
+        and ``{x_got}`` (" (v)"). ``value=None`` (no values, inside a trace) leaves both
+        empty."""
+        fields = self.fields
+
+        class Words(dict):
+            def __missing__(self, key: str) -> str:
+                if key == "pi":
+                    return pi
+                if key == "got":
+                    return "" if value is None else ", got " + ", ".join(map(value, fields))
+                if key.endswith("_got"):
+                    return "" if value is None else f" ({value(key[:-4])})"
+                return name(key)
+
+        return self.message.format_map(Words())
+
+
+def _not_finite(xp, x):
+    return ~xp.isfinite(x)
+
+
+def _finite(field: str) -> Rule:
+    return Rule((field,), _not_finite, "{" + field + "} must be finite{got}")
+
+
+_CONE = " (a cone needs 0 <= {theta} <= {phi} < {pi})"
+
+# Each parameter's rules, checked in this order (a parameter's own rules first, then, for
+# phi, the rule it shares with theta).
+RULES: dict[str, tuple[Rule, ...]] = {
+    "direction": (_finite("direction"),
+                  Rule(("direction",), lambda xp, d: xp.sum(d * d, -1) < 1e-24,
+                       "{direction} has zero length{got}")),
+    "attenuation": (_finite("attenuation"),
+                    Rule(("attenuation",), lambda xp, a: a < 0, "{attenuation} must be >= 0{got}"),
+                    Rule(("attenuation",), lambda xp, a: xp.all(a == 0, -1),
+                         "{attenuation} must not be all zero (use [1, 0, 0] for no "
+                         "attenuation)")),
+    "range": (Rule(("range",), lambda xp, r: ~(r > 0), "{range} must be > 0 (or inf){got}"),),
+    "theta": (_finite("theta"),
+              Rule(("theta",), lambda xp, t: t < 0, "{theta} must be >= 0{got}" + _CONE)),
+    "phi": (_finite("phi"),
+            Rule(("phi",), lambda xp, p: p >= math.pi, "{phi} must be < {pi}{got}" + _CONE),
+            Rule(("theta", "phi"), lambda xp, t, p: t > p,
+                 "{theta}{theta_got} must not exceed {phi}{phi_got}")),
+    "falloff": (_finite("falloff"),
+                Rule(("falloff",), lambda xp, f: f < 0, "{falloff} must be >= 0{got}")),
+    "power": (_finite("power"),
+              Rule(("power",), lambda xp, p: p < 0, "{power} must be >= 0{got}")),
+}
+# The checked parameters of each type, in the order of the checks.
+DOMAIN: dict[str, tuple[str, ...]] = {
+    "DirectionalLight": ("direction",),
+    "PointLight": ("attenuation", "range"),
+    "SpotLight": ("direction", "attenuation", "range", "theta", "phi", "falloff"),
+    "Material": ("power",),
+}
+
+
+def domain_rules(kind: str) -> tuple[Rule, ...]:
+    """All rules of the type named ``kind``, in the order they are checked."""
+    return tuple(rule for param in DOMAIN[kind] for rule in RULES[param])
+
+
+def first_broken(params, values: dict[str, Any]) -> Rule | None:
+    """The first rule of ``params`` that the concrete ``values`` (field: array-like) break at
+    any element; rules reading a field missing from ``values`` are skipped."""
+    for param in params:
+        for rule in RULES[param]:
+            if all(f in values for f in rule.fields) and np.any(
+                    rule.broken(np, *(np.asarray(values[f]) for f in rule.fields))):
+                return rule
+    return None
+
+
+def _show_field(field: str, x: np.ndarray) -> str:
+    """A field's value for messages (the cone angles in degrees)."""
+    return f"{np.degrees(x).tolist()} deg" if field in ("theta", "phi") else str(x.tolist())
+
+
+def _check_concrete(obj: eqx.Module, *params: str) -> None:
+    """Raise ValueError for the first rule of ``params`` that ``obj``'s concrete fields break
+    (traced fields are checked in the trace, by difflight._lighting)."""
+    values = {f: np.asarray(getattr(obj, f)) for p in params for rule in RULES[p]
+              for f in rule.fields if not isinstance(getattr(obj, f), jax.core.Tracer)}
+    rule = first_broken(params, values)
+    if rule is not None:
+        shown = lambda f: _show_field(f, values[f])  # noqa: E731
+        raise ValueError(f"{type(obj).__name__} {rule.say(value=shown)}")
 
 
 def _check_colours(kind: str, **colours: Array) -> None:
@@ -60,22 +166,6 @@ def _check_colours(kind: str, **colours: Array) -> None:
         vals = _concrete(c)
         if vals is not None and not np.all(np.isfinite(vals[0])):
             raise ValueError(f"{kind} {name} must be finite, got {vals[0].tolist()}")
-
-
-def _check_attenuation(attenuation: Array, light_range: Array, kind: str) -> None:
-    vals = _concrete(attenuation, light_range)
-    if vals is None:
-        return
-    a, r = vals
-    if not np.all(np.isfinite(a)) or np.any(a < 0):
-        raise ValueError(f"{kind} attenuation must be finite and >= 0, got {a.tolist()}")
-    if np.any(np.all(a == 0, axis=-1)):
-        raise ValueError(
-            f"{kind} attenuation (a0, a1, a2) must not all be zero (D3D9 requires at least one "
-            "nonzero term); use (1, 0, 0) for no attenuation"
-        )
-    if np.any(np.isnan(r)) or np.any(r <= 0):
-        raise ValueError(f"{kind} range must be > 0 (or inf), got {r.tolist()}")
 
 
 class DirectionalLight(eqx.Module):
@@ -98,7 +188,7 @@ class DirectionalLight(eqx.Module):
         self.specular = _vec(specular, "DirectionalLight.specular")
 
     def __check_init__(self):
-        _check_direction(self.direction, "DirectionalLight")
+        _check_concrete(self, *DOMAIN["DirectionalLight"])
         _check_colours("DirectionalLight", diffuse=self.diffuse, ambient=self.ambient,
                        specular=self.specular)
 
@@ -129,7 +219,7 @@ class PointLight(eqx.Module):
     def __check_init__(self):
         _check_colours("PointLight", position=self.position, diffuse=self.diffuse,
                        ambient=self.ambient, specular=self.specular)
-        _check_attenuation(self.attenuation, self.range, "PointLight")
+        _check_concrete(self, *DOMAIN["PointLight"])
 
 
 class SpotLight(eqx.Module):
@@ -166,28 +256,10 @@ class SpotLight(eqx.Module):
         self.range = _scalar(range, "SpotLight.range")
 
     def __check_init__(self):
-        _check_direction(self.direction, "SpotLight")
+        _check_concrete(self, "direction")
         _check_colours("SpotLight", position=self.position, diffuse=self.diffuse,
                        ambient=self.ambient, specular=self.specular)
-        _check_attenuation(self.attenuation, self.range, "SpotLight")
-        vals = _concrete(self.theta, self.phi, self.falloff)
-        if vals is None:
-            return
-        theta, phi, falloff = vals
-        if not (np.all(np.isfinite(theta)) and np.all(np.isfinite(phi))):
-            raise ValueError("SpotLight theta and phi must be finite")
-        if np.any(theta < 0) or np.any(phi >= math.pi):
-            raise ValueError(
-                f"SpotLight cone angles must satisfy 0 <= theta <= phi < pi (radians), got "
-                f"theta={np.degrees(theta).tolist()} deg, phi={np.degrees(phi).tolist()} deg"
-            )
-        if np.any(theta > phi):
-            raise ValueError(
-                f"SpotLight theta (inner cone, {np.degrees(theta).tolist()} deg) must not exceed "
-                f"phi (outer cone, {np.degrees(phi).tolist()} deg)"
-            )
-        if not np.all(np.isfinite(falloff)) or np.any(falloff < 0):
-            raise ValueError(f"SpotLight falloff must be finite and >= 0, got {falloff.tolist()}")
+        _check_concrete(self, *DOMAIN["SpotLight"][1:])
 
 
 Light = DirectionalLight | PointLight | SpotLight
@@ -217,9 +289,7 @@ class Material(eqx.Module):
     def __check_init__(self):
         _check_colours("Material", diffuse=self.diffuse, ambient=self.ambient,
                        emissive=self.emissive, specular=self.specular)
-        vals = _concrete(self.power)
-        if vals is not None and (not np.all(np.isfinite(vals[0])) or np.any(vals[0] < 0)):
-            raise ValueError(f"Material power must be finite and >= 0, got {vals[0].tolist()}")
+        _check_concrete(self, *DOMAIN["Material"])
 
 
 def as_light_list(lights) -> list[Light]:

@@ -22,28 +22,14 @@ from jaxtyping import Array, Float
 from ._blending import blend
 from ._lighting import MODELS, shade_vertices
 from ._lights import as_light_list
-from ._rasterizer import (
-    _CHECK_PIXELS,
-    Fragments,
-    RasterSettings,
-    check_memory,
-    plan_raster,
-    raster_work,
-    rasterize,
-)
-from ._scene import Scene
+from ._raster_plan import _CHECK_PIXELS, Fragments, check_memory, raster_work
+from ._rasterizer import rasterize
+from ._scene import Scene, plan_scene
 from ._sensor import blur, expose
 from ._shading import SHADINGS, VertexMap, shade_fragments
 
-__all__ = ["render", "rasterize_scene", "plan_scene", "with_sensor", "lighting_options",
-           "light_vertices", "apply_vertex_map"]
-
-
-def plan_scene(scene: Scene, settings: RasterSettings | None = None) -> Scene:
-    """Return ``scene`` with bin capacities sized for its geometry (eager; see plan_raster)."""
-    settings = scene.raster if settings is None else settings
-    planned = plan_raster(scene.mesh.vertices, scene.mesh.faces, scene.camera, settings)
-    return dataclasses.replace(scene, raster=planned)
+__all__ = ["render", "rasterize_scene", "with_sensor", "lighting_options", "light_vertices",
+           "apply_vertex_map"]
 
 
 def with_sensor(scene: Scene, samples: int | None = None, psf_sigma_px: float | None = None,

@@ -469,8 +469,8 @@ def test_paper_is_d3d9_without_inner_cone_times_a_gain(specular):
     (lambda: dl.SpotLight((0, 0, 1), (0, 0, -1), theta=0.8, phi=0.5), "must not exceed"),
     (lambda: dl.SpotLight((0, 0, 1), (0, 0, -1), falloff=-0.5), "falloff"),
     (lambda: dl.SpotLight((0, 0, 1), (0, 0, -1), phi=math.pi), "theta <= phi < pi"),
-    (lambda: dl.SpotLight((0, 0, 1), (0, 0, -1), attenuation=(0, 0, 0)), "not all be zero"),
-    (lambda: dl.PointLight((0, 0, 1), attenuation=(0, 0, 0)), "not all be zero"),
+    (lambda: dl.SpotLight((0, 0, 1), (0, 0, -1), attenuation=(0, 0, 0)), "not be all zero"),
+    (lambda: dl.PointLight((0, 0, 1), attenuation=(0, 0, 0)), "not be all zero"),
     (lambda: dl.PointLight((0, 0, 1), attenuation=(1, -1, 0)), ">= 0"),
     (lambda: dl.SpotLight((0, 0, 1), (0, 0, 0)), "zero length"),
     (lambda: dl.DirectionalLight((0, 0, 0)), "zero length"),
@@ -505,10 +505,10 @@ def test_traced_valid_spot_is_fine():
 
 
 @pytest.mark.parametrize("bad, match", [
-    (dict(theta=jnp.asarray(0.9)), "theta <= phi"),
+    (dict(theta=jnp.asarray(0.9)), "theta must not exceed phi"),
     (dict(phi=jnp.asarray(3.2), theta=jnp.asarray(0.1)), "phi < pi"),
     (dict(theta=jnp.asarray(-0.1)), "0 <= theta"),
-    (dict(falloff=jnp.asarray(-1.0)), "falloff >= 0"),
+    (dict(falloff=jnp.asarray(-1.0)), "falloff must be >= 0"),
     (dict(attenuation=jnp.zeros(3)), "attenuation"),
     (dict(attenuation=jnp.array([1.0, -0.5, 0.0])), "attenuation"),
 ])

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import difflight as dl
-from difflight._scene import SceneError
+from difflight._scene_file import SceneError
 
 DEMO = Path(__file__).resolve().parents[1] / "data" / "demo_scene.toml"
 
@@ -411,7 +411,8 @@ ERRORS = [
      ["[[lights]][0]", "'attenuation'", "list of 3 numbers"]),
     ("direction-zero", "direction = [0.0, 1.0, 0.0]", "direction = [0.0, 0.0, 0.0]",
      ["[[lights]][0]", "direction has zero length"]),
-    ("range-zero", "falloff = 1.0", "falloff = 1.0\nrange = 0.0", ["[[lights]][0]", "'range'"]),
+    ("range-zero", "falloff = 1.0", "falloff = 1.0\nrange = 0.0",
+     ["[[lights]][0]", "range must be > 0"]),
     ("range-string", "falloff = 1.0", 'falloff = 1.0\nrange = "far"',
      ["[[lights]][0]", "'range'", "number"]),
     ("light-colour-nan", "falloff = 1.0", "falloff = 1.0\ndiffuse = [1.0, nan, 1.0]",
@@ -474,6 +475,6 @@ def test_syntax_error_quotes_tomllib(tmp_path):
 
 def test_scene_error_is_exported():
     assert issubclass(SceneError, ValueError)
-    import difflight._scene as scene_module
+    import difflight._scene_file as scene_module
 
     assert "SceneError" in scene_module.__all__
