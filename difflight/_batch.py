@@ -3,8 +3,9 @@
 A list file holds one pair a line, ``TARGET SCENE`` separated by white space (``#`` starts a
 comment; relative paths are relative to the list file's folder). Each pair gets a result
 ``OUT_DIR/NAME.json`` (the fit, whatever its status) or ``OUT_DIR/NAME.error.json`` (bad
-input, with the one-line message), where NAME is the target's file stem plus a short hash of
-the two paths (``demo_target-1a2b3c4d.json``), so a re-run finds what a killed run finished and skips it. ``batch.json`` in
+input, with the one-line message), where NAME is the target's file stem, a dash and 8 hex
+digits of a hash of the two paths (``demo_target-1a2b3c4d``), so a re-run finds what a
+killed run finished and skips it. ``batch.json`` in
 the output folder lists every entry with its status and is rewritten after each one. Every
 file is written to a temporary name and renamed: a kill leaves no half-written output.
 

@@ -2,7 +2,7 @@
 
 difflight keeps compiled solves (:mod:`difflight._solve_loop`, an LRU keyed by problem
 structure), each recent scene's fragments and VertexMap (:mod:`difflight._targets`), the
-memory checks already made (:mod:`difflight._rasterizer`), and JAX keeps every program it
+memory checks already made (:mod:`difflight._raster_plan`), and JAX keeps every program it
 compiled. :func:`clear_caches` frees them all; :func:`enable_persistent_cache` makes JAX
 keep compiled programs on disk, so that a fresh process starts fast.
 
@@ -27,11 +27,11 @@ MAPS_HIGH_WATER = 40_000
 
 def _registry() -> dict:
     """The caches difflight itself keeps, by what they hold (each a dict with ``clear``)."""
-    from . import _rasterizer, _solve_loop, _targets
+    from . import _raster_plan, _solve_loop, _targets
 
     return {"compiled solves": _solve_loop._COMPILED,
             "scene fragments": _targets._FRAGMENTS,
-            "memory checks": _rasterizer._FITS_IN_MEMORY}
+            "memory checks": _raster_plan._FITS_IN_MEMORY}
 
 
 def cache_sizes() -> dict[str, int]:

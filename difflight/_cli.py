@@ -82,7 +82,7 @@ def _scene_inputs(scene) -> dict[str, str]:
 def _scene_of(path, args):
     """The scene file, with the command line's sensor settings over its [render] ones."""
     from ._renderer import with_sensor
-    from ._scene import load_scene
+    from ._scene_file import load_scene
 
     return with_sensor(load_scene(path), args.samples, args.psf_sigma_px)
 
@@ -145,10 +145,9 @@ def _fit_document(targets, scene, args, free, monitor) -> tuple[dict, object]:
 
 
 def _fit(args) -> int:
-    from ._params import parse_free
-
     from ._cache import enable_persistent_cache
     from ._monitor import SignalMonitor
+    from ._params import parse_free
 
     free = parse_free(args.free)
     if args.batch:

@@ -50,10 +50,9 @@ from jaxtyping import Array, Float, Int
 
 from ._camera import Camera
 from ._meshes import edge_partners
-from ._raster_plan import (  # noqa: F401 - _FITS_IN_MEMORY: difflight._cache clears it here
+from ._raster_plan import (
     _CHECK_PIXELS,
     _CUTOFF,
-    _FITS_IN_MEMORY,
     Fragments,
     RasterOverflowWarning,
     RasterSettings,

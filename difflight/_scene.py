@@ -60,14 +60,3 @@ def plan_scene(scene: Scene, settings: RasterSettings | None = None) -> Scene:
     settings = scene.raster if settings is None else settings
     planned = plan_raster(scene.mesh.vertices, scene.mesh.faces, scene.camera, settings)
     return dataclasses.replace(scene, raster=planned)
-
-
-def __getattr__(name: str):
-    # The scene-file reader moved to difflight._scene_file; this keeps the old import
-    # ``from ._scene import load_scene`` (difflight/_cli.py) working until it names the
-    # new module. It is the package's one import cycle (a function-level import back).
-    if name in ("load_scene", "SceneError"):
-        from . import _scene_file
-
-        return getattr(_scene_file, name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
