@@ -72,7 +72,7 @@ def _run(compiled: _Compiled, problem, z0, cfg: _Config, monitor: Monitor, batch
     try:
         carry = compiled.start(problem, z0, cfg)
         hist = lead(carry[4])
-        monitor.progress(0, float(np.nanmin(hist[:, 0])))
+        monitor.progress(0, _best(hist[:, 0]))
         chunk, shown = _FIRST_CHUNK, 0
         if compiled.step_s:
             chunk = max(1, int(_CHUNK_SECONDS / compiled.step_s))
@@ -91,7 +91,7 @@ def _run(compiled: _Compiled, problem, z0, cfg: _Config, monitor: Monitor, batch
             now = int(np.max(np.asarray(carry[0])))
             hist = lead(carry[4])
             for k in range(shown + 1, now + 1):
-                monitor.progress(k, float(np.nanmin(hist[:, k])))
+                monitor.progress(k, _best(hist[:, k]))
             shown = now
             chunk = chunk * 2 if dt < _CHUNK_SECONDS else max(chunk // 2, 1)
         steps, z, _, done, history, _ = carry
@@ -105,6 +105,12 @@ def _run(compiled: _Compiled, problem, z0, cfg: _Config, monitor: Monitor, batch
         z = np.full((b, np.shape(z0)[-1]), np.nan)
         hist = np.full((b, cfg.max_steps + 1), np.nan)
         return (z, np.zeros(b, int), np.ones(b, bool), hist), monitor.should_stop()
+
+
+def _best(losses: np.ndarray) -> float:
+    """The lowest finite loss of a batch's members at one step (NaN if none is finite)."""
+    ok = losses[np.isfinite(losses)]
+    return float(ok.min()) if ok.size else math.nan
 
 
 def _status_of(final: float, u, done: bool, first_loss: float) -> SolveStatus:

@@ -1,0 +1,69 @@
+"""What a fit returns (difflight._result): the JSON form of a forced non-finite solve, the
+summary in degrees, the table row, the records' types."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+from fit_scenes import GUESS, TRUE, _scene
+
+import difflight as dl
+from difflight._io import json_bytes
+
+
+@pytest.fixture(scope="module")
+def small():
+    scene = _scene(TRUE)
+    return scene, np.asarray(dl.render(scene))
+
+
+def _strict(name):
+    raise ValueError(f"non-standard JSON constant {name}")
+
+
+def test_forced_nonfinite_solve_writes_nulls(small, tmp_path):
+    """Adam with an absurd step sends the light's position to 1e300 and the loss to NaN: the
+    fit ends "nonfinite" with an infinite condition number and no noise estimate, and the
+    JSON holds nulls (listed under "nonfinite"), not NaN/Infinity tokens, and no metrics."""
+    scene, target = small
+    res = dl.fit(target, scene, dl.FitOptions(solver="adam", learning_rate=1e300, max_steps=5),
+                 lights=[GUESS], free="position")
+    assert res.status is dl.FitStatus.NONFINITE, res.message
+    assert math.isinf(res.identifiability.condition_number)
+    assert math.isnan(res.identifiability.noise_sigma) and res.metrics is None
+    path = tmp_path / "r.json"
+    path.write_bytes(json_bytes(res.to_json()))
+    doc = json.loads(path.read_text(), parse_constant=_strict)
+    assert doc["status"] == "nonfinite" and doc["metrics"] == {}
+    assert doc["identifiability"]["condition_number"] is None
+    assert doc["identifiability"]["noise_sigma"] is None
+    assert "identifiability.condition_number: inf" in doc["nonfinite"]
+    assert all(s is None for s in doc["std"][0]["position"])
+
+
+def test_result_records_and_json(small):
+    scene, target = small
+    res = dl.fit(target, scene, lights=[GUESS], free="theta,phi")
+    assert isinstance(res.identifiability, dl.Identifiability)
+    assert isinstance(res.metrics, dl.ImageMetrics) and res.metrics.r2 > 0.99
+    doc = res.to_json()
+    assert doc["version"] == dl.__version__
+    assert doc["settings"]["model"] == "d3d9" and doc["settings"]["free"] == [["theta", "phi"]]
+    assert doc["settings"]["max_steps"] == dl.FitOptions().max_steps
+    assert doc["initial_lights"][0]["theta_deg"] == pytest.approx(18.0)
+    assert doc["scene"] is None  # built in Python, not read from a file
+    assert "time_s" in doc and "time_s" not in res.to_json(timings=False)
+    assert doc["correlation"]["names"] == list(res.identifiability.names)
+
+
+def test_summary_and_row_in_degrees(small):
+    scene, target = small
+    res = dl.fit(target, scene, lights=[GUESS], free="theta,phi")
+    text = str(res)
+    assert "converged" in text and "theta_deg 25" in text and "phi_deg 50" in text
+    assert "f32[]" not in repr(res) and "radian" not in text
+    row = res.row()
+    assert row["theta_deg"] == pytest.approx(25.0, abs=1e-3)
+    assert row["std_theta_deg"] > 0 and row["rank"] == 2 and row["status"] == "converged"
+    assert res.light_dicts()[0]["phi_deg"] == pytest.approx(50.0, abs=1e-3)

@@ -1,0 +1,77 @@
+"""The solve stage and its stopping tests (difflight._solve, difflight._solve_loop): the
+stationary stop, the float32 rounding floor, stopping through a Monitor."""
+
+import json
+import math
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from fit_scenes import GUESS, TRUE, _scene
+
+import difflight as dl
+
+
+def _trailing_repeats(history):
+    """Steps at the end of a loss history that did not lower the loss (rejected steps)."""
+    h = np.asarray(history)
+    k = 0
+    while k + 1 < h.size and h[-1 - k] >= h[-2 - k]:
+        k += 1
+    return k
+
+
+def test_stationary_stop_ends_the_solve_at_the_minimum():
+    """With noise the solve stops once the Gauss-Newton step left is under 0.01 standard
+    errors (checked here against an independent float64 Gauss-Newton step from jax.jacfwd),
+    not after a run of rejected steps at the precision floor (before: 5 to 10 of them)."""
+    scene = _scene(TRUE)
+    target = np.asarray(dl.render(scene))
+    target = target + np.random.default_rng(1).normal(0.0, 0.01, target.shape)
+    res = dl.fit(target, scene, lights=[GUESS], free="theta,phi")
+    assert res.status is dl.FitStatus.CONVERGED, res.message
+    assert _trailing_repeats(res.loss_history) <= 1, res.loss_history
+    (lt,) = res.lights
+
+    def residuals(angles_deg):
+        light = dl.SpotLight(lt.position, lt.direction, diffuse=lt.diffuse,
+                             theta=jnp.radians(angles_deg[0]), phi=jnp.radians(angles_deg[1]),
+                             falloff=lt.falloff, attenuation=lt.attenuation)
+        return (dl.render(scene, light) - target).reshape(-1)
+
+    at = jnp.asarray([math.degrees(float(lt.theta)), math.degrees(float(lt.phi))])
+    step = np.linalg.lstsq(np.asarray(jax.jacfwd(residuals)(at)),
+                           -np.asarray(residuals(at)), rcond=None)[0]
+    std = np.array([res.std[0]["theta_deg"], res.std[0]["phi_deg"]])
+    assert np.all(np.abs(step) < 0.01 * std), (step, std)
+
+
+def test_float32_fit_stops_at_the_rounding_floor(tmp_path):
+    """In float32 (the library's default precision; the suite runs float64) a noise-free fit
+    reaches the rounding floor and stops there: before, it took 10 rejected steps to stop."""
+    import subprocess
+    import sys
+
+    code = (
+        "import json, math\n"
+        "import numpy as np, difflight as dl\n"
+        "from fit_scenes import _scene, TRUE, GUESS\n"
+        "scene = _scene(TRUE)\n"
+        "target = np.asarray(dl.render(scene))\n"
+        "assert target.dtype == np.float32\n"
+        "res = dl.fit(target, scene, lights=[GUESS], free='theta,phi,diffuse')\n"
+        "lt = res.lights[0]\n"
+        "print(json.dumps({'status': res.status.value, 'history': res.loss_history,\n"
+        "                  'theta': math.degrees(float(lt.theta)),\n"
+        "                  'phi': math.degrees(float(lt.phi))}))\n")
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    env = {**os.environ, "JAX_ENABLE_X64": "0", "JAX_PLATFORMS": "cpu",
+           "PYTHONPATH": os.path.join(root, "tests")}
+    out = subprocess.run([sys.executable, "-c", code], cwd=root, env=env, capture_output=True,
+                         text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    got = json.loads(out.stdout.strip().splitlines()[-1])
+    assert got["status"] == dl.FitStatus.CONVERGED.value
+    assert abs(got["theta"] - 25) < 1e-3 and abs(got["phi"] - 50) < 1e-3
+    assert _trailing_repeats(got["history"]) <= 2, got["history"]
