@@ -161,6 +161,25 @@ def _check_concrete(obj: eqx.Module, *params: str) -> None:
         raise ValueError(f"{type(obj).__name__} {rule.say(value=shown)}")
 
 
+def _readable(obj: eqx.Module) -> str:
+    """``SpotLight(position=(0, -1.2, 0), ..., theta_deg=25, phi_deg=50, ...)``: concrete
+    unbatched values rounded, the cone angles in degrees; inside a trace or with batch
+    dimensions, equinox's own form."""
+    names = [f for f in obj.__dataclass_fields__]
+    vals = _concrete(*(getattr(obj, f) for f in names))
+    if vals is None or any(v.ndim > 1 or (v.ndim == 1 and v.shape != (3,)) for v in vals):
+        return eqx.tree_pformat(obj)
+    parts = []
+    for f, v in zip(names, vals):
+        if f in ("theta", "phi"):
+            parts.append(f"{f}_deg={math.degrees(float(v)):.6g}")
+        elif v.ndim == 0:
+            parts.append(f"{f}={float(v):.6g}")
+        else:
+            parts.append(f"{f}=(" + ", ".join(f"{float(x):.6g}" for x in v) + ")")
+    return f"{type(obj).__name__}({', '.join(parts)})"
+
+
 def _check_colours(kind: str, **colours: Array) -> None:
     for name, c in colours.items():
         vals = _concrete(c)
@@ -186,6 +205,8 @@ class DirectionalLight(eqx.Module):
         self.diffuse = _vec(diffuse, "DirectionalLight.diffuse")
         self.ambient = _vec(ambient, "DirectionalLight.ambient")
         self.specular = _vec(specular, "DirectionalLight.specular")
+
+    __repr__ = _readable
 
     def __check_init__(self):
         _check_concrete(self, *DOMAIN["DirectionalLight"])
@@ -215,6 +236,8 @@ class PointLight(eqx.Module):
         self.specular = _vec(specular, "PointLight.specular")
         self.attenuation = _vec(attenuation, "PointLight.attenuation")
         self.range = _scalar(range, "PointLight.range")
+
+    __repr__ = _readable
 
     def __check_init__(self):
         _check_colours("PointLight", position=self.position, diffuse=self.diffuse,
@@ -255,6 +278,8 @@ class SpotLight(eqx.Module):
         self.attenuation = _vec(attenuation, "SpotLight.attenuation")
         self.range = _scalar(range, "SpotLight.range")
 
+    __repr__ = _readable
+
     def __check_init__(self):
         _check_concrete(self, "direction")
         _check_colours("SpotLight", position=self.position, diffuse=self.diffuse,
@@ -285,6 +310,8 @@ class Material(eqx.Module):
         self.emissive = _vec(emissive, "Material.emissive")
         self.specular = _vec(specular, "Material.specular")
         self.power = _scalar(power, "Material.power")
+
+    __repr__ = _readable
 
     def __check_init__(self):
         _check_colours("Material", diffuse=self.diffuse, ambient=self.ambient,

@@ -775,3 +775,11 @@ def test_no_retracing_for_new_light_values():
         outs.append(render_lights(lights, "d3d9"))
     assert eqx.debug.get_num_traces(counted) == 1
     assert not np.allclose(outs[0], outs[1])
+
+
+def test_lights_print_in_degrees():
+    light = dl.SpotLight((0, -1.2, 0), (0, 1, 0), theta=math.radians(25), phi=math.radians(50))
+    text = repr(light)
+    assert "theta_deg=25," in text and "phi_deg=50," in text and "[]" not in text
+    assert "position=(0, -1.2, 0)" in text
+    assert "f32[" in repr(jax.tree.map(lambda x: jnp.stack([x, x]), light))  # batched
