@@ -782,4 +782,4 @@ def test_lights_print_in_degrees():
     text = repr(light)
     assert "theta_deg=25," in text and "phi_deg=50," in text and "[]" not in text
     assert "position=(0, -1.2, 0)" in text
-    assert "f32[" in repr(jax.tree.map(lambda x: jnp.stack([x, x]), light))  # batched
+    assert "[2,3]" in repr(jax.tree.map(lambda x: jnp.stack([x, x]), light))  # batched
