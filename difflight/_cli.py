@@ -25,16 +25,18 @@ EXIT_OK, EXIT_NOT_CONVERGED, EXIT_BAD_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 130
 
 
 class _Formatter(argparse.HelpFormatter):
-    """Help that shows every default (a flag's default is off; an option whose default
-    depends on the scene says so in its own text)."""
+    """Help that shows every default ("off" for a flag, "none" for an output not written;
+    an option whose default depends on the scene says so in its own text)."""
 
     def _get_help_string(self, action):
         text = action.help or ""
         default = action.default
-        if ("default" in text or default in (None, False, argparse.SUPPRESS)
-                or not action.option_strings):
+        if ("default" in text or default is argparse.SUPPRESS or not action.option_strings
+                or action.required
+                or isinstance(action, argparse._VersionAction)):
             return text
-        return f"{text} (default: {default})"
+        shown = "off" if default is False else "none" if default is None else default
+        return f"{text} (default: {shown})"
 
 
 class _Parser(argparse.ArgumentParser):
