@@ -1,11 +1,14 @@
 """The table of bad inputs: each case builds its files, runs the CLI and states the exit code
-and a piece of the one-line message. Used by tests/test_bad_inputs.py and, through
-``python tests/bad_inputs.py``, to print the README's table (paths shown as DIR)."""
+and a piece of the one-line message. Used by tests/test_bad_inputs.py, which also checks the
+table in docs/reliability.md against what the CLI prints, and by
+``python tests/bad_inputs.py`` (prints the table, paths shown as DIR) or
+``python tests/bad_inputs.py --write`` (replaces the table in docs/reliability.md)."""
 
 from __future__ import annotations
 
 import io
 import os
+import re
 import sys
 from contextlib import redirect_stderr, redirect_stdout
 
@@ -17,6 +20,9 @@ from difflight._cli import fit_light_params, main  # noqa: E402
 from difflight._io import write_image  # noqa: E402
 
 DEMO = os.path.join(os.path.dirname(__file__), "..", "data", "demo_scene.toml")
+# The document that holds the table, and the table's header row.
+DOC = os.path.join(os.path.dirname(__file__), "..", "docs", "reliability.md")
+HEADER = "| # | bad input | exit | message (DIR = the folder) |"
 
 
 def small_scene_text() -> str:
@@ -268,14 +274,50 @@ def run_case(d: str, build) -> tuple[int, str]:
     return code, err.getvalue().strip()
 
 
+def table_row(k: int, what: str, code: int, err: str, d: str) -> str:
+    """Row ``k`` of the table: the case, its exit code and the last line of its stderr, with
+    the folder ``d`` shown as DIR."""
+    msg = err.splitlines()[-1] if err else ""
+    msg = msg.replace(os.path.realpath(d), "DIR").replace(d, "DIR").replace("|", "\\|")
+    return f"| {k} | {what} | {code} | `{msg}` |"
+
+
 def markdown_table(d: str) -> str:
-    rows = ["| # | bad input | exit | message (DIR = the folder) |", "|---|---|---|---|"]
+    rows = [HEADER, "|---|---|---|---|"]
     for k, (what, build, _, _) in enumerate(CASES, 1):
-        code, err = run_case(d, build)
-        msg = err.splitlines()[-1] if err else ""
-        msg = msg.replace(os.path.realpath(d), "DIR").replace(d, "DIR").replace("|", "\\|")
-        rows.append(f"| {k} | {what} | {code} | `{msg}` |")
+        rows.append(table_row(k, what, *run_case(d, build), d))
     return "\n".join(rows)
+
+
+def machine_neutral(row: str) -> str:
+    """A row with what depends on the machine (its free memory) masked."""
+    return re.sub(r"[0-9.]+ GiB is free", "N GiB is free", row)
+
+
+def _doc_span(lines: list[str]) -> tuple[int, int]:
+    """(first, end) line indices of the table in the document, header and rule included."""
+    start = lines.index(HEADER)
+    end = start + 2
+    while end < len(lines) and lines[end].startswith("|"):
+        end += 1
+    return start, end
+
+
+def doc_rows(path: str = DOC) -> list[str]:
+    """The table's rows in docs/reliability.md (without the header and the rule)."""
+    with open(path, encoding="utf-8") as f:
+        lines = f.read().splitlines()
+    start, end = _doc_span(lines)
+    return lines[start + 2:end]
+
+
+def write_doc_table(table: str, path: str = DOC) -> None:
+    """Replace the table in docs/reliability.md with ``table``."""
+    with open(path, encoding="utf-8") as f:
+        lines = f.read().splitlines()
+    start, end = _doc_span(lines)
+    with open(path, "w", encoding="utf-8") as f:
+        f.write("\n".join(lines[:start] + table.splitlines() + lines[end:]) + "\n")
 
 
 if __name__ == "__main__":
@@ -283,4 +325,9 @@ if __name__ == "__main__":
 
     with tempfile.TemporaryDirectory() as d:
         setup_dir(d)
-        print(markdown_table(d))
+        table = markdown_table(d)
+    if "--write" in sys.argv[1:]:
+        write_doc_table(table)
+        print(f"wrote the table into {os.path.normpath(DOC)}")
+    else:
+        print(table)

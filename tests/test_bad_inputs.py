@@ -1,11 +1,12 @@
-"""Every bad input of the README's table gets exit code 2 and one line naming the problem,
-never a traceback, and leaves its input files as they were."""
+"""Every bad input of the table in docs/reliability.md gets exit code 2 and one line naming
+the problem, never a traceback, and leaves its input files as they were; the document's table
+is what the CLI prints (regenerate it with ``python tests/bad_inputs.py --write``)."""
 
 import hashlib
 import os
 
 import pytest
-from bad_inputs import CASES, run_case, setup_dir
+from bad_inputs import CASES, doc_rows, machine_neutral, run_case, setup_dir, table_row
 
 
 @pytest.fixture(scope="module")
@@ -24,8 +25,14 @@ def _digest(d):
     return out
 
 
+@pytest.fixture(scope="module")
+def documented():
+    """The rows of the table in docs/reliability.md."""
+    return doc_rows()
+
+
 @pytest.mark.parametrize("what, build, code, needle", CASES, ids=[c[0] for c in CASES])
-def test_bad_input(folder, what, build, code, needle):
+def test_bad_input(folder, documented, what, build, code, needle):
     before = _digest(folder)
     got, err = run_case(folder, build)
     lines = err.splitlines()
@@ -36,6 +43,14 @@ def test_bad_input(folder, what, build, code, needle):
     after = _digest(folder)
     for name, digest in before.items():  # inputs untouched
         assert after.get(name) == digest, name
+    # The document shows what the CLI prints (free memory masked: it is the machine's).
+    k = [c[0] for c in CASES].index(what) + 1
+    assert machine_neutral(documented[k - 1]) == machine_neutral(
+        table_row(k, what, got, err, folder)), "run python tests/bad_inputs.py --write"
+
+
+def test_document_lists_every_case(documented):
+    assert len(documented) == len(CASES), "run python tests/bad_inputs.py --write"
 
 
 def test_at_least_25_cases():
