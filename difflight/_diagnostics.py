@@ -12,7 +12,7 @@ at its solution: uncertainties, identifiability, image metrics and BIC, assemble
   the parameters they involve are reported as undetermined (no standard deviation), with a
   sentence naming the reason where it is a known degeneracy (lighting reference section 4).
 * Metrics: RMSE and PSNR in linear radiance over the fitted pixels, SSIM (scikit-image) on the
-  sRGB-encoded images, mean CIEDE2000 (scikit-image) over the fitted pixels.
+  whole sRGB-encoded images, mean CIEDE2000 (scikit-image) over the fitted pixels.
 * BIC: ``n ln(RSS / n) + k ln(n)`` with ``k`` the number of identifiable parameters.
 """
 
@@ -160,7 +160,8 @@ def single_threaded_blas():
 
 
 def image_metrics(fit: np.ndarray, target: np.ndarray, mask: np.ndarray) -> ImageMetrics:
-    """RMSE/PSNR (linear), SSIM (sRGB) and mean CIEDE2000 over ``mask`` (H, W) pixels."""
+    """RMSE/PSNR (linear) and mean CIEDE2000 over the ``mask`` (H, W) pixels; SSIM (sRGB)
+    over the whole image."""
     from skimage.color import deltaE_ciede2000, rgb2lab
     from skimage.metrics import structural_similarity
 

@@ -106,8 +106,9 @@ class ParamLayout:
               ) -> ParamLayout:
         blocks, gauges, start = [], [], 0
         for i, (light, names) in enumerate(zip(lights, free)):
-            if not isinstance(light, SpotLight) and _NEEDS_SPOT & set(names):
-                bad = sorted(_NEEDS_SPOT & set(names))
+            bad = sorted({n for n in names if not hasattr(light, n)}
+                         | (set() if isinstance(light, SpotLight) else _NEEDS_SPOT & set(names)))
+            if bad:
                 raise ValueError(f"light {i} is a {type(light).__name__}: it has no "
                                  f"{', '.join(bad)} to fit")
             for name in FREE_NAMES:

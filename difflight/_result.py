@@ -89,9 +89,10 @@ class Identifiability:
 
 @dataclasses.dataclass(frozen=True)
 class ImageMetrics:
-    """Image errors of the fit over the fitted pixels: RMSE and PSNR (dB) in linear
-    radiance, SSIM on the sRGB images, mean CIEDE2000, and R^2 (the share of the target's
-    variance the fit explains). ``per_target`` holds each target's own, for joint fits."""
+    """Image errors of the fit: RMSE and PSNR (dB) in linear radiance over the fitted
+    pixels, SSIM on the whole sRGB images (its windows need neighbours), mean CIEDE2000 over
+    the fitted pixels, and R^2 (the share of the target's variance the fit explains).
+    ``per_target`` holds each target's own, for joint fits."""
 
     rmse: float
     psnr: float

@@ -233,7 +233,7 @@ def _array_of_tables(file: str, doc: dict, name: str) -> list:
 
 
 def load_scene(path: str | os.PathLike) -> Scene:
-    """Load a TOML scene file (format: ``data/demo_scene.toml``) into a planned :class:`Scene`.
+    """Load a TOML scene file (format: ``docs/scene-format.md``) into a planned :class:`Scene`.
 
     Angles are degrees in the file (full cone angles ``theta_deg``, ``phi_deg``; ``fov_deg``)
     and radians in the returned lights. Omitted optional keys take the D3D9 defaults (black

@@ -40,3 +40,10 @@ def test_unknown_parameter_name():
         parse_free("thetta,phi")
 
 
+
+
+def test_a_parameter_the_light_does_not_have():
+    import difflight as dl
+
+    with pytest.raises(ValueError, match="DirectionalLight: it has no position to fit"):
+        ParamLayout.build([dl.DirectionalLight((0.0, 1.0, 0.0))], [("position",)])
