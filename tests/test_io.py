@@ -392,7 +392,7 @@ def test_image_metrics_delta_e_matches_colour_science() -> None:
     sa, sb = linear_to_srgb(a)[m], linear_to_srgb(b)[m]
     lab = [colour.XYZ_to_Lab(colour.sRGB_to_XYZ(x, apply_cctf_decoding=True)) for x in (sb, sa)]
     ref = float(np.mean(colour.delta_E(lab[0], lab[1], method="CIE 2000")))
-    assert image_metrics(b, a, m)["delta_e2000"] == pytest.approx(ref, rel=1e-3)
+    assert image_metrics(b, a, m).delta_e2000 == pytest.approx(ref, rel=1e-3)
 
 
 def _png_with(path, codes, *, gamma=None, icc=None, srgb=False):
