@@ -5,10 +5,11 @@ scene object loaded from its own scene file:
 
 * ``same structure``: every file has the same content (the batch of photos case);
 * ``new structures``: the wall's subdivisions cycle through 15 values, so every fit of a
-  new value compiles new programs (about 1,300 maps each); difflight frees the caches when
-  the process nears the kernel's memory-map limit (``difflight._cache.release_if_crowded``).
-  This run lowers that threshold from 40,000 to 12,000 maps so that it is crossed within a
-  few minutes of compiling.
+  new value compiles new programs (about 1,300 maps each); at the start of a fit difflight
+  frees its caches (as ``dl.clear_caches()`` does) once the process holds over 40,000 maps,
+  well under the kernel's limit. This run frees them at 12,000 maps instead, with the same
+  test and ``dl.clear_caches()`` just before each fit (the threshold has no public setting),
+  so that it is crossed within a few minutes of compiling.
 
     python experiments/bench_longrun.py [--fits 1000] [--quick]
 """
@@ -23,11 +24,9 @@ import tempfile
 import time
 
 import numpy as np
-from common import machine
+from common import RESULTS, machine, write_text
 
 import difflight as dl
-from difflight import _cache
-from difflight._cache import memory_maps
 
 SCENE = """[camera]
 eye = [0.0, -3.0, 0.0]
@@ -53,13 +52,21 @@ phi_deg = 55.0
 """
 
 
+def memory_maps() -> int:
+    """This process's memory maps (Linux)."""
+    with open("/proc/self/maps", "rb") as f:
+        return sum(1 for _ in f)
+
+
 def rss_mb() -> float:
     with open("/proc/self/status") as f:
         line = next(x for x in f if x.startswith("VmRSS"))
     return int(line.split()[1]) / 1024
 
 
-def run(fits: int, structures: int, folder: str) -> list[dict]:
+def run(fits: int, structures: int, folder: str, limit: int | None = None) -> list[dict]:
+    """``fits`` fits cycling through ``structures`` wall subdivisions; the caches freed before
+    a fit once the process holds over ``limit`` memory maps (None: difflight's own test)."""
     truth = dl.SpotLight((0.0, -1.2, 0.0), (0.0, 1.0, 0.0), theta=math.radians(25),
                          phi=math.radians(50))
     marks, t0 = [], time.perf_counter()
@@ -73,6 +80,8 @@ def run(fits: int, structures: int, folder: str) -> list[dict]:
         scene = dl.load_scene(path)
         if subdiv not in targets:
             targets[subdiv] = np.asarray(dl.render(scene, truth))
+        if limit is not None and memory_maps() > limit:
+            dl.clear_caches()  # what the fit's own test does above its threshold
         result = dl.fit(targets[subdiv], scene, free="theta,phi")
         assert result.status.value == "converged", result.message
         os.remove(path)
@@ -95,12 +104,7 @@ def longrun(fits: int, structure_fits: int) -> list[str]:
         for title, n, structures, limit in (
                 ("same structure", fits, 1, None),
                 ("new structures (threshold 12,000 maps)", structure_fits, 15, 12_000)):
-            saved = _cache.MAPS_HIGH_WATER
-            _cache.MAPS_HIGH_WATER = limit or saved
-            try:
-                marks = run(n, structures, folder)
-            finally:
-                _cache.MAPS_HIGH_WATER = saved
+            marks = run(n, structures, folder, limit)
             lines += ["", f"## {title}: {n} fits", ""] + table(marks)
             print("\n".join(lines[-len(marks) - 4:]), flush=True)
     return lines
@@ -117,9 +121,7 @@ def main(argv=None) -> int:
              "`."] + longrun(fits, 4 if args.quick else 30)
     text = "\n".join(lines) + "\n"
     if not args.quick:
-        with open(os.path.join(os.path.dirname(__file__), "results", "bench_longrun.md"),
-                  "w") as f:
-            f.write(text)
+        write_text(RESULTS, "bench_longrun.md", text)
     print(text)
     return 0
 

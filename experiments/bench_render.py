@@ -17,56 +17,21 @@ Prints a markdown table of medians (ms) and the ratios the core issue asks for. 
 from __future__ import annotations
 
 import argparse
-import math
 import os
 import platform
-import statistics
 import sys
-import time
 
 import jax
 import jax.numpy as jnp
+from common import bench_scene, median_ms, naive_raster, spot_params, with_params
 
 import difflight as dl
-
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "tests"))
-from naive_raster import interior_edges, naive_render_colours  # noqa: E402
 
 DENSE_MAX_ENTRIES = 1.5e8  # pixels x faces; 128x128 x 8192 faces is 1.3e8 (~6 GB peak)
 
 
-def make_scene(res: int, subdiv: int) -> dl.Scene:
-    cam = dl.Camera.look_at((0, -3, 0), (0, 0, 0), (0, 0, 1), 39.6, "x", res, res)
-    mesh = dl.quad((0, 0, 0), (0, -1, 0), (0, 0, 1), (3, 3), subdiv,
-                   dl.Material(diffuse=(0.7, 0.7, 0.7)))
-    light = dl.SpotLight((0.05, -1.2, 0.02), (0, 1, 0), theta=math.radians(25),
-                         phi=math.radians(50), falloff=1.0, attenuation=(0.2, 0.0, 1.0))
-    return dl.plan_scene(dl.Scene(camera=cam, mesh=mesh, lights=(light,),
-                                  global_ambient=jnp.zeros(3), background=jnp.zeros(3)))
-
-
-def timeit(fn, *args, repeats: int) -> float:
-    jax.block_until_ready(fn(*args))  # compile + warm up
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times) * 1e3
-
-
-def spot_params(light: dl.SpotLight):
-    return (light.position, light.direction, light.theta, light.phi, light.falloff,
-            light.attenuation)
-
-
-def with_params(light: dl.SpotLight, p) -> dl.SpotLight:
-    pos, dirn, theta, phi, falloff, att = p
-    return dl.SpotLight(pos, dirn, light.diffuse, light.ambient, theta, phi, falloff, att)
-
-
 def bench_case(res: int, subdiv: int, repeats: int, dense: bool) -> dict:
-    scene = make_scene(res, subdiv)
+    scene = bench_scene(res, subdiv)
     light = scene.lights[0]
     frags = dl.rasterize_scene(scene)
     vmap_ = dl.vertex_map(frags, scene.mesh.faces)
@@ -84,30 +49,31 @@ def bench_case(res: int, subdiv: int, repeats: int, dense: bool) -> dict:
     recompute_fwd = jax.jit(lambda p: dl.render(scene, with_params(light, p)))
     recompute_bwd = jax.jit(jax.grad(lambda p: loss_of(dl.render(scene, with_params(light, p)))))
     row = {"res": res, "faces": 2 * subdiv * subdiv, "K": int(frags.pix_to_face.shape[-1])}
-    row["cached_fwd"] = timeit(cached_fwd, p0, repeats=repeats)
-    row["cached_bwd"] = timeit(cached_bwd, p0, repeats=repeats)
-    row["frags_fwd"] = timeit(frags_fwd, p0, repeats=repeats)
-    row["frags_bwd"] = timeit(frags_bwd, p0, repeats=repeats)
-    row["recompute_fwd"] = timeit(recompute_fwd, p0, repeats=repeats)
-    row["recompute_bwd"] = timeit(recompute_bwd, p0, repeats=repeats)
+    row["cached_fwd"] = median_ms(cached_fwd, p0, repeats=repeats)
+    row["cached_bwd"] = median_ms(cached_bwd, p0, repeats=repeats)
+    row["frags_fwd"] = median_ms(frags_fwd, p0, repeats=repeats)
+    row["frags_bwd"] = median_ms(frags_bwd, p0, repeats=repeats)
+    row["recompute_fwd"] = median_ms(recompute_fwd, p0, repeats=repeats)
+    row["recompute_bwd"] = median_ms(recompute_bwd, p0, repeats=repeats)
     entries = res * res * 2 * subdiv * subdiv
     if dense and entries <= DENSE_MAX_ENTRIES:
         mesh, cam = scene.mesh, scene.camera
         s = scene.raster
-        interior = interior_edges(mesh.vertices, mesh.faces, cam)
+        nr = naive_raster()
+        interior = nr.interior_edges(mesh.vertices, mesh.faces, cam)
 
         def dense_image(p):
             colours = dl.shade_vertices(mesh.vertices, mesh.normals, mesh.material,
                                         with_params(light, p))
-            return naive_render_colours(mesh.vertices, mesh.faces, cam, colours,
+            return nr.naive_render_colours(mesh.vertices, mesh.faces, cam, colours,
                                         scene.background, sigma=s.sigma, gamma=s.gamma,
                                         eps=s.eps, interior=interior)
 
         dense_fwd = jax.jit(dense_image)
         dense_bwd = jax.jit(jax.grad(lambda p: loss_of(dense_image(p))))
         reps = max(1, min(repeats, 3))
-        row["dense_fwd"] = timeit(dense_fwd, p0, repeats=reps)
-        row["dense_bwd"] = timeit(dense_bwd, p0, repeats=reps)
+        row["dense_fwd"] = median_ms(dense_fwd, p0, repeats=reps)
+        row["dense_bwd"] = median_ms(dense_bwd, p0, repeats=reps)
     else:
         row["dense_fwd"] = row["dense_bwd"] = None
     return row

@@ -14,27 +14,14 @@ from __future__ import annotations
 import argparse
 import math
 import os
-import statistics
 import sys
 import time
 
 import jax
 import jax.numpy as jnp
-from common import machine
+from common import DATA, RESULTS, machine, median_ms, write_text
 
 import difflight as dl
-
-DATA = os.path.join(os.path.dirname(__file__), "..", "data")
-
-
-def median_ms(f, repeats: int) -> float:
-    f()
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(f())
-        times.append(time.perf_counter() - t0)
-    return 1e3 * statistics.median(times)
 
 
 def main(argv=None) -> int:
@@ -51,10 +38,11 @@ def main(argv=None) -> int:
     rows = ["| samples | psf (px) | rasterize (ms) | cached fwd+bwd (ms) | pixel fwd (ms) "
             "| 2nd fit call (ms) | fit iterations |", "|---|---|---|---|---|---|---|"]
     for samples, psf in ((1, 0.0), (1, 1.0), (2, 0.0), (2, 1.0), (4, 0.0)):
-        scene = dl.with_sensor(dl.plan_scene(base.__class__(
+        scene = dl.with_sensor(dl.plan_scene(dl.Scene(
             camera=cam, mesh=base.mesh, lights=base.lights, global_ambient=base.global_ambient,
             background=base.background)), samples, psf)
-        t_r = median_ms(lambda: dl.rasterize_scene(scene).weights, max(1, repeats // 2))
+        t_r = median_ms(lambda: dl.rasterize_scene(scene).weights,
+                        repeats=max(1, repeats // 2))
         frags = dl.rasterize_scene(scene)
         vmap = dl.vertex_map(frags, scene.mesh.faces, samples=samples)
 
@@ -63,9 +51,9 @@ def main(argv=None) -> int:
             return jnp.sum(dl.render(s, lt, fragments=v, check_domain=False) ** 2)
 
         grad = jax.jit(jax.value_and_grad(loss))
-        t_b = median_ms(lambda: grad(jnp.float32(0.4)), repeats)
+        t_b = median_ms(lambda: grad(jnp.float32(0.4)), repeats=repeats)
         t_p = median_ms(lambda: dl.render(scene, truth, shading="pixel", fragments=frags),
-                        repeats)
+                        repeats=repeats)
         target = dl.render(scene, truth)
         dl.fit(target, scene, free="theta,phi")  # compile
         t0 = time.perf_counter()
@@ -80,9 +68,7 @@ def main(argv=None) -> int:
                       f"{base.mesh.num_faces} faces, medians of {repeats}.", "", *rows]) + "\n"
     print(text)
     if not args.quick:
-        with open(os.path.join(os.path.dirname(__file__), "results", "bench_sensor.md"),
-                  "w") as f:
-            f.write(text)
+        write_text(RESULTS, "bench_sensor.md", text)
     return 0
 
 

@@ -26,10 +26,9 @@ import tempfile
 import time
 
 import numpy as np
-from common import machine, photo
+from common import RESULTS, cli, machine, photo, write_text
 
 import difflight as dl
-from difflight._io import write_image
 
 TRUTH = dict(theta=30.0, phi=50.0, falloff=1.5, attenuation=(0.3, 0.4, 0.5))
 GUESSES = {"rough": dict(theta=20.0, phi=60.0, falloff=1.0, attenuation=(1.0, 0.0, 0.0)),
@@ -129,17 +128,16 @@ def run(quick: bool, out_dir: str, draws: int) -> dict:
             assert 0.3 < clean.max() < 1.0  # the light's own scale: no exposure to fit
             image = photo(clean, rng, 0.0 if draw < 0 else 0.01)
             target = os.path.join(tmp, f"{target_kind}.png")
-            write_image(target, image, overwrite=True)
+            dl.write_image(target, image, overwrite=True)
             configs = (("near", 1), ("near", 4)) if draw else (("near", 1), ("near", 4),
                                                                 ("rough", 1), ("rough", 4))
             if quick and draw < 0:
                 continue
             for guess, fit_samples in configs[:1] if quick else configs:
                 out = os.path.join(tmp, f"{target_kind}-{draw}-{guess}-{fit_samples}.json")
-                cmd = [sys.executable, "-m", "difflight._cli", "fit", target, "--scene",
-                       scenes[guess], "--shading", "pixel", "--free",
-                       "theta,phi,falloff,attenuation", "--samples",
-                       str(fit_samples), "--out", out, "--quiet", "--force"]
+                cmd = cli("fit", target, "--scene", scenes[guess], "--shading", "pixel",
+                          "--free", "theta,phi,falloff,attenuation", "--samples",
+                          str(fit_samples), "--out", out, "--quiet", "--force")
                 t0 = time.perf_counter()
                 proc = subprocess.run(cmd, capture_output=True, text=True)
                 wall = time.perf_counter() - t0
@@ -159,7 +157,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--draws", type=int, default=8, help="noise draws per target")
-    ap.add_argument("--out-dir", default=os.path.join(os.path.dirname(__file__), "results"))
+    ap.add_argument("--out-dir", default=RESULTS)
     args = ap.parse_args(argv)
     t0 = time.perf_counter()
     out = run(args.quick, args.out_dir, 1 if args.quick else args.draws)
@@ -222,11 +220,8 @@ def main(argv=None) -> int:
     text = "\n".join(lines) + "\n"
     print(text)
     if not args.quick:
-        os.makedirs(args.out_dir, exist_ok=True)
-        with open(os.path.join(args.out_dir, "exact_photo.md"), "w") as f:
-            f.write(text)
-        with open(os.path.join(args.out_dir, "exact_photo.json"), "w") as f:
-            json.dump(out, f, indent=1, default=str)
+        write_text(args.out_dir, "exact_photo.md", text)
+        write_text(args.out_dir, "exact_photo.json", json.dumps(out, indent=1, default=str))
     return 0
 
 

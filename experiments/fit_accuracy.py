@@ -22,67 +22,50 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
-import platform
 import statistics
 import subprocess
 import sys
 import tempfile
 import time
 
-import jax
 import jax.numpy as jnp
 import numpy as np
+from common import EIGHT_BIT, RESULTS, cli, demo_scenes, fit_row, machine, photo, spot, write_text
+from common import wall_scene as _wall_scene
 
 import difflight as dl
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from common import EIGHT_BIT, photo  # noqa: E402
-
-HERE = os.path.dirname(os.path.abspath(__file__))
-RESULTS = os.path.join(HERE, "results")
-
-TRUE = dict(theta=math.radians(25.0), phi=math.radians(50.0), falloff=1.3,
-            attenuation=(0.3, 0.2, 1.0))
-GUESS = dict(theta=math.radians(18.0), phi=math.radians(58.0), falloff=1.0,
-             attenuation=(0.5, 0.1, 0.5))
+# Degrees (full cone angles).
+TRUE = dict(theta=25.0, phi=50.0, falloff=1.3, attenuation=(0.3, 0.2, 1.0))
+GUESS = dict(theta=18.0, phi=58.0, falloff=1.0, attenuation=(0.5, 0.1, 0.5))
+FREE = "theta,phi,falloff,attenuation"
 
 
 def wall_scene(res: int, subdiv: int, tilt_deg: float = 0.0, distance: float = 1.2,
                light=None) -> dl.Scene:
     """A 3x3 wall at the origin, turned ``tilt_deg`` about z; the spot ``distance`` in front."""
-    t = math.radians(tilt_deg)
-    normal = (math.sin(t), -math.cos(t), 0.0)
-    cam = dl.Camera.look_at((0, -3, 0), (0, 0, 0), (0, 0, 1), 39.6, "x", res, res)
-    wall = dl.quad((0, 0, 0), normal, (0, 0, 1), (3, 3), subdiv, dl.Material(diffuse=(0.7,) * 3))
-    if light is None:
-        light = spot(TRUE, distance)
-    return dl.plan_scene(dl.Scene(camera=cam, mesh=wall, lights=(light,),
-                                  global_ambient=jnp.zeros(3), background=jnp.zeros(3)))
+    light = light_of(TRUE, distance) if light is None else light
+    return _wall_scene(res, subdiv, [light], tilt_deg=tilt_deg)
 
 
-def spot(p: dict, distance: float = 1.2) -> dl.SpotLight:
-    return dl.SpotLight((0.0, -distance, 0.0), (0.0, 1.0, 0.0), theta=p["theta"], phi=p["phi"],
-                        falloff=p["falloff"], attenuation=p["attenuation"])
+def light_of(p: dict, distance: float = 1.2) -> dl.SpotLight:
+    return spot(p["theta"], p["phi"], falloff=p["falloff"], attenuation=p["attenuation"],
+                position=(0.0, -distance, 0.0))
 
 
-
-
-def errors(res: dl.FitResult, distance: float = 1.2) -> dict:
-    (lt,) = res.lights
-    a = np.asarray(lt.attenuation, np.float64)
+def errors(res: dl.FitResult) -> dict:
+    row = fit_row(res)
+    a = np.asarray(row["attenuation"], np.float64)
     at = np.asarray(TRUE["attenuation"], np.float64)
-    std = res.std[0]
     return {
-        "status": res.status.value, "iterations": res.iterations,
-        "theta_err_deg": math.degrees(float(lt.theta) - TRUE["theta"]),
-        "phi_err_deg": math.degrees(float(lt.phi) - TRUE["phi"]),
-        "falloff_rel_err": float(lt.falloff) / TRUE["falloff"] - 1.0,
+        "status": row["status"], "iterations": row["iterations"],
+        "theta_err_deg": row["theta_deg"] - TRUE["theta"],
+        "phi_err_deg": row["phi_deg"] - TRUE["phi"],
+        "falloff_rel_err": row["falloff"] / TRUE["falloff"] - 1.0,
         "a0_a2_rel_err": (a[0] / a[2]) / (at[0] / at[2]) - 1.0,
         "a1_a2_rel_err": (a[1] / a[2]) / (at[1] / at[2]) - 1.0,
-        "std": std, "undetermined": res.identifiability["undetermined"],
-        "solve_s": res.time_s["solve"],
+        "std": row["std"], "undetermined": row["undetermined"], "solve_s": row["solve_s"],
     }
 
 
@@ -94,28 +77,20 @@ def cold_warm_first_fit(res: int) -> dict:
     """First fit in a fresh process (the CLI), with an empty and then a warm JAX cache."""
     out = {}
     with tempfile.TemporaryDirectory() as d:
-        scene_true = os.path.join(d, "true.toml")
-        demo = open(os.path.join(HERE, "..", "data", "demo_scene.toml")).read()
-        demo = demo.replace("width = 256", f"width = {res}").replace(
-            "height = 256", f"height = {res}")
-        open(scene_true, "w").write(demo)
-        guess = demo.replace("theta_deg = 25.0", "theta_deg = 18.0").replace(
-            "phi_deg = 50.0", "phi_deg = 58.0")
-        scene_guess = os.path.join(d, "guess.toml")
-        open(scene_guess, "w").write(guess)
+        scene_true, scene_guess = demo_scenes(d, res)
         target = os.path.join(d, "target.exr")
-        subprocess.run([sys.executable, "-m", "difflight._cli", "render", scene_true, "--out",
-                        target, "--quiet"], check=True)
+        subprocess.run(cli("render", scene_true, "--out", target, "--quiet"), check=True)
         env = dict(os.environ, DIFFLIGHT_CACHE_DIR=os.path.join(d, "cache"))
         for label in ("cold", "warm"):
             result = os.path.join(d, f"{label}.json")
             t0 = time.perf_counter()
-            subprocess.run([sys.executable, "-m", "difflight._cli", "fit", target, "--scene",
-                            scene_guess, "--free", "theta,phi,falloff", "--out", result,
-                            "--quiet", "--force"], check=True, env=env,
-                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            subprocess.run(cli("fit", target, "--scene", scene_guess, "--free",
+                               "theta,phi,falloff", "--out", result, "--quiet", "--force"),
+                           check=True, env=env, stdout=subprocess.DEVNULL,
+                           stderr=subprocess.DEVNULL)
             wall = time.perf_counter() - t0
-            doc = json.load(open(result))
+            with open(result) as f:
+                doc = json.load(f)
             out[label] = {"process_wall_s": wall, **doc["time_s"]}
     return out
 
@@ -129,11 +104,9 @@ def main(argv=None) -> int:
     res, subdiv = (48, 16) if args.quick else (256, 64)
     trials = 3 if args.quick else args.trials
     rng = np.random.default_rng(0)
-    report: dict = {"machine": f"{platform.machine()}, {os.cpu_count()} cores, jax "
-                               f"{jax.__version__} ({jax.default_backend()}), float32",
-                    "resolution": res, "subdivisions": subdiv}
-    free = "theta,phi,falloff,attenuation"
-    kw = dict(free=free, max_steps=300)
+    report: dict = {"machine": f"{machine()}, float32", "resolution": res,
+                    "subdivisions": subdiv}
+    opts = dl.FitOptions(max_steps=300)
 
     # -- A: noise-free ----------------------------------------------------------------------
     print("A: noise-free targets", flush=True)
@@ -141,7 +114,7 @@ def main(argv=None) -> int:
     for name, tilt in (("frontal", 0.0), ("oblique 60 deg", 60.0)):
         scene = wall_scene(res, subdiv, tilt)
         target = np.asarray(dl.render(scene))
-        r = dl.fit(target, scene, lights=[spot(GUESS)], **kw)
+        r = dl.fit(target, scene, opts, free=FREE, lights=[light_of(GUESS)])
         rows[name] = errors(r)
         print(f"  {name}: {rows[name]['status']} it={rows[name]['iterations']}", flush=True)
     report["noise_free"] = rows
@@ -152,10 +125,10 @@ def main(argv=None) -> int:
         camera=dl.Camera.look_at((0, -3, 0), (0, 0.8, 0), (0, 0, 1), 39.6, "x", res, res),
         mesh=dl.quad((0, 0.8, 0), (0, -1, 0), (0, 0, 1), (4, 4), subdiv,
                      dl.Material(diffuse=(0.7,) * 3)),
-        lights=(spot(TRUE),), global_ambient=jnp.zeros(3), background=jnp.zeros(3)))
+        lights=(light_of(TRUE),), global_ambient=jnp.zeros(3), background=jnp.zeros(3)))
     t2 = np.asarray(dl.render(far_wall))
-    rj = dl.fit([np.asarray(dl.render(wall2)), t2], [wall2, far_wall], lights=[spot(GUESS)],
-                **kw)
+    rj = dl.fit([np.asarray(dl.render(wall2)), t2], [wall2, far_wall], opts, free=FREE,
+                lights=[light_of(GUESS)])
     rows["two walls (distances 1.2 and 2.0)"] = errors(rj)
     print(f"  joint: {rj.status.value} it={rj.iterations}", flush=True)
 
@@ -169,7 +142,8 @@ def main(argv=None) -> int:
         for k in range(trials):
             target = photo(clean, rng, 0.01)
             # As from an 8-bit file: code 0 is censored below half a code step.
-            r = dl.fit(target, scene, lights=[spot(GUESS)], levels=EIGHT_BIT, **kw)
+            r = dl.fit(target, scene, opts.replace(levels=EIGHT_BIT), free=FREE,
+                       lights=[light_of(GUESS)])
             e = errors(r)
             e["wall"] = label
             trial_rows.append(e)
@@ -188,10 +162,10 @@ def main(argv=None) -> int:
     for free_set in ("theta,phi,falloff,direction", "theta,phi,falloff,attenuation"):
         times, its = [], []
         for _ in range(3 if args.quick else 7):
-            r = dl.fit(target, scene, lights=[spot(GUESS)], free=free_set, max_steps=300)
+            r = dl.fit(target, scene, opts, free=free_set, lights=[light_of(GUESS)])
             times.append(r.time_s["solve"])
             its.append(r.iterations)
-        n = len(r.identifiability["singular_values"])
+        n = len(r.identifiability.singular_values)
         speed[free_set] = {"n_free": n, "median_solve_s": statistics.median(times[1:]),
                            "iterations": its[-1], "compile_s": r.time_s["compile"]}
     report["speed"] = speed
@@ -210,7 +184,7 @@ def main(argv=None) -> int:
         for f_samples, f_psf in ((1, 0.0), (4, 0.0), (4, t_psf)) if t_psf else ((1, 0.0),
                                                                                 (4, 0.0)):
             scene = dl.with_sensor(base, f_samples, f_psf)
-            r = dl.fit(target, scene, lights=[spot(GUESS)], **kw)
+            r = dl.fit(target, scene, opts, free=FREE, lights=[light_of(GUESS)])
             e = errors(r)
             e.update(target_samples=t_samples, target_psf=t_psf, fit_samples=f_samples,
                      fit_psf=f_psf)
@@ -218,7 +192,6 @@ def main(argv=None) -> int:
     report["pixel_integration"] = sensor_rows
 
     # -- write ------------------------------------------------------------------------------
-    os.makedirs(args.out_dir, exist_ok=True)
     cmd = "python experiments/fit_accuracy.py" + (" --quick" if args.quick else "")
     lines = [f"# fit_accuracy ({report['machine']})", "",
              f"Command: `{cmd}`. Targets rendered by difflight ({res}x{res}, wall "
@@ -278,10 +251,8 @@ def main(argv=None) -> int:
                      f"{fmt_err(e['falloff_rel_err'], 5)} | {fmt_err(e['a0_a2_rel_err'], 5)} | "
                      f"{fmt_err(e['a1_a2_rel_err'], 5)} |")
     text = "\n".join(lines) + "\n"
-    with open(os.path.join(args.out_dir, "fit_accuracy.md"), "w") as f:
-        f.write(text)
-    with open(os.path.join(args.out_dir, "fit_accuracy.json"), "w") as f:
-        json.dump(report, f, indent=1, default=float)
+    write_text(args.out_dir, "fit_accuracy.md", text)
+    write_text(args.out_dir, "fit_accuracy.json", json.dumps(report, indent=1, default=float))
     print(text)
     return 0
 

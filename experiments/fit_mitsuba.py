@@ -20,37 +20,36 @@ import json
 import os
 import sys
 
-import numpy as np
+from common import DATA, RESULTS, fit_row, write_text
 
 import difflight as dl
 
-HERE = os.path.dirname(os.path.abspath(__file__))
-DATA = os.path.join(HERE, "..", "data", "mitsuba")
+MITSUBA = os.path.join(DATA, "mitsuba")
 NAMES = ("spot_wall", "spot_wall_floor", "spot_oblique")
 
 
 def fit_target(name: str, model: str, free: str, samples: int = 1) -> dict:
-    meta = json.load(open(os.path.join(DATA, f"{name}.json")))
-    scene = dl.with_sensor(dl.load_scene(os.path.join(DATA, f"{name}.toml")), samples)
-    res = dl.fit(os.path.join(DATA, f"{name}.exr"), scene, model=model, free=free,
-                 max_steps=300)
-    (lt,) = res.lights
-    a = np.asarray(lt.attenuation, np.float64)
+    with open(os.path.join(MITSUBA, f"{name}.json")) as f:
+        meta = json.load(f)
+    scene = dl.with_sensor(dl.load_scene(os.path.join(MITSUBA, f"{name}.toml")), samples)
+    res = dl.fit(os.path.join(MITSUBA, f"{name}.exr"), scene,
+                 dl.FitOptions(model=model, max_steps=300), free=free)
+    row = fit_row(res)
+    a = row["attenuation"]
     eq = meta["d3d9_equivalent"]
-    return {"target": name, "model": model, "samples": samples, "status": res.status.value,
-            "iterations": res.iterations, "theta_deg": float(np.degrees(lt.theta)),
-            "phi_deg": float(np.degrees(lt.phi)), "falloff": float(lt.falloff),
+    return {"target": name, "model": model, "samples": samples, "status": row["status"],
+            "iterations": row["iterations"], "theta_deg": row["theta_deg"],
+            "phi_deg": row["phi_deg"], "falloff": row["falloff"],
             "expected_theta": eq["theta_deg"], "expected_phi": eq["phi_deg"],
-            "expected_falloff": eq["falloff"], "quadratic_share": float(a[2] / a.sum()),
-            "attenuation": a.tolist(), "rmse_rel": res.metrics["rmse"] / meta["max_value"],
-            "undetermined": res.identifiability["undetermined"],
-            "solve_s": res.time_s["solve"]}
+            "expected_falloff": eq["falloff"], "quadratic_share": a[2] / sum(a),
+            "attenuation": a, "rmse_rel": row["rmse"] / meta["max_value"],
+            "undetermined": row["undetermined"], "solve_s": row["solve_s"]}
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--out-dir", default=os.path.join(HERE, "results"))
+    ap.add_argument("--out-dir", default=RESULTS)
     args = ap.parse_args(argv)
     names = NAMES[:1] if args.quick else NAMES
     models = ("d3d9",) if args.quick else dl.MODELS
@@ -77,9 +76,7 @@ def main(argv=None) -> int:
                      f"({r['expected_falloff']:.3f}) | {r['quadratic_share']:.3f} | "
                      f"{r['rmse_rel']:.4f} | {und} |")
     text = "\n".join(lines) + "\n"
-    os.makedirs(args.out_dir, exist_ok=True)
-    with open(os.path.join(args.out_dir, "fit_mitsuba.md"), "w") as f:
-        f.write(text)
+    write_text(args.out_dir, "fit_mitsuba.md", text)
     print(text)
     return 0
 

@@ -1,7 +1,7 @@
 """Correctness of the accelerator path: float32 on the default device (the GPU where there is
 one) against a float64 reference on the CPU, for values and gradients.
 
-For each (resolution, faces) case of the benchmark scene (``bench_render.make_scene``) it
+For each (resolution, faces) case of the benchmark scene (``common.bench_scene``) it
 compares ``render`` (fragments recomputed in the call) and the cached VertexMap render, their
 gradients with respect to the spot's parameters (of ``mean(image^2)``), and one fit of
 theta, phi and diffuse, by ``|a - b| / |b|`` (2-norms) and, for the fit, the parameter
@@ -19,7 +19,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import sys
 
 import jax
@@ -28,11 +27,9 @@ jax.config.update("jax_enable_x64", True)
 
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
+from common import bench_scene, spot_params, with_params  # noqa: E402
 
 import difflight as dl  # noqa: E402
-
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from bench_render import make_scene, spot_params, with_params  # noqa: E402
 
 
 def _cast(tree, dtype, device):
@@ -84,7 +81,7 @@ def check(res: int, subdiv: int) -> dict:
     cpu = jax.devices("cpu")[0]
     dev = jax.devices()[0]
     with jax.default_device(cpu):
-        scene64 = make_scene(res, subdiv)
+        scene64 = bench_scene(res, subdiv)
     scene32 = _cast(scene64, jnp.float32, dev)
     ref = _outputs(scene64, cpu)
     got = _outputs(scene32, dev)

@@ -24,68 +24,74 @@ import sys
 import jax
 import jax.numpy as jnp
 import numpy as np
+from common import (
+    EIGHT_BIT,
+    RESULTS,
+    bic,
+    param_name,
+    photo,
+    spot,
+    wall_scene,
+    with_lights,
+    write_text,
+)
 
 import difflight as dl
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from common import EIGHT_BIT, photo  # noqa: E402
-
-from difflight._diagnostics import bic
-from difflight._select import spill_guess
-
-HERE = os.path.dirname(os.path.abspath(__file__))
 FREE = ("theta", "phi", "falloff", "attenuation")
 
 
 def wall(res: int, subdiv: int, lights, tilt_deg: float = 35.0) -> dl.Scene:
-    t = math.radians(tilt_deg)
-    cam = dl.Camera.look_at((0, -3, 0), (0, 0, 0), (0, 0, 1), 45.0, "x", res, res)
-    mesh = dl.quad((0, 0, 0), (math.sin(t), -math.cos(t), 0.0), (0, 0, 1), (3.5, 3.5), subdiv,
-                   dl.Material(diffuse=(0.7,) * 3))
-    return dl.plan_scene(dl.Scene(camera=cam, mesh=mesh, lights=tuple(lights),
-                                  global_ambient=jnp.zeros(3), background=jnp.zeros(3)))
+    return wall_scene(res, subdiv, lights, tilt_deg=tilt_deg, size=3.5, fov_deg=45.0)
 
 
-def spot(theta, phi, falloff=1.0, pos=(0.0, -1.3, 0.0), direction=(0.0, 1.0, 0.0),
-         diffuse=1.0, att=(0.2, 0.1, 1.0)):
-    return dl.SpotLight(pos, direction, diffuse=(diffuse,) * 3, theta=math.radians(theta),
-                        phi=math.radians(phi), falloff=falloff, attenuation=att)
-
-
+def spot_at(theta, phi, falloff=1.0, pos=(0.0, -1.3, 0.0), direction=(0.0, 1.0, 0.0),
+            diffuse=1.0, att=(0.2, 0.1, 1.0)) -> dl.SpotLight:
+    return spot(theta, phi, falloff=falloff, attenuation=att, position=pos,
+                direction=direction, diffuse=diffuse)
 
 
 def targets():
-    """(name, true lights, model that rendered it, first guess lights for 1 and 2 spots)."""
-    guess = spot(18, 60, 1.0)
+    """(name, true lights, model that rendered it, first guess light)."""
+    guess = spot_at(18, 60, 1.0)
     return [
-        ("flat-top spot", [spot(40, 50, 1.0)], "d3d9", guess),
-        ("bell spot", [spot(10, 60, 1.0)], "paper", guess),
-        ("spot plus spill", [spot(10, 18, 1.0), spot(30, 90, 1.5, diffuse=0.25)], "d3d9",
+        ("flat-top spot", [spot_at(40, 50, 1.0)], "d3d9", guess),
+        ("bell spot", [spot_at(10, 60, 1.0)], "paper", guess),
+        ("spot plus spill", [spot_at(10, 18, 1.0), spot_at(30, 90, 1.5, diffuse=0.25)], "d3d9",
          guess),
-        ("two lights", [spot(20, 40, 1.0, pos=(-0.5, -1.3, 0.0), direction=(-0.3, 1, 0)),
-                        spot(20, 40, 1.0, pos=(0.6, -1.3, 0.2), direction=(0.35, 1, 0.1))],
+        ("two lights", [spot_at(20, 40, 1.0, pos=(-0.5, -1.3, 0.0), direction=(-0.3, 1, 0)),
+                        spot_at(20, 40, 1.0, pos=(0.6, -1.3, 0.2), direction=(0.35, 1, 0.1))],
          "d3d9", guess),
     ]
 
 
-def candidates(name, guess, true_lights):
-    """(label, lights, free per light) of the 1- and 2-spot candidates."""
-    one = ([guess], [FREE])
-    if name == "two lights":  # two separate lights need their positions free
+def candidates(name, target, scene, guess, true_lights, models, options) -> list:
+    """Every (model, 1 or 2 spots) candidate, in that order, as ``dl.Candidate``: those of
+    ``dl.select_model`` (one spot; two = hot spot plus a wider, dimmer spill), except that
+    for two separate lights the second candidate is two spots near the true places with
+    their positions and directions free too."""
+    two_lights = name == "two lights"
+    sel = dl.select_model(target, with_lights(scene, [guess]), options, models=models,
+                          max_lights=1 if two_lights else 2, free=FREE)
+    out = []
+    for model in models:
+        out.append(sel.get(model, 1))
+        if not two_lights:
+            out.append(sel.get(model, 2))
+            continue
         g2 = [dl.SpotLight(lt.position + jnp.array([0.1, 0.0, -0.1]), lt.direction,
                            diffuse=lt.diffuse, theta=math.radians(15), phi=math.radians(50),
                            falloff=1.0, attenuation=(0.5, 0.1, 0.5)) for lt in true_lights]
         f = FREE + ("diffuse", "position", "direction")
-        two = (g2, [f, f])
-    else:
-        two = ([guess, spill_guess(guess)], [FREE, FREE + ("diffuse",)])
-    return [("1 spot", *one), ("2 spots", *two)]
+        r = dl.fit(target, scene, options.replace(model=model), free=[f, f], lights=g2)
+        out.append(dl.Candidate(model, 2, r, int(r.identifiability.rank), bic(r)))
+    return out
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--out-dir", default=os.path.join(HERE, "results"))
+    ap.add_argument("--out-dir", default=RESULTS)
     args = ap.parse_args(argv)
     res, subdiv = (32, 12) if args.quick else (128, 48)
     models = ("d3d9",) if args.quick else dl.MODELS
@@ -108,20 +114,15 @@ def main(argv=None) -> int:
                   "| model | spots | status | k (identifiable / free) | RMSE | BIC | "
                   "undetermined |", "|---|---|---|---|---|---|---|"]
         rows = []
-        for model in models:
-            for label, lights, free in candidates(name, guess, true_lights):
-                r = dl.fit(target, scene, model=model, lights=lights, free=free,
-                           max_steps=300, levels=EIGHT_BIT)
-                k = r.identifiability["rank"]
-                score = bic(r.rss, r.n_residuals, k)
-                und = sorted({u.split(".")[-1].split("[")[0] for u in
-                              r.identifiability["undetermined"]})
-                rows.append((score, model, label, k, r))
-                lines.append(f"| {model} | {label} | {r.status.value} | {k} / "
-                             f"{r.identifiability['n_free']} | {r.metrics['rmse']:.5f} | "
-                             f"{score:.0f} | {', '.join(und) or 'none'} |")
-                print(f"{name}: {model} {label}: {r.status.value} bic {score:.0f}",
-                      flush=True)
+        options = dl.FitOptions(max_steps=300, levels=EIGHT_BIT)
+        for c in candidates(name, target, scene, guess, true_lights, models, options):
+            r, label = c.result, "1 spot" if c.lights == 1 else "2 spots"
+            und = sorted({param_name(u) for u in r.identifiability.undetermined})
+            rows.append((c.bic, c.model, label, c.n_params, r))
+            lines.append(f"| {c.model} | {label} | {r.status.value} | {c.n_params} / "
+                         f"{r.identifiability.n_free} | {r.metrics.rmse:.5f} | "
+                         f"{c.bic:.0f} | {', '.join(und) or 'none'} |")
+            print(f"{name}: {c.model} {label}: {r.status.value} bic {c.bic:.0f}", flush=True)
         rows.sort(key=lambda x: x[0])
         best = rows[0]
         choice_rows.append((name, truth_model, len(true_lights), best[1], best[2], best[3]))
@@ -140,7 +141,7 @@ def main(argv=None) -> int:
               "noise of the 8-bit + 1% photo (sigma = 1% of the peak).", "",
               "| wall cells | vertices | RMSE of per-vertex vs per-pixel | RMSE / noise sigma |",
               "|---|---|---|---|"]
-    light = spot(20, 40, 1.0)
+    light = spot_at(20, 40, 1.0)
     fine = wall(res, 16 if args.quick else 128, [light])
     truth = np.asarray(dl.render(fine, shading="pixel"))
     sigma = 0.01 * float(truth.max())
@@ -154,9 +155,7 @@ def main(argv=None) -> int:
     lines += ["", f"Coarsest wall under the noise: **{coarsest} cells per side**" if coarsest
               else "No tested wall is under the noise."]
     text = "\n".join(lines) + "\n"
-    os.makedirs(args.out_dir, exist_ok=True)
-    with open(os.path.join(args.out_dir, "model_size.md"), "w") as f:
-        f.write(text)
+    write_text(args.out_dir, "model_size.md", text)
     print(text)
     return 0
 

@@ -1,7 +1,7 @@
 """PEER benchmark: Mitsuba 3 (``llvm_ad_rgb``) fits the bench spot light with its OWN gradients.
 
-What is measured. On difflight's benchmark scene (``experiments/bench_render.py``'s
-``make_scene``) Mitsuba renders a target at the TRUE spot parameters (4x the fit's spp,
+What is measured. On difflight's benchmark scene (``experiments/common.py``'s
+``bench_scene``) Mitsuba renders a target at the TRUE spot parameters (4x the fit's spp,
 another seed), then starts from a wrong guess and runs its own differentiable rendering loop:
 ``mi.render(scene, params, spp, seed=it)``, image MSE against the target, ``dr.backward``,
 ``mi.ad.Adam`` step, ``params.update(opt)``. The spot's ``cutoff_angle``, ``beam_width`` and
@@ -89,7 +89,6 @@ import subprocess
 import sys
 import time
 
-HERE = os.path.dirname(os.path.abspath(__file__))
 VARIANT = "llvm_ad_rgb"
 
 LIBLLVM_GLOBS = (
@@ -138,10 +137,6 @@ _set_libllvm_path()  # at import time: must precede the first `import drjit` / `
 _PROBED: str | None | bool = False
 # Set in the child processes that run Mitsuba: only there may drjit load its libLLVM.
 _CHILD_ENV = "DIFFLIGHT_MITSUBA_CHILD"
-_PROBE_CODE = ("import sys; sys.path.insert(0, {here!r}); import peer_mitsuba as p; "
-               "r = p._backend_reason(); "
-               "r is None and p.mitsuba_fit(res=4, spp=1, iterations=2, timing_repeats=1); "
-               "print('REASON:' + (r or ''))")
 
 
 def _backend_reason() -> str | None:
@@ -176,7 +171,7 @@ def _probe_reason() -> str | None:
             "drjit") is None:
         return "mitsuba/drjit not installed (`pip install mitsuba`)"
     try:
-        proc = subprocess.run([sys.executable, "-c", _PROBE_CODE.format(here=HERE)],
+        proc = subprocess.run([sys.executable, os.path.abspath(__file__), "--probe"],
                               capture_output=True, text=True, timeout=300,
                               env={**os.environ, _CHILD_ENV: "1"})
     except subprocess.TimeoutExpired:
@@ -220,11 +215,19 @@ def _mitsuba():
 
 
 def _mmt():
-    if HERE not in sys.path:
-        sys.path.insert(0, HERE)
-    import make_mitsuba_targets as mmt
+    import make_mitsuba_targets as mmt  # a sibling module (this folder is on sys.path)
 
     return mmt
+
+
+def _probe() -> int:
+    """The child side of :func:`_probe_reason` (``--probe``): the backend check and, if it
+    passes, a 4x4, 2-iteration fit; prints ``REASON:`` and the reason (empty: it works)."""
+    r = _backend_reason()
+    if r is None:
+        mitsuba_fit(res=4, spp=1, iterations=2, timing_repeats=1)
+    print("REASON:" + (r or ""))
+    return 0
 
 
 def scene_dict(mi, res: int, spp: int, cutoff_angle: float, beam_width: float,
@@ -508,7 +511,10 @@ def main(argv=None) -> int:
                     help="also compare AD gradients with finite differences (64x64)")
     ap.add_argument("--verbose", action="store_true")
     ap.add_argument("--json", default=None, help="also write the result JSON here")
+    ap.add_argument("--probe", action="store_true", help=argparse.SUPPRESS)  # see _probe
     args = ap.parse_args(argv)
+    if args.probe:
+        return _probe()
     reason = available()
     if reason is not None:
         print(f"mitsuba peer skipped: {reason}")

@@ -17,8 +17,8 @@ targets standing in for photos of real lights that none of the compared models m
 Every target is used clean (linear float) and "as a photo would arrive": exposure scaled to a
 peak of 0.8, 1% Gaussian sensor noise, sRGB 8-bit PNG and JPEG (quality 95), written and
 re-read with ``dl.write_image``/``dl.read_image``. Each of d3d9, paper, opengl and gltf is
-fitted with one spot and with two (hot spot + wider dimmer spill, ``difflight._select``), from
-the same first guess, and ranked by BIC with identifiable-parameter counts. A d3d9 fit started
+fitted with one spot and with two (hot spot + wider dimmer spill) by ``dl.select_model``,
+from the same first guess, and ranked by BIC with identifiable-parameter counts. A d3d9 fit started
 at Theta = 1 deg is added to test whether d3d9 reaches the paper's zero-inner-cone shape.
 
 Writes ``experiments/results/realism.md`` and ``realism-profiles.png``. Usage::
@@ -41,16 +41,13 @@ import tempfile
 import time
 
 import jax
-import jax.numpy as jnp
 import numpy as np
+from common import DATA, RESULTS, bic, spot, with_lights
+from common import wall_scene as _wall_scene
 
 import difflight as dl
-from difflight._diagnostics import bic
-from difflight._select import spill_guess
 
-HERE = os.path.dirname(os.path.abspath(__file__))
-RESULTS = os.path.join(HERE, "results")
-MITSUBA = os.path.join(HERE, "..", "data", "mitsuba")
+MITSUBA = os.path.join(DATA, "mitsuba")
 
 # Geometry of data/demo_scene.toml (3x3 wall in y = 0 facing -y, camera 3 units in front,
 # spot 1.2 units in front shining +y).
@@ -125,19 +122,16 @@ def render_beam(profile, width: int, height: int, intensity: float = 1.0,
 
 
 def wall_scene(res: int, subdiv: int = 64) -> dl.Scene:
-    cam = dl.Camera.look_at(EYE, LOOK, UP, FOV, "x", res, res)
-    wall = dl.quad((0, 0, 0), WALL_N, WALL_UP, WALL_SIZE, subdiv,
-                   dl.Material(diffuse=(ALBEDO,) * 3))
-    return dl.plan_scene(dl.Scene(camera=cam, mesh=wall, lights=(guess_spot(),),
-                                  global_ambient=jnp.zeros(3), background=jnp.zeros(3)))
+    """The wall of ``data/demo_scene.toml`` (EYE, FOV, WALL_* above) with the first guess."""
+    return _wall_scene(res, subdiv, [guess_spot()], size=WALL_SIZE[0], fov_deg=FOV,
+                       albedo=ALBEDO)
 
 
 def guess_spot(position=LIGHT_POS, direction=LIGHT_DIR, diffuse=1.0, theta=None):
     g = GUESS
-    return dl.SpotLight(position, direction, diffuse=(diffuse,) * 3,
-                        theta=math.radians(g["theta"] if theta is None else theta),
-                        phi=math.radians(g["phi"]), falloff=g["falloff"],
-                        attenuation=g["attenuation"])
+    return spot(g["theta"] if theta is None else theta, g["phi"], falloff=g["falloff"],
+                attenuation=g["attenuation"], position=position, direction=direction,
+                diffuse=diffuse)
 
 
 def geometry_check(res: int) -> dict:
@@ -207,31 +201,52 @@ def make_targets(quick: bool, tmp: str) -> list[dict]:
     return out
 
 
-def fit_one(t: dict, model: str, n_lights: int, guess=None, max_steps: int = 300) -> dict:
-    guess = t["guess"] if guess is None else guess
-    if n_lights == 1:
-        lights, free = [guess], FREE
-    else:
-        lights, free = [guess, spill_guess(guess)], [FREE, FREE]
-    target = t["path"] if t["path"] is not None else t["image"]
-    t0 = time.perf_counter()
-    res = dl.fit(target, t["scene"], model=model, free=free, lights=lights, max_steps=max_steps,
-                 shading="pixel")
-    k = int(res.identifiability["rank"])
-    ok = math.isfinite(res.rss)
-    lt = res.lights[0]
+def table_row(t: dict, model: str, n_lights: int, res: dl.FitResult, k: int,
+            score: float) -> dict:
+    """One row of the tables: a fit of target ``t`` with ``n_lights`` spots, its identifiable
+    parameters ``k`` and BIC ``score``."""
+    row = res.row(0)
+    m = res.metrics
     return {"target": t["name"], "variant": t["variant"], "model": model,
-            "lights": n_lights, "status": res.status.value, "iterations": res.iterations,
-            "rmse": res.metrics.get("rmse", math.nan), "ssim": res.metrics.get("ssim", math.nan),
-            "de2000": res.metrics.get("delta_e2000", math.nan), "rss": res.rss,
-            "n": res.n_residuals, "k": k,
-            "bic": bic(res.rss, res.n_residuals, k) if ok else math.inf,
-            "theta_deg": math.degrees(float(lt.theta)), "phi_deg": math.degrees(float(lt.phi)),
-            "falloff": float(lt.falloff),
-            "theta2_deg": math.degrees(float(res.lights[1].theta)) if n_lights == 2 else None,
-            "phi2_deg": math.degrees(float(res.lights[1].phi)) if n_lights == 2 else None,
-            "undetermined": res.identifiability["undetermined"],
-            "seconds": time.perf_counter() - t0, "image": np.asarray(res.images[0])}
+            "lights": n_lights, "status": row["status"], "iterations": row["iterations"],
+            "rmse": math.nan if m is None else m.rmse,
+            "ssim": math.nan if m is None else m.ssim,
+            "de2000": math.nan if m is None else m.delta_e2000, "rss": res.rss,
+            "n": res.n_residuals, "k": k, "bic": score,
+            "theta_deg": row["theta_deg"], "phi_deg": row["phi_deg"], "falloff": row["falloff"],
+            "theta2_deg": res.row(1)["theta_deg"] if n_lights == 2 else None,
+            "phi2_deg": res.row(1)["phi_deg"] if n_lights == 2 else None,
+            "undetermined": list(res.identifiability.undetermined),
+            "seconds": res.time_s["total"], "image": np.asarray(res.images[0])}
+
+
+def options(max_steps: int) -> dl.FitOptions:
+    return dl.FitOptions(max_steps=max_steps, shading="pixel")
+
+
+def target_of(t: dict):
+    return t["path"] if t["path"] is not None else t["image"]
+
+
+def fit_models(t: dict, max_lights: int, max_steps: int = 300) -> list[dict]:
+    """Every model with one spot (and two: hot spot + spill) by ``dl.select_model``, from the
+    target's first guess: one row per candidate, in the order model, spots."""
+    sel = dl.select_model(target_of(t), with_lights(t["scene"], [t["guess"]]),
+                          options(max_steps), models=dl.MODELS, max_lights=max_lights,
+                          free=FREE)
+    rows = []
+    for model in dl.MODELS:
+        for n in range(1, max_lights + 1):
+            c = sel.get(model, n)
+            rows.append(table_row(t, model, n, c.result, c.n_params, c.bic))
+    return rows
+
+
+def fit_one(t: dict, model: str, guess, max_steps: int = 300) -> dict:
+    """One fit with one spot from ``guess``."""
+    res = dl.fit(target_of(t), t["scene"], options(max_steps).replace(model=model), free=FREE,
+                 lights=[guess])
+    return table_row(t, model, 1, res, int(res.identifiability.rank), bic(res))
 
 
 def label(r: dict) -> str:
@@ -287,14 +302,13 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.from_json:
         return rewrite_from_json(args)
-    from difflight._cli import enable_compilation_cache
-    enable_compilation_cache()
+    dl.enable_persistent_cache()
     t_start = time.perf_counter()
     res = 32 if args.quick else 128
     geo = geometry_check(res)
     print(f"geometry check: max rel diff {geo['max_rel_diff']:.2e}", flush=True)
     rows, skipped = [], []
-    lights_list = (1,) if args.quick else (1, 2)   # --quick: one light only (time)
+    max_lights = 1 if args.quick else 2   # --quick: one light only (time)
     steps = 100 if args.quick else 300
     with tempfile.TemporaryDirectory() as tmp:
         targets = make_targets(args.quick, tmp)
@@ -304,20 +318,18 @@ def main(argv=None) -> int:
                 skipped.append(f"{t['name']}/{t['variant']}")
                 continue
             done.append(t)
-            for model in dl.MODELS:
-                for n_lights in lights_list:
-                    r = fit_one(t, model, n_lights, max_steps=steps)
-                    rows.append(r)
-                    print(f"{t['name']}/{t['variant']} {label(r)}: {r['status']} "
-                          f"rmse {r['rmse']:.4g} bic {r['bic']:.1f} k {r['k']} "
-                          f"({r['seconds']:.1f} s)", flush=True)
+            for r in fit_models(t, max_lights, max_steps=steps):
+                rows.append(r)
+                print(f"{t['name']}/{t['variant']} {label(r)}: {r['status']} "
+                      f"rmse {r['rmse']:.4g} bic {r['bic']:.1f} k {r['k']} "
+                      f"({r['seconds']:.1f} s)", flush=True)
             # d3d9 started at a (nearly) zero inner cone: can d3d9 express the paper's shape?
             if t["variant"] != "clean":
                 continue
             g0 = guess_spot(tuple(np.asarray(t["guess"].position)),
                             tuple(np.asarray(t["guess"].direction)),
                             diffuse=float(t["guess"].diffuse[0]), theta=1.0)
-            r = fit_one(t, "d3d9", 1, guess=g0, max_steps=steps)
+            r = fit_one(t, "d3d9", g0, max_steps=steps)
             r["tag"] = " (theta0=1)"
             rows.append(r)
             print(f"{t['name']}/{t['variant']} {label(r)}: {r['status']} theta "
@@ -443,8 +455,9 @@ def report(quick, targets, rows, geo, wall, skipped, res) -> str:
          f"{', one light only' if quick else ''}, one first guess per target for every model "
          "(theta 20, phi 60 full "
          "angles, falloff 1, attenuation (0.5, 0.1, 0.5), brightness matched to the peak); "
-         "`x2` = hot spot + spill (second spot from `difflight._select.spill_guess`, all its "
-         "parameters free too). BIC = n ln(RSS/n) + k ln(n), k = identifiable parameters "
+         "`x2` = hot spot + spill (`dl.select_model`'s second spot: the first's place and "
+         "axis, a wider cone, dimmer; all its parameters free too). BIC = n ln(RSS/n) + "
+         "k ln(n), k = identifiable parameters "
          "(Jacobian rank; the gauges intensity x attenuation and, in `paper`, Theta x "
          "intensity cost nothing). `d3d9 (theta0=1)`: d3d9 started from Theta = 1 deg.", "",
          f"Renderer geometry check (isotropic point light, attenuation (0,0,1), difflight pixel "

@@ -28,39 +28,33 @@ import statistics
 import subprocess
 import sys
 
-HERE = os.path.dirname(os.path.abspath(__file__))
-sys.path.insert(0, HERE)
-from common import EIGHT_BIT, photo  # noqa: E402
+import jax
+import numpy as np
+from common import EIGHT_BIT, RESULTS, photo, spot, wall_scene, write_text
+
+import difflight as dl
+
+FREE = "theta,phi,falloff,attenuation"
+POSITION = (0, -1.3, 0)
+
+
+def scene(res: int, cells: int, shading: str = "vertex") -> dl.Scene:
+    """The wall turned 35 degrees (3.5 x 3.5, ``cells`` per side, 45 degree view) and the
+    true spot."""
+    truth = spot(25, 50, falloff=1.3, attenuation=(0.3, 0.2, 1.0), position=POSITION)
+    return wall_scene(res, cells, [truth], tilt_deg=35.0, size=3.5, fov_deg=45.0,
+                      shading=shading)
 
 
 def run_point(cfg: dict) -> dict:
     """Fit one configuration (in this process)."""
-    import jax.numpy as jnp
-    import numpy as np
-
-    import difflight as dl
-
-    t = math.radians(35.0)
-    normal = (math.sin(t), -math.cos(t), 0.0)
-
-    def scene(res, cells, shading):
-        cam = dl.Camera.look_at((0, -3, 0), (0, 0, 0), (0, 0, 1), 45.0, "x", res, res)
-        mesh = dl.quad((0, 0, 0), normal, (0, 0, 1), (3.5, 3.5), cells,
-                       dl.Material(diffuse=(0.7,) * 3))
-        light = dl.SpotLight((0, -1.3, 0), (0, 1, 0), theta=math.radians(25),
-                             phi=math.radians(50), falloff=1.3, attenuation=(0.3, 0.2, 1.0))
-        return dl.plan_scene(dl.Scene(camera=cam, mesh=mesh, lights=(light,),
-                                      global_ambient=jnp.zeros(3), background=jnp.zeros(3),
-                                      shading=shading))
-
     truth = np.asarray(dl.render(scene(cfg["res"], 128, "pixel")))
     s = scene(cfg["res"], cfg["cells"], cfg["shading"])
-    guess = dl.SpotLight((0, -1.3, 0), (0, 1, 0), theta=math.radians(18),
-                         phi=math.radians(58), falloff=1.0, attenuation=(0.5, 0.1, 0.5))
+    guess = spot(18, 58, falloff=1.0, attenuation=(0.5, 0.1, 0.5), position=POSITION)
     times = []
     for _ in range(cfg["repeats"]):
-        r = dl.fit(truth, s, lights=[guess], solver=cfg["solver"], max_steps=400,
-                   free="theta,phi,falloff,attenuation")
+        r = dl.fit(truth, s, dl.FitOptions(solver=cfg["solver"], max_steps=400), free=FREE,
+                   lights=[guess])
         times.append(r.time_s["solve"])
     lt = r.lights[0]
     err = max(abs(math.degrees(float(lt.theta)) - 25), abs(math.degrees(float(lt.phi)) - 50))
@@ -73,25 +67,11 @@ def run_point(cfg: dict) -> dict:
 
 def noise_floor(res: int) -> float:
     """Cone-angle std the baseline fit reports on an 8-bit + 1% photo of the truth."""
-    import numpy as np
-
-    import difflight as dl
-
     cfg = {"res": res, "cells": 64, "shading": "vertex", "solver": "lm", "repeats": 1}
-    base = run_point(cfg)  # noqa: F841  (warms the compile cache)
-    import jax.numpy as jnp
-
-    t = math.radians(35.0)
-    cam = dl.Camera.look_at((0, -3, 0), (0, 0, 0), (0, 0, 1), 45.0, "x", res, res)
-    mk = lambda c: dl.plan_scene(dl.Scene(  # noqa: E731
-        camera=cam, mesh=dl.quad((0, 0, 0), (math.sin(t), -math.cos(t), 0), (0, 0, 1),
-                                 (3.5, 3.5), c, dl.Material(diffuse=(0.7,) * 3)),
-        lights=(dl.SpotLight((0, -1.3, 0), (0, 1, 0), theta=math.radians(25),
-                             phi=math.radians(50), falloff=1.3, attenuation=(0.3, 0.2, 1.)),),
-        global_ambient=jnp.zeros(3), background=jnp.zeros(3)))
-    truth = np.asarray(dl.render(mk(128), shading="pixel"))
-    r = dl.fit(photo(truth, np.random.default_rng(0)), mk(64), levels=EIGHT_BIT,
-               free="theta,phi,falloff,attenuation", max_steps=400)
+    run_point(cfg)  # warms the compile cache
+    truth = np.asarray(dl.render(scene(res, 128), shading="pixel"))
+    r = dl.fit(photo(truth, np.random.default_rng(0)), scene(res, 64),
+               dl.FitOptions(levels=EIGHT_BIT, max_steps=400), free=FREE)
     return max(r.std[0]["theta_deg"] or 0.0, r.std[0]["phi_deg"] or 0.0)
 
 
@@ -116,14 +96,12 @@ def label(p: dict) -> str:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--out-dir", default=os.path.join(HERE, "results"))
+    ap.add_argument("--out-dir", default=RESULTS)
     ap.add_argument("--point", help=argparse.SUPPRESS)  # internal: one config as JSON
     args = ap.parse_args(argv)
     if args.point:
         print("POINT " + json.dumps(run_point(json.loads(args.point))))
         return 0
-    import jax
-
     points = []
     for cfg in configs(args.quick):
         p = run_point(cfg)
@@ -205,8 +183,7 @@ def main(argv=None) -> int:
                   f"against {vertex[max(vertex)]['param_err_deg']:.4f} deg and "
                   f"{100 * vertex[max(vertex)]['image_err']:.3f}% at {max(vertex)} cells."]
     text = "\n".join(lines) + "\n"
-    with open(os.path.join(args.out_dir, "speed_accuracy.md"), "w") as f:
-        f.write(text)
+    write_text(args.out_dir, "speed_accuracy.md", text)
     print(text)
     return 0
 

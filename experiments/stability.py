@@ -24,7 +24,6 @@ import argparse
 import json
 import math
 import os
-import platform
 import re
 import statistics
 import sys
@@ -32,14 +31,10 @@ import time
 
 import jax
 import numpy as np
+from common import EIGHT_BIT, RESULTS, fit_row, machine, param_name, photo, spot, wall_scene
 
 import difflight as dl
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from fit_accuracy import EIGHT_BIT, photo, wall_scene  # noqa: E402
-
-HERE = os.path.dirname(os.path.abspath(__file__))
-RESULTS = os.path.join(HERE, "results")
 SOLVERS = ("lm", "gn", "dogleg", "bfgs", "adam")
 TILT = 40.0
 DIST = 1.2
@@ -47,8 +42,8 @@ TRUE = dict(theta=25.0, phi=50.0, falloff=1.3, attenuation=(0.3, 0.2, 1.0))  # d
 START = dict(falloff=1.0, attenuation=(0.5, 0.1, 0.5))
 TOL_SUCCESS = 0.1  # degrees, convergence maps
 TOL_SILENT = 1.0  # degrees, failure cases
-STALL = 5  # difflight's ftol window (_solve._FTOL_WINDOW)
-PROBLEMS: dict = {}  # failure case name -> (target, scene, guess, truth, fit kwargs)
+STALL = 5  # the ftol window of difflight's solve loop (accepted steps)
+PROBLEMS: dict = {}  # failure case name -> (target, scene, guess, truth, options, free)
 
 
 def _unit(v) -> np.ndarray:
@@ -66,9 +61,14 @@ def frame(tilt_deg: float = TILT):
 def light(theta, phi, falloff=TRUE["falloff"], attenuation=TRUE["attenuation"],
           position=(0.0, -DIST, 0.0), direction=(0.0, 1.0, 0.0)) -> dl.SpotLight:
     """A spot from degrees."""
-    return dl.SpotLight(tuple(float(x) for x in position), tuple(float(x) for x in direction),
-                        theta=math.radians(theta), phi=math.radians(phi),
-                        falloff=float(falloff), attenuation=tuple(attenuation))
+    return spot(theta, phi, falloff=float(falloff), attenuation=tuple(attenuation),
+                position=tuple(float(x) for x in position),
+                direction=tuple(float(x) for x in direction))
+
+
+def tilted_wall(res: int, subdiv: int, lt: dl.SpotLight) -> dl.Scene:
+    """The wall of every fit here, turned TILT degrees, lit by ``lt``."""
+    return wall_scene(res, subdiv, [lt], tilt_deg=TILT)
 
 
 def aimed(theta, phi, at, direction=(0.0, 1.0, 0.0), **kw) -> dl.SpotLight:
@@ -92,28 +92,27 @@ def _short_error(e: BaseException) -> str:
     return f"{type(e).__name__}: {first.strip()}"
 
 
-def run_fit(target, scene, guess, **kw) -> dict:
+def run_fit(target, scene, guess, options: dl.FitOptions, free: str) -> dict:
     """One fit; never raises: the outcome, the fitted light and what the fitter said."""
     t0 = time.perf_counter()
     try:
-        r = dl.fit(target, scene, lights=[guess], **kw)
+        r = dl.fit(target, scene, options, free=free, lights=[guess])
     except ValueError as e:
         return {"outcome": "raised", "error": str(e).splitlines()[0],
                 "wall_s": time.perf_counter() - t0}
     except Exception as e:  # noqa: BLE001 - a crash is a finding, recorded as one
         return {"outcome": "crash", "error": _short_error(e), "wall_s": time.perf_counter() - t0}
-    (lt,) = r.lights
+    row = fit_row(r)
+    (lt,) = r.light_dicts()
     return {
-        "outcome": "fit", "status": r.status.value, "message": r.message,
-        "status_message": r.status.message, "iterations": r.iterations,
-        "solve_s": r.time_s["solve"], "wall_s": time.perf_counter() - t0,
-        "theta": math.degrees(float(lt.theta)), "phi": math.degrees(float(lt.phi)),
-        "falloff": float(lt.falloff), "attenuation": [float(x) for x in np.asarray(lt.attenuation)],
-        "position": [float(x) for x in np.asarray(lt.position)],
-        "direction": [float(x) for x in np.asarray(lt.direction)],
-        "undetermined": list(r.identifiability["undetermined"]),
-        "unidentified": list(r.identifiability["unidentified"]),
-        "std": r.std[0], "r2": r.metrics.get("r2"), "final_loss": r.loss_history[-1],
+        "outcome": "fit", "status": row["status"], "message": r.message,
+        "status_message": r.status.message, "iterations": row["iterations"],
+        "solve_s": row["solve_s"], "wall_s": time.perf_counter() - t0,
+        "theta": row["theta_deg"], "phi": row["phi_deg"], "falloff": row["falloff"],
+        "attenuation": row["attenuation"], "position": lt["position"],
+        "direction": lt["direction"], "undetermined": row["undetermined"],
+        "unidentified": list(r.identifiability.unidentified),
+        "std": row["std"], "r2": row["r2"], "final_loss": r.loss_history[-1],
         # the last STALL + 1 losses identical: every one of the last STALL steps was rejected
         "stalled": len(r.loss_history) > STALL
         and len(set(r.loss_history[-STALL - 1:])) == 1,
@@ -137,7 +136,7 @@ def start_grid(quick: bool):
 
 
 def convergence_maps(quick: bool, max_steps: int, res: int, subdiv: int, solvers) -> dict:
-    scene = wall_scene(res, subdiv, TILT, DIST, light=light(TRUE["theta"], TRUE["phi"]))
+    scene = tilted_wall(res, subdiv, light(TRUE["theta"], TRUE["phi"]))
     target = np.asarray(dl.render(scene))
     thetas, phis, offsets = start_grid(quick)
     free = "theta,phi,falloff,attenuation,position"
@@ -146,6 +145,7 @@ def convergence_maps(quick: bool, max_steps: int, res: int, subdiv: int, solvers
            "runs": {}}
     for solver in solvers:
         t0 = time.perf_counter()
+        options = dl.FitOptions(solver=solver, max_steps=max_steps)
         runs = []
         for i, th in enumerate(thetas):
             for j, ph in enumerate(phis):
@@ -154,8 +154,7 @@ def convergence_maps(quick: bool, max_steps: int, res: int, subdiv: int, solvers
                 for k, off in enumerate(offsets):
                     g = light(th, ph, START["falloff"], START["attenuation"],
                               position=np.array([0.0, -DIST, 0.0]) + off)
-                    r = run_fit(target, scene, g, free=free, solver=solver,
-                                max_steps=max_steps)
+                    r = run_fit(target, scene, g, options, free)
                     r.update(i=i, j=j, k=k, start_theta=float(th), start_phi=float(ph),
                              offset=float(np.linalg.norm(off)))
                     r["success"] = bool(r["outcome"] == "fit" and r["status"] == "converged"
@@ -260,7 +259,7 @@ def plot_maps(maps: dict, path: str) -> None:
 def failure_cases(res: int, subdiv: int, max_steps: int, names=None) -> list[dict]:
     n, tangent, up = frame(TILT)
     rng = np.random.default_rng(2)
-    lm = dict(solver="lm", max_steps=max_steps)
+    lm = dl.FitOptions(solver="lm", max_steps=max_steps)
     free = "theta,phi,falloff,attenuation"
     g_th, g_ph = 18.0, 58.0  # the usual first guess of the cone angles
 
@@ -312,7 +311,7 @@ def failure_cases(res: int, subdiv: int, max_steps: int, names=None) -> list[dic
     rows = []
     for s in specs:
         t0 = time.perf_counter()
-        scene = wall_scene(res, s["subdiv"], TILT, DIST, light=s["truth"])
+        scene = tilted_wall(res, s["subdiv"], s["truth"])
         if s["target"] == "pixel":
             clean = np.asarray(dl.render(scene, shading="pixel"))
         else:
@@ -326,7 +325,8 @@ def failure_cases(res: int, subdiv: int, max_steps: int, names=None) -> list[dic
             s["gain"] = gain
         elif s["target"] == "noise":
             target = photo(clean, rng, 0.20)
-        r = run_fit(target, scene, s["guess"], free=s["free"], levels=s["levels"], **lm)
+        options = lm.replace(levels=s["levels"])
+        r = run_fit(target, scene, s["guess"], options, s["free"])
         tr = s["truth"]
         row = {"name": s["name"], "note": s["note"], "free": s["free"], "gain": s.get("gain"),
                "true": {"theta": math.degrees(float(tr.theta)), "phi": math.degrees(float(tr.phi)),
@@ -336,8 +336,7 @@ def failure_cases(res: int, subdiv: int, max_steps: int, names=None) -> list[dic
         row["verdict"] = verdict(row)
         row["case_s"] = time.perf_counter() - t0
         rows.append(row)
-        PROBLEMS[s["name"]] = (target, scene, s["guess"], s["truth"],
-                               dict(free=s["free"], levels=s["levels"], **lm))
+        PROBLEMS[s["name"]] = (target, scene, s["guess"], s["truth"], options, s["free"])
         print(f"  {s['name']}: {row['verdict']} ({row.get('status', row['outcome'])})",
               flush=True)
     return rows
@@ -356,7 +355,7 @@ def verdict(row: dict) -> str:
     row["errors"] = errs
     row["falloff_rel_err"] = row["falloff"] / t["falloff"] - 1.0
     wrong = [k for k, v in errs.items() if abs(v) > TOL_SILENT]
-    flagged = {u.split(".")[-1].split("[")[0] for u in row["undetermined"]}
+    flagged = {param_name(u) for u in row["undetermined"]}
     if row["status"] != "converged":
         return f"loud ({row['status']})"
     if not wrong:
@@ -381,18 +380,18 @@ def _truth_guess(truth: dl.SpotLight, attenuation=None) -> dl.SpotLight:
 
 def diagnosis(maps: dict, summary: dict, cases: list[dict], res: int, subdiv: int) -> list[dict]:
     """Refit each silent map failure and each wrong failure case (i) from the same start with
-    difflight's ftol stop switched off (ftol=-1) and (ii) from the truth: is it the stopping
+    difflight's ftol stop switched off (ftol=0) and (ii) from the truth: is it the stopping
     rule, a local minimum, or the estimator?"""
     out = []
-    scene = wall_scene(res, subdiv, TILT, DIST, light=light(TRUE["theta"], TRUE["phi"]))
+    scene = tilted_wall(res, subdiv, light(TRUE["theta"], TRUE["phi"]))
     target = np.asarray(dl.render(scene))
     thetas, phis, offsets = start_grid(False) if len(maps["offsets"]) > 1 else start_grid(True)
     for solver, s in summary.items():
         for x, ex in zip(s["silent_runs"], s["silent_examples"]):
             g = light(thetas[x["i"]], phis[x["j"]], START["falloff"], START["attenuation"],
                       position=np.array([0.0, -DIST, 0.0]) + offsets[x["k"]])
-            r = run_fit(target, scene, g, free=maps["free"], solver=solver,
-                        max_steps=maps["max_steps"], ftol=-1.0)
+            options = dl.FitOptions(solver=solver, max_steps=maps["max_steps"], ftol=0.0)
+            r = run_fit(target, scene, g, options, maps["free"])
             out.append({"what": f"map {solver}: start theta {x['start_theta']:.1f}, phi "
                                 f"{x['start_phi']:.1f}, offset {x['offset']:.1f}",
                         "before": ex, "variant": "same start, ftol stop off", **r})
@@ -401,13 +400,13 @@ def diagnosis(maps: dict, summary: dict, cases: list[dict], res: int, subdiv: in
             "ok (")
         if not wrong:
             continue
-        target_c, scene_c, guess, truth, kw = PROBLEMS[c["name"]]
-        r = run_fit(target_c, scene_c, guess, **dict(kw, ftol=-1.0))
+        target_c, scene_c, guess, truth, options, free = PROBLEMS[c["name"]]
+        r = run_fit(target_c, scene_c, guess, options.replace(ftol=0.0), free)
         out.append({"what": c["name"], "before": c, "variant": "same start, ftol stop off", **r})
         att = None
         if c["name"].startswith("half the lit"):  # the exposure gain goes into attenuation
             att = np.asarray(truth.attenuation) / c["gain"]
-        r = run_fit(target_c, scene_c, _truth_guess(truth, att), **kw)
+        r = run_fit(target_c, scene_c, _truth_guess(truth, att), options, free)
         out.append({"what": c["name"], "before": c, "variant": "start at the truth", **r})
     for d in out:
         print(f"  {d['what']} / {d['variant']}: {d.get('status', d['outcome'])}", flush=True)
@@ -528,7 +527,7 @@ def write_report(report: dict, out_dir: str, cmd: str, wall_s: float) -> str:
                   "", "difflight stops when the loss fell by less than ftol over the last "
                   f"{STALL} steps; a run of {STALL} rejected LM steps (loss unchanged) also "
                   "meets that test. *stalled* = the last "
-                  f"{STALL} steps left the loss unchanged. Here `ftol=-1` switches the test off.",
+                  f"{STALL} steps left the loss unchanged. Here `ftol=0` switches the test off.",
                   "Final losses of runs whose second (censored) stage estimated a different "
                   "noise level are not comparable.",
                   "", "| failure | before: status, it, theta / phi, stalled | rerun | status | "
@@ -633,8 +632,7 @@ def main(argv=None) -> int:
     t_start = time.perf_counter()
     res, subdiv = (48, 16) if args.quick else (96, 32)
     solvers = ("lm", "gn") if args.quick else SOLVERS
-    report: dict = {"machine": f"{platform.machine()}, {os.cpu_count()} cores, jax "
-                               f"{jax.__version__} ({jax.default_backend()}), "
+    report: dict = {"machine": f"{machine()}, "
                                f"{'float64' if jax.config.jax_enable_x64 else 'float32'}",
                     "resolution": res, "subdivisions": subdiv,
                     "case_max_steps": args.max_steps}

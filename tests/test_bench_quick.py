@@ -4,10 +4,6 @@ bench.json holding every section it ran (numbers are not checked: timings vary).
 from __future__ import annotations
 
 import json
-import os
-import sys
-
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "experiments"))
 
 SECTIONS = ("render", "fit", "scaling", "memory", "floor", "peers")
 

@@ -1,10 +1,6 @@
 """Experiment scripts run end to end in their --quick mode (numbers are not checked here:
-timing belongs in the benchmark output, never in a test)."""
-
-import os
-import sys
-
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "experiments"))
+timing belongs in the benchmark output, never in a test). pytest's ``pythonpath`` setting
+(pyproject.toml) puts experiments/ on sys.path."""
 
 
 def test_bench_render_quick(capsys):
@@ -71,7 +67,6 @@ def test_no_second_llvm_in_the_test_process():
 
     if importlib.util.find_spec("mitsuba") is None:
         pytest.skip("mitsuba is not installed")
-    sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "experiments"))
     import make_mitsuba_targets
 
     make_mitsuba_targets._mitsuba()

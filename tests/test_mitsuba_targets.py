@@ -7,8 +7,6 @@ Skipped when Mitsuba is not installed (it is a target generator, not a dependenc
 import importlib.util
 import json
 import math
-import os
-import sys
 
 import numpy as np
 import pytest
@@ -16,7 +14,6 @@ import pytest
 if importlib.util.find_spec("mitsuba") is None:
     pytest.skip("mitsuba is not installed", allow_module_level=True)
 
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "experiments"))
 import make_mitsuba_targets as mmt  # noqa: E402
 
 # Through the target maker, which imports Mitsuba with Dr.Jit's LLVM backend off: Dr.Jit's

@@ -7,13 +7,9 @@ Skipped (never failed) where Mitsuba or Dr.Jit's LLVM backend (libLLVM, e.g. Deb
 from __future__ import annotations
 
 import json
-import os
-import sys
 
+import peer_mitsuba
 import pytest
-
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "experiments"))
-import peer_mitsuba  # noqa: E402
 
 KEYS = ("variant", "mitsuba_version", "res", "spp", "iterations", "fit_s", "fit_s_after_warmup",
         "iter_ms_median", "render_fwd_ms", "render_fwd_bwd_ms", "true", "guess", "fitted",

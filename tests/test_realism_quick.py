@@ -1,9 +1,7 @@
 """Smoke test of experiments/realism.py (E1 of issue 4) in --quick mode (~1 min)."""
 
-import importlib.util
 import json
 import math
-import os
 import re
 
 import numpy as np
@@ -11,21 +9,12 @@ import pytest
 
 import difflight as dl
 
-HERE = os.path.dirname(os.path.abspath(__file__))
-SCRIPT = os.path.join(HERE, "..", "experiments", "realism.py")
-
-
-def _load():
-    spec = importlib.util.spec_from_file_location("realism", SCRIPT)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
 
 @pytest.fixture(scope="module")
 def quick_run(tmp_path_factory):
+    import realism
+
     out = tmp_path_factory.mktemp("realism")
-    realism = _load()
     assert realism.main(["--quick", "--out-dir", str(out)]) == 0
     return realism, out
 

@@ -2,10 +2,6 @@
 expected rows (numbers are not checked: they are what the experiment measures)."""
 
 import json
-import os
-import sys
-
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "experiments"))
 
 
 def test_stability_quick(tmp_path, capsys):
