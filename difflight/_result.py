@@ -182,10 +182,11 @@ class FitResult:
         return [light_json(lt) for lt in self.lights]
 
     def to_json(self, *, timings: bool = True) -> dict:
-        """The JSON-ready dictionary of the result (angles in degrees). Non-finite numbers
-        are kept here as floats; :func:`difflight._io.json_bytes` writes them as ``null``
-        and lists them under ``"nonfinite"``. ``timings=False`` leaves out ``time_s``, the
-        one part that differs between runs on the same inputs."""
+        """The JSON-ready dictionary of the result (angles in degrees), strict: every NaN or
+        infinite number is ``None`` (JSON ``null``) and named under ``"nonfinite"``
+        (``"identifiability.condition_number: inf"``). ``timings=False`` leaves out
+        ``time_s``, the one part that differs between runs on the same inputs."""
+        from ._io import finite_json
         from ._version import __version__
 
         doc = {
@@ -210,7 +211,7 @@ class FitResult:
         }
         if not timings:
             del doc["time_s"]
-        return doc
+        return finite_json(doc)
 
     def row(self, light: int = 0) -> dict:
         """One flat row for experiment tables: status, iterations, times, the light's fitted

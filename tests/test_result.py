@@ -32,9 +32,11 @@ def test_forced_nonfinite_solve_writes_nulls(small, tmp_path):
     assert res.status is dl.FitStatus.NONFINITE, res.message
     assert math.isinf(res.identifiability.condition_number)
     assert math.isnan(res.identifiability.noise_sigma) and res.metrics is None
+    doc = res.to_json()
+    json.dumps(doc, allow_nan=False)  # strict as it is
     path = tmp_path / "r.json"
-    path.write_bytes(json_bytes(res.to_json()))
-    doc = json.loads(path.read_text(), parse_constant=_strict)
+    path.write_bytes(json_bytes(doc))
+    assert json.loads(path.read_text(), parse_constant=_strict) == doc
     assert doc["status"] == "nonfinite" and doc["metrics"] == {}
     assert doc["identifiability"]["condition_number"] is None
     assert doc["identifiability"]["noise_sigma"] is None
