@@ -14,10 +14,8 @@ from contextlib import redirect_stderr, redirect_stdout
 
 import numpy as np
 
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
-
-from difflight._cli import fit_light_params, main  # noqa: E402
-from difflight._io import write_image  # noqa: E402
+from difflight._cli import fit_light_params, main
+from difflight._io import write_image
 
 DEMO = os.path.join(os.path.dirname(__file__), "..", "data", "demo_scene.toml")
 # The document that holds the table, and the table's header row.

@@ -2,12 +2,9 @@
 ``python tests/make_golden.py``; review the diff of the test before committing)."""
 
 import os
-import sys
 
 import numpy as np
-
-sys.path.insert(0, os.path.dirname(__file__))
-from test_golden import CASES, golden_image  # noqa: E402
+from test_golden import CASES, golden_image  # tests/ is the script's folder: on sys.path
 
 if __name__ == "__main__":
     for name in CASES:
