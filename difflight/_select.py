@@ -43,6 +43,16 @@ class Candidate:
     n_params: int  # identifiable parameters (the Jacobian's rank)
     bic: float
 
+    @classmethod
+    def of(cls, model: str, lights: int, result: FitResult) -> Candidate:
+        """A fit scored as :func:`select_model` scores its candidates (also for fits it
+        does not make itself): BIC with the identifiable parameters, inf where the fit
+        ended non-finite."""
+        k = int(result.identifiability.rank)
+        score = (bic(result.rss, result.n_residuals, k) if math.isfinite(result.rss)
+                 else math.inf)
+        return cls(model, lights, result, k, score)
+
     def row(self) -> dict:
         r = self.result
         return {"model": self.model, "lights": self.lights, "status": r.status.value,
@@ -100,9 +110,7 @@ def select_model(targets, scene, options: FitOptions = FitOptions(), *, models=M
             monitor.stage(f"candidate {model}, {n_lights} spot(s)")
             res = fit(targets, scene, options.replace(model=model), free=free_per,
                       lights=lights, monitor=monitor)
-            k = int(res.identifiability.rank)
-            score = bic(res.rss, res.n_residuals, k) if math.isfinite(res.rss) else math.inf
-            candidates.append(Candidate(model, n_lights, res, k, score))
+            candidates.append(Candidate.of(model, n_lights, res))
             if res.status.value == "interrupted":
                 break
         if candidates and candidates[-1].result.status.value == "interrupted":

@@ -193,17 +193,6 @@ def param_name(name: str) -> str:
     return name.split(".")[-1].split("[")[0]
 
 
-def bic(result: dl.FitResult) -> float:
-    """BIC of a fit as :func:`difflight.select_model` scores its candidates,
-    ``n ln(RSS / n) + k ln(n)`` with ``k`` the identifiable parameters (inf where the fit
-    ended non-finite), for candidates that ``select_model`` does not make."""
-    n, rss = result.n_residuals, result.rss
-    if not math.isfinite(rss):
-        return math.inf
-    return float(n * math.log(max(rss, 1e-300) / n)
-                 + result.identifiability.rank * math.log(n))
-
-
 def md_row(cells) -> str:
     return "| " + " | ".join(str(c) for c in cells) + " |"
 

@@ -27,7 +27,6 @@ import numpy as np
 from common import (
     EIGHT_BIT,
     RESULTS,
-    bic,
     param_name,
     photo,
     spot,
@@ -84,7 +83,7 @@ def candidates(name, target, scene, guess, true_lights, models, options) -> list
                            falloff=1.0, attenuation=(0.5, 0.1, 0.5)) for lt in true_lights]
         f = FREE + ("diffuse", "position", "direction")
         r = dl.fit(target, scene, options.replace(model=model), free=[f, f], lights=g2)
-        out.append(dl.Candidate(model, 2, r, int(r.identifiability.rank), bic(r)))
+        out.append(dl.Candidate.of(model, 2, r))
     return out
 
 

@@ -42,7 +42,7 @@ import time
 
 import jax
 import numpy as np
-from common import DATA, RESULTS, bic, spot, with_lights
+from common import DATA, RESULTS, spot, with_lights
 from common import wall_scene as _wall_scene
 
 import difflight as dl
@@ -246,7 +246,8 @@ def fit_one(t: dict, model: str, guess, max_steps: int = 300) -> dict:
     """One fit with one spot from ``guess``."""
     res = dl.fit(target_of(t), t["scene"], options(max_steps).replace(model=model), free=FREE,
                  lights=[guess])
-    return table_row(t, model, 1, res, int(res.identifiability.rank), bic(res))
+    c = dl.Candidate.of(model, 1, res)
+    return table_row(t, model, 1, res, c.n_params, c.bic)
 
 
 def label(r: dict) -> str:
