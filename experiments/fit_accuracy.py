@@ -102,7 +102,7 @@ def main(argv=None) -> int:
     ap.add_argument("--out-dir", default=RESULTS)
     args = ap.parse_args(argv)
     res, subdiv = (48, 16) if args.quick else (256, 64)
-    trials = 3 if args.quick else args.trials
+    trials = 2 if args.quick else args.trials
     rng = np.random.default_rng(0)
     report: dict = {"machine": f"{machine()}, float32", "resolution": res,
                     "subdivisions": subdiv}
@@ -161,7 +161,7 @@ def main(argv=None) -> int:
     speed = {}
     for free_set in ("theta,phi,falloff,direction", "theta,phi,falloff,attenuation"):
         times, its = [], []
-        for _ in range(3 if args.quick else 7):
+        for _ in range(2 if args.quick else 7):
             r = dl.fit(target, scene, opts, free=free_set, lights=[light_of(GUESS)])
             times.append(r.time_s["solve"])
             its.append(r.iterations)
@@ -169,7 +169,8 @@ def main(argv=None) -> int:
         speed[free_set] = {"n_free": n, "median_solve_s": statistics.median(times[1:]),
                            "iterations": its[-1], "compile_s": r.time_s["compile"]}
     report["speed"] = speed
-    report["first_fit"] = cold_warm_first_fit(res)
+    # Two fresh processes: left out of --quick (the test suite's smoke run).
+    report["first_fit"] = None if args.quick else cold_warm_first_fit(res)
 
     # -- E: pixel integration ---------------------------------------------------------------
     # Targets integrated over the pixel as a camera does (4 x 4 sub-pixels, optionally a
@@ -179,7 +180,7 @@ def main(argv=None) -> int:
     sensor_rows = []
     res_e = res // 2
     base = wall_scene(res_e, subdiv, 60.0)
-    for t_samples, t_psf in ((4, 0.0), (4, 0.8)):
+    for t_samples, t_psf in ((4, 0.8),) if args.quick else ((4, 0.0), (4, 0.8)):
         target = np.asarray(dl.render(dl.with_sensor(base, t_samples, t_psf)))
         for f_samples, f_psf in ((1, 0.0), (4, 0.0), (4, t_psf)) if t_psf else ((1, 0.0),
                                                                                 (4, 0.0)):
@@ -234,10 +235,14 @@ def main(argv=None) -> int:
         lines.append(f"| {k} | {v['n_free']} | {v['iterations']} | {v['median_solve_s']:.3f} "
                      f"| {v['compile_s']:.2f} |")
     ff = report["first_fit"]
-    lines += ["", "First fit in a fresh process (`difflight fit`, free theta,phi,falloff): "
-              f"cold cache {ff['cold']['process_wall_s']:.1f} s wall "
-              f"(compile {ff['cold']['compile']:.2f} s), warm cache "
-              f"{ff['warm']['process_wall_s']:.1f} s wall (compile {ff['warm']['compile']:.2f} s)."]
+    if ff is None:
+        lines += ["", "First fit in a fresh process: not measured with --quick."]
+    else:
+        lines += ["", "First fit in a fresh process (`difflight fit`, free theta,phi,falloff): "
+                  f"cold cache {ff['cold']['process_wall_s']:.1f} s wall "
+                  f"(compile {ff['cold']['compile']:.2f} s), warm cache "
+                  f"{ff['warm']['process_wall_s']:.1f} s wall "
+                  f"(compile {ff['warm']['compile']:.2f} s)."]
     lines += ["", f"## Pixel integration ({res_e}x{res_e}, oblique 60 deg, noise-free)", "",
               "Targets rendered with `samples` 4 (and a `psf_sigma_px` blur), fitted with and "
               "without the same settings.", "",

@@ -145,7 +145,7 @@ def main(argv=None) -> int:
     truth = np.asarray(dl.render(fine, shading="pixel"))
     sigma = 0.01 * float(truth.max())
     coarsest = None
-    for cells in ((4, 8, 16) if args.quick else (4, 8, 16, 32, 48, 64, 96, 128)):
+    for cells in ((4, 8) if args.quick else (4, 8, 16, 32, 48, 64, 96, 128)):
         img = np.asarray(dl.render(wall(res, cells, [light]), shading="vertex"))
         err = float(np.sqrt(np.mean((img - truth) ** 2)))
         if err < sigma and coarsest is None:

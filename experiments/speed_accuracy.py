@@ -76,7 +76,7 @@ def noise_floor(res: int) -> float:
 
 
 def configs(quick: bool) -> list[dict]:
-    base = {"res": 64 if quick else 256, "cells": 16 if quick else 64, "shading": "vertex",
+    base = {"res": 48 if quick else 256, "cells": 16 if quick else 64, "shading": "vertex",
             "solver": "lm", "repeats": 1 if quick else 2}
     if quick:
         return [base, {**base, "cells": 8}]

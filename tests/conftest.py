@@ -1,11 +1,34 @@
-"""Test-wide settings: float64, needed by the finite-difference gradient checks and by the
-comparisons against the float64 numpy references; and each test module's compiled programs
-freed when it ends."""
+"""Test-wide settings.
+
+* float64, needed by the finite-difference gradient checks and by the comparisons against
+  the float64 numpy references;
+* one persistent compilation cache for the whole run (a fresh temporary folder, shared with
+  the CLI subprocesses the tests start through ``DIFFLIGHT_CACHE_DIR``): a program compiled
+  once is loaded, not compiled again, by later modules and subprocesses;
+* each test module's compiled programs freed from memory when it ends.
+"""
+
+import os
+import shutil
+import tempfile
 
 import jax
 import pytest
 
 jax.config.update("jax_enable_x64", True)
+
+_CACHE = tempfile.mkdtemp(prefix="difflight-tests-jax-")
+os.environ["DIFFLIGHT_CACHE_DIR"] = _CACHE
+
+
+def pytest_configure(config):
+    import difflight
+
+    difflight.enable_persistent_cache(_CACHE)
+
+
+def pytest_unconfigure(config):
+    shutil.rmtree(_CACHE, ignore_errors=True)
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -13,7 +36,10 @@ def _release_compiled_programs():
     """XLA's CPU JIT maps memory for every compiled executable, and the caches keep them all.
     Run in one process, the whole suite reached 63,619 memory maps before the last test
     modules; the kernel allows 65,530 (vm.max_map_count). The next compile then crashed inside
-    LLVM, with SIGSEGV or SIGABRT. Each module's programs are freed when it ends."""
+    LLVM, with SIGSEGV or SIGABRT. Each module's programs are freed when it ends (the
+    persistent cache on disk keeps them for later modules: loaded, not compiled again).
+    Keeping them in memory across modules instead made the suite slower here (1147 s against
+    865 s for the whole run on this 2-core machine): every later compile got slower."""
     yield
     import difflight
 

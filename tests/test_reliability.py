@@ -29,7 +29,7 @@ def test_ctrl_c_writes_best_so_far_and_exits_130(tmp_path, signum):
     """Ctrl-C, SIGTERM and SIGHUP: the best point so far is written with status
     interrupted, and the exit code is 128 + the signal's number (130, 143, 129)."""
     out = tmp_path / "r.json"
-    env = dict(os.environ, PYTHONUNBUFFERED="1", DIFFLIGHT_CACHE_DIR=str(tmp_path / "cache"))
+    env = dict(os.environ, PYTHONUNBUFFERED="1")  # the run's compile cache (conftest)
     proc = subprocess.Popen(
         [sys.executable, "-m", "difflight._cli", "fit", os.path.join(ROOT, "data",
                                                                    "demo_target.png"),
@@ -164,7 +164,7 @@ def test_interrupted_batch_resumes_with_the_interrupted_entry(tmp_path):
     lst.write_text(f"{t} {s}\n{t} {other}\n")
     out = tmp_path / "out"
     out.mkdir()
-    env = dict(os.environ, PYTHONUNBUFFERED="1", DIFFLIGHT_CACHE_DIR=str(tmp_path / "cache"))
+    env = dict(os.environ, PYTHONUNBUFFERED="1")  # the run's compile cache (conftest)
     cmd = [sys.executable, "-m", "difflight._cli", "fit", "--batch", str(lst), "--out-dir",
            str(out), "--free", "theta,phi,falloff"]
     proc = subprocess.Popen(cmd + ["--max-steps", "100000"], stderr=subprocess.PIPE,
