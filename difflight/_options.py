@@ -126,6 +126,13 @@ class FitOptions(eqx.Module):
                 raise ValueError(f"FitOptions.levels must be finite with black < white, got "
                                  f"{self.levels!r}")
 
+    def ftol_for(self, dtype) -> float:
+        """``ftol``, or its default for parameters of ``dtype``: a few float32 ulps of the
+        loss, or tighter in float64."""
+        if self.ftol is not None:
+            return float(self.ftol)
+        return 1e-6 if np.dtype(dtype) == np.float32 else 1e-10
+
     def replace(self, **changes) -> FitOptions:
         """A copy with some settings changed (validated again)."""
         return dataclasses.replace(self, **changes)

@@ -221,13 +221,9 @@ class Setup:
         first = self.targets[0].scene
         return options.settings() | {
             "shading": self.shading, "saturate": self.saturate,
-            "ftol": options.ftol if options.ftol is not None else (
-                1e-6 if self.layout_dtype() == jnp.float32 else 1e-10),
+            "ftol": options.ftol_for(self.layout.initial(self.base).dtype),
             "free": [list(f) for f in self.free], "samples": first.raster.samples,
             "psf_sigma_px": first.raster.psf_sigma_px}
-
-    def layout_dtype(self):
-        return self.layout.initial(self.base).dtype
 
     def _cache_of(self, t: Target):
         key = id(t.fragments)  # targets of one scene share its fragments: one render cache

@@ -127,14 +127,10 @@ class _Config(eqx.Module):
 
 
 def config(u0, options: FitOptions) -> _Config:
-    """The compiled loop's settings for ``options`` (ftol default: a few float32 ulps of
-    the loss, or tighter in float64)."""
-    ftol = options.ftol
-    if ftol is None:
-        ftol = 1e-6 if u0.dtype == jnp.float32 else 1e-10
+    """The compiled loop's settings for ``options`` (see :meth:`FitOptions.ftol_for`)."""
     return _Config(solver=options.solver, lr=float(options.learning_rate),
                    stop=StopRule(max_steps=int(options.max_steps), rtol=float(options.rtol),
-                                 atol=float(options.atol), ftol=float(ftol)))
+                                 atol=float(options.atol), ftol=options.ftol_for(u0.dtype)))
 
 
 def _loop(problem: _Problem, z_like, cfg: _Config):
