@@ -9,7 +9,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
-from ._rasterizer import Fragments
+from ._raster_plan import Fragments
 
 __all__ = ["blend"]
 

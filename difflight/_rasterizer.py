@@ -65,10 +65,7 @@ from ._raster_plan import (
     raster_work,
 )
 
-# RasterSettings, Fragments, RasterOverflowWarning and plan_raster are defined in
-# difflight._raster_plan and re-exported here (difflight._shading and _blending import
-# Fragments from this module).
-__all__ = ["RasterSettings", "Fragments", "rasterize", "plan_raster", "RasterOverflowWarning"]
+__all__ = ["rasterize"]
 
 # Squared pixel distance standing for "no boundary edge near": sigmoid(_FAR / sigma) is 1 with
 # zero gradient, and _FAR * ndc_scale^2 / sigma stays finite in float32.

@@ -23,7 +23,7 @@ from jaxtyping import Array, Float, Int
 from ._lighting import shade_vertices
 from ._lights import Material
 from ._meshes import Mesh
-from ._rasterizer import Fragments
+from ._raster_plan import Fragments
 
 __all__ = ["interpolate", "shade_fragments", "SHADINGS", "VertexMap", "vertex_map"]
 
