@@ -213,7 +213,7 @@ def _at_bounds(lights, free_per) -> list[str]:
 def _at_solution(problem: _Problem, u):
     """Renders, natural values, residuals and Jacobian in natural coordinates at ``u``."""
     layout = problem.layout
-    nat = layout.natural(u, problem.base)
+    nat = layout.natural(u, problem.base, problem.refs)
     r, jac = problem.residuals_and_jac(nat, lambda v: layout.from_natural(v, problem.base))
     return problem.renders(u), nat, r, jac
 
@@ -241,7 +241,7 @@ def _diagnose(setup: Setup, solution: Solution, i: int, targets, solver: str,
     problem, u, status = solution.problems[i], solution.u[i], solution.status[i]
     layout = setup.layout
     status = FitStatus(status.value)
-    lights, gain = layout.lights(u, problem.base)
+    lights, gain = problem.lights(u)
     finite = bool(jnp.all(jnp.isfinite(u)))
     if finite:
         imgs, nat, r, J = _at_solution(problem, u)

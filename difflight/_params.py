@@ -10,12 +10,17 @@ domain:
   (``d cos(theta/2) / d theta = 0``), and a fit started near a zero inner cone never left it;
   in the cosines the gradient does not vanish there;
 * ``falloff = exp(u)`` (> 0);
-* ``attenuation = u^2 + 1e-9`` per term: >= 0, never all zero, and able to *reach* 0 (pure
-  inverse-square light has a0 = a1 = 0, which ``exp(u)`` would only approach as u -> -inf,
-  with ever slower steps). When the light's ``diffuse`` (or the exposure gain) is free too,
-  intensity and attenuation share one scale: the gauge is fixed by keeping ``a0 + a1 + a2`` at
-  its first guess ``S``, ``attenuation = S w / sum(w)`` with ``w = 1`` for the first guess's
-  largest term and ``w = u^2`` for the other two;
+* attenuation through what the image sees of it: the denominator ``D(d) = a0 + a1 d + a2 d^2``
+  over the narrow range of distances the lit pixels span. With ``x = d / d_ref`` (``d_ref``
+  the target-weighted mean distance of the fitted pixels, :func:`reference_distances`),
+  ``D = D(d_ref) (w0 + w1 x + w2 x^2)`` with ``w`` on the simplex, and the coordinates are
+  ``s = log D(d_ref)`` (the brightness), the log slope ``p = w1 + 2 w2 = 2 sigmoid(u_p)`` and
+  the curvature ``c = 2 w2 = lo + (p - lo) sigmoid(u_c)`` (``lo = max(0, 2 p - 2)``), so
+  ``a >= 0`` everywhere. Level, slope and curvature change the image in nearly orthogonal
+  ways (the raw coefficients are nearly collinear over a narrow range: a fit in them crawled
+  ~50 steps along the valley). When the light's ``diffuse`` (or the exposure gain) is free
+  too, intensity and attenuation share one scale: the gauge is fixed by keeping ``D(d_ref)``
+  at its first guess and fitting the shape ``(u_p, u_c)`` only;
 * ``diffuse = exp(u)`` per channel; with the exposure gain free its gauge is fixed the same way
   (the geometric mean of the channels is kept);
 * ``position`` is free as is; ``direction = normalize(d0 + u1 e1 + u2 e2)`` with ``e1, e2`` an
@@ -37,18 +42,17 @@ import numpy as np
 
 from ._lights import SpotLight
 
-__all__ = ["FREE_NAMES", "ParamLayout", "parse_free"]
+__all__ = ["FREE_NAMES", "ParamLayout", "attenuation_shape", "parse_free"]
 
 FREE_NAMES: tuple[str, ...] = ("theta", "phi", "falloff", "attenuation", "diffuse", "position",
                                "direction")
 _NEEDS_SPOT = {"theta", "phi", "falloff", "direction"}
 _EDGE = 1e-4  # keeps sigmoid arguments of the first guess finite at a closed bound
-_ATT_FLOOR = 1e-9  # attenuation = u^2 + floor: never all zero
 # Bounds of the half-angle cosines: cos(phi/2) >= _C_EPS keeps phi strictly below pi, and
 # cos(theta/2) <= _C_TOP keeps arccos away from its infinite slope at 1, in float32 too.
 _C_EPS = 1e-6
 _C_TOP = 1.0 - 1e-6
-_ATT_START = 1e-2  # a zero term starts at this fraction of the largest (u = 0 has no gradient)
+_ATT_START = 0.02  # slope and curvature start at least this far inside their (0, 1) ranges
 
 
 def parse_free(free: str | Sequence[str]) -> tuple[str, ...]:
@@ -71,6 +75,28 @@ def parse_free(free: str | Sequence[str]) -> tuple[str, ...]:
 def _logit(p: float) -> float:
     p = min(max(p, _EDGE), 1 - _EDGE)
     return math.log(p / (1 - p))
+
+
+def attenuation_shape(a, d_ref: float) -> tuple[float, float, float]:
+    """(log D(d_ref), slope fraction p / 2, curvature fraction) of attenuation ``a`` (see the
+    module docstring); the fractions in [0, 1]."""
+    a = np.maximum(np.asarray(a, np.float64), 0.0)
+    terms = a * d_ref ** np.arange(3)
+    level = float(terms.sum())
+    w = terms / level
+    p = w[1] + 2 * w[2]
+    lo, c = max(0.0, 2 * p - 2), 2 * w[2]
+    frac = (c - lo) / (p - lo) if p - lo > 1e-12 else 0.5
+    return math.log(level), p / 2, frac
+
+
+def _attenuation(level, m, d_ref):
+    """Coefficients from ``level = D(d_ref)`` and the shape coordinates ``m = (u_p, u_c)``."""
+    p = 2 * jax.nn.sigmoid(m[0])
+    lo = jnp.maximum(0.0, 2 * p - 2)
+    c = lo + (p - lo) * jax.nn.sigmoid(m[1])
+    w = jnp.stack([1 - p + c / 2, p - c, c / 2])
+    return level * jnp.maximum(w, 0.0) / d_ref ** jnp.arange(3, dtype=w.dtype)
 
 
 def _basis(d0):
@@ -118,8 +144,8 @@ class ParamLayout:
                     name, 1)
                 if name == "attenuation" and ("diffuse" in names or exposure):
                     size = 2
-                    gauges.append(f"light {i}: a0 + a1 + a2 kept at its first guess "
-                                  f"({float(np.sum(light.attenuation)):.4g}); the light's "
+                    gauges.append(f"light {i}: the attenuation's value at the lit "
+                                  "pixels' mean distance kept at its first guess; the light's "
                                   "intensity carries the brightness scale")
                 if name == "diffuse" and exposure:
                     size = 2
@@ -133,8 +159,9 @@ class ParamLayout:
         return cls(tuple(blocks), tuple(tuple(n) for n in free), tuple(gauges), exposure, start)
 
     # -- forward map ---------------------------------------------------------------------
-    def initial(self, lights: Sequence) -> jnp.ndarray:
-        """Unconstrained vector of the first guess."""
+    def initial(self, lights: Sequence, refs=None) -> jnp.ndarray:
+        """Unconstrained vector of the first guess; ``refs`` the attenuation's reference
+        distance per light (:func:`reference_distances`; 1 when not given)."""
         u = np.zeros(self.size)
         for b in self.blocks:
             if b.light < 0:
@@ -153,14 +180,13 @@ class ParamLayout:
             elif b.name == "falloff":
                 u[b.start] = math.log(max(float(lt.falloff), 1e-3))
             elif b.name == "attenuation":
-                a = np.asarray(lt.attenuation, np.float64)
-                a = np.maximum(a, _ATT_START * a.max())
-                if b.size == 2:
-                    pin = int(np.argmax(np.asarray(lt.attenuation)))
-                    others = [k for k in range(3) if k != pin]
-                    u[b.start:b.start + 2] = np.sqrt(a[others] / a[pin])
-                else:
-                    u[b.start:b.start + 3] = np.sqrt(a)
+                d_ref = 1.0 if refs is None else float(refs[b.light])
+                level, half_p, frac = attenuation_shape(lt.attenuation, d_ref)
+                shape = [_logit(min(max(x, _ATT_START), 1 - _ATT_START))
+                         for x in (half_p, frac)]
+                u[b.start + b.size - 2:b.start + b.size] = shape
+                if b.size == 3:
+                    u[b.start] = level
             elif b.name == "diffuse":
                 vals = np.maximum(np.asarray(lt.diffuse, np.float64), 1e-3)
                 logs = np.log(vals)
@@ -173,8 +199,9 @@ class ParamLayout:
             # direction: u = 0 is the first guess
         return jnp.asarray(u, dtype=jnp.result_type(float))
 
-    def lights(self, u: jnp.ndarray, base: Sequence) -> tuple[list, jnp.ndarray]:
-        """(lights with the free parameters replaced, exposure gain)."""
+    def lights(self, u: jnp.ndarray, base: Sequence, refs=None) -> tuple[list, jnp.ndarray]:
+        """(lights with the free parameters replaced, exposure gain); ``refs`` as for
+        :meth:`initial`."""
         out = list(base)
         gain = jnp.asarray(1.0, u.dtype)
         for i, light in enumerate(base):
@@ -196,14 +223,13 @@ class ParamLayout:
                 vals["falloff"] = jnp.exp(jnp.clip(mine["falloff"][0], -30.0, 30.0))
             if "attenuation" in mine:
                 m = mine["attenuation"]
-                if m.shape[0] == 2:
-                    pin = jnp.argmax(light.attenuation)
-                    w = jnp.ones(3, u.dtype)
-                    others = jnp.array([[1, 2], [0, 2], [0, 1]])[pin]
-                    w = w.at[others].set(m * m + _ATT_FLOOR)
-                    vals["attenuation"] = jnp.sum(light.attenuation) * w / jnp.sum(w)
+                d_ref = jnp.asarray(1.0 if refs is None else refs[i], u.dtype)
+                if m.shape[0] == 2:  # D(d_ref) held at the first guess's
+                    a0 = light.attenuation
+                    level = a0[0] + a0[1] * d_ref + a0[2] * d_ref**2
                 else:
-                    vals["attenuation"] = m * m + _ATT_FLOOR
+                    level = jnp.exp(jnp.clip(m[0], -60.0, 60.0))
+                vals["attenuation"] = _attenuation(level, m[-2:], d_ref)
             if "diffuse" in mine:
                 m = mine["diffuse"]
                 if m.shape[0] == 2:
@@ -236,9 +262,9 @@ class ParamLayout:
                 names.extend(f"{prefix}{b.name}[{k}]" for k in range(b.size))
         return names
 
-    def natural(self, u: jnp.ndarray, base: Sequence) -> jnp.ndarray:
+    def natural(self, u: jnp.ndarray, base: Sequence, refs=None) -> jnp.ndarray:
         """Flat vector of natural values of the free parameters (angles in degrees)."""
-        lights, gain = self.lights(u, base)
+        lights, gain = self.lights(u, base, refs)
         parts = []
         for i, names in enumerate(self.free):
             for name in FREE_NAMES:

@@ -43,6 +43,7 @@ class _Problem(eqx.Module):
     censored: tuple[jax.Array, ...]  # (H, W, 3) 1 where a channel sits at the black level
     black: tuple[jax.Array, ...]  # () linear value below which a channel reads as code 0
     sigma: jax.Array  # () noise level for the censored residuals
+    refs: jax.Array  # (lights,) attenuation reference distance per light (_params)
     base: tuple
     u0: jax.Array
     scale: jax.Array  # solver coordinates z: u = u0 + z / scale (Jacobi preconditioning)
@@ -61,7 +62,11 @@ class _Problem(eqx.Module):
                 for s, f in zip(self.scenes, self.fragments)]
 
     def renders(self, u):
-        return self.renders_of(*self.layout.lights(u, self.base))
+        return self.renders_of(*self.lights(u))
+
+    def lights(self, u):
+        """(lights, exposure gain) at unconstrained parameters ``u``."""
+        return self.layout.lights(u, self.base, self.refs)
 
     def residuals_of(self, imgs):
         """Plain residuals ``img - target`` on fitted channels; with ``tobit``, channels
@@ -90,7 +95,7 @@ class _Problem(eqx.Module):
         does). Exact: ``render`` is linear in the vertex colours for fixed fragments.
         """
         if lights_of is None:
-            lights_of = lambda v: self.layout.lights(v, self.base)  # noqa: E731
+            lights_of = self.lights
         if not all(isinstance(f, VertexMap) for f in self.fragments):
             def res(v):
                 r = self.residuals_of(self.renders_of(*lights_of(v)))
@@ -125,7 +130,7 @@ class _Problem(eqx.Module):
 
 
 # Fields of _Problem that differ between the images of a batch (stacked on a leading axis).
-_BATCHED = ("targets", "masks", "censored", "black", "sigma", "scale", "u0")
+_BATCHED = ("targets", "masks", "censored", "black", "sigma", "refs", "scale", "u0")
 
 
 def _fields(problem: _Problem) -> tuple:
@@ -231,12 +236,17 @@ class Setup:
             self._caches[key] = _render_cache(t, self.shading)
         return self._caches[key]
 
+    def _vertex_map_of(self, t: Target) -> VertexMap:
+        cache = self._cache_of(t)
+        return cache if isinstance(cache, VertexMap) else _render_cache(t, "vertex")
+
     def problem(self, group: Sequence[Target]) -> _Problem:
         """The preconditioned problem of fitting ``group`` jointly (see
         :func:`precondition`)."""
-        u0 = self.layout.initial(self.base)
+        refs = reference_distances(group, [self._vertex_map_of(t) for t in group], self.base)
+        u0 = self.layout.initial(self.base, refs)
         problem = _Problem(
-            u0=u0, scale=jnp.ones_like(u0), scenes=tuple(t.scene.content() for t in group),
+            u0=u0, scale=jnp.ones_like(u0), refs=jnp.asarray(refs, u0.dtype), scenes=tuple(t.scene.content() for t in group),
             fragments=tuple(self._cache_of(t) for t in group),
             targets=tuple(jnp.asarray(t.image) for t in group),
             masks=tuple(jnp.asarray(t.mask[..., None] & ~t.censored, jnp.float32)
@@ -246,6 +256,30 @@ class Setup:
             sigma=jnp.asarray(1.0), base=tuple(self.base), layout=self.layout,
             model=self.model, shading=self.shading, saturate=bool(self.saturate))
         return precondition(problem, [t.source for t in group])
+
+
+def reference_distances(group: Sequence[Target], maps: Sequence[VertexMap], lights
+                        ) -> np.ndarray:
+    """Per light, the mean distance from the light to the fitted pixels, weighted by the
+    targets' brightness (where the attenuation is seen: its reference distance, see
+    :mod:`difflight._params`); 1 for a light without a position."""
+    sums = np.zeros(len(lights))
+    weights = 0.0
+    for t, vm in zip(group, maps):
+        w = (np.clip(np.asarray(t.image, np.float64), 0.0, None).mean(-1) * t.mask).reshape(-1)
+        coef = np.asarray(vm.coef, np.float64).reshape(w.size, -1)
+        vert = np.asarray(vm.vertex).reshape(w.size, -1)
+        cover = coef.sum(-1)
+        pts = np.einsum("pu,puc->pc", coef, np.asarray(t.scene.mesh.vertices, np.float64)[vert])
+        ok = cover > 1e-6
+        pts = pts[ok] / cover[ok, None]
+        weights += w[ok].sum()
+        for i, lt in enumerate(lights):
+            if hasattr(lt, "position"):
+                d = np.linalg.norm(pts - np.asarray(lt.position, np.float64), axis=-1)
+                sums[i] += (w[ok] * d).sum()
+    out = sums / weights if weights > 0 else np.zeros(len(lights))
+    return np.where(out > 1e-6, out, 1.0)
 
 
 def free_lists(free, n_lights: int) -> list[tuple[str, ...]]:

@@ -4,9 +4,9 @@ for the stage that runs it).
 
 The loop has no host callbacks, so both halves (start, steps) reach JAX's persistent
 compilation cache. Its stopping tests are one :class:`StopRule`: besides the solvers' own step
-tolerances it stops at a stationary point (the Gauss-Newton step left is under 0.01 standard
-errors or a few float ulps), after a flat stretch of accepted steps (ftol), or after a run of
-rejected steps at the float floor.
+tolerances it stops when the Gauss-Newton step left would lower chi-square by less than 0.1
+(or moves no coordinate by more than a few float ulps), after a flat stretch of accepted steps
+(ftol), or after a run of rejected steps at the float floor.
 """
 
 from __future__ import annotations
@@ -61,11 +61,15 @@ class StopRule(eqx.Module):
       the data cannot determine, which the diagnostics report);
     * stuck: ``reject_window`` rejected steps in a row (the trust region has shrunk by
       0.25^10 ~ 1e-6 and even a step that short does not lower the loss: a stationary point);
-    * stationary (LM, GN, Dogleg): the Gauss-Newton step left is shorter than
-      ``stationary_std`` standard errors of the parameters, or than ``stationary_ulps`` float
-      ulps of every coordinate. At the rounding floor of a noise-free fit, the residuals'
-      rounding alone moves the Gauss-Newton solution by a few ulps (measured up to 4.7 at
-      256^2, 131072 faces);
+    * stationary (LM, GN, Dogleg): the undamped Gauss-Newton step left would lower chi-square
+      by less than ``chi2_tol``, with the noise variance estimated from the residuals
+      (``sigma^2 = 2 loss / n``), i.e. the step is shorter than ``sqrt(chi2_tol)`` standard
+      errors in the parameters' joint (Mahalanobis) metric: what is left is far inside the
+      fit's own uncertainty. Or it moves every coordinate by less than ``stationary_ulps``
+      float ulps: at the rounding floor of a noise-free fit, the residuals' rounding alone
+      moves the Gauss-Newton solution by a few ulps (measured up to 4.7 at 256^2, 131072
+      faces). Tested at every accepted point and at the start (the solvers' first step only
+      evaluates there), so a stage that starts at its optimum ends after one evaluation;
     * Adam: the loss changed by less than ``rtol`` (relative) plus ``atol`` over 10 steps;
     * a non-finite loss.
     """
@@ -76,7 +80,7 @@ class StopRule(eqx.Module):
     ftol: float = eqx.field(static=True)
     ftol_window: int = eqx.field(static=True, default=5)
     reject_window: int = eqx.field(static=True, default=10)
-    stationary_std: float = eqx.field(static=True, default=0.01)
+    chi2_tol: float = eqx.field(static=True, default=0.1)
     stationary_ulps: float = eqx.field(static=True, default=16.0)
 
     def start(self, loss0):
@@ -89,7 +93,8 @@ class StopRule(eqx.Module):
         before it); ``stationary()`` the stationarity test (or None), evaluated only at
         accepted points (a rejected one was tested already)."""
         acc, n_acc, n_rej = state
-        accepted = loss < hist[i]
+        # Step 0 of the Gauss-Newton family evaluates at the start and moves nowhere.
+        accepted = (loss < hist[i]) | ((i == 0) & (loss <= hist[i]))
         acc = jnp.where(accepted, jnp.roll(acc, 1).at[0].set(loss), acc)
         n_acc = n_acc + accepted
         oldest = acc[-1]
@@ -105,7 +110,7 @@ class StopRule(eqx.Module):
     def is_stationary(self, pred, x, loss, n, ulp):
         """The Gauss-Newton step ``x`` (predicted reduction ``pred``) left at a point of
         ``loss`` over ``n`` residuals, against the coordinates' float resolution ``ulp``."""
-        return ((pred <= self.stationary_std**2 * loss / n)
+        return ((pred * n <= self.chi2_tol * loss)
                 | jnp.all(jnp.abs(x) <= self.stationary_ulps * ulp))
 
     def adam_done(self, i, hist, new_loss):

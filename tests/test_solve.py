@@ -11,6 +11,7 @@ import numpy as np
 from fit_scenes import GUESS, TRUE, _scene
 
 import difflight as dl
+from difflight._solve_loop import StopRule
 
 
 def _trailing_repeats(history):
@@ -23,9 +24,10 @@ def _trailing_repeats(history):
 
 
 def test_stationary_stop_ends_the_solve_at_the_minimum():
-    """With noise the solve stops once the Gauss-Newton step left is under 0.01 standard
-    errors (checked here against an independent float64 Gauss-Newton step from jax.jacfwd),
-    not after a run of rejected steps at the precision floor (before: 5 to 10 of them)."""
+    """With noise the solve stops once the Gauss-Newton step left would lower chi-square by
+    less than StopRule.chi2_tol (0.1; checked here with an independent float64 Gauss-Newton
+    step from jax.jacfwd, the noise variance from its residuals), not after a run of rejected
+    steps at the precision floor (before: 5 to 10 of them)."""
     scene = _scene(TRUE)
     target = np.asarray(dl.render(scene))
     target = target + np.random.default_rng(1).normal(0.0, 0.01, target.shape)
@@ -41,10 +43,13 @@ def test_stationary_stop_ends_the_solve_at_the_minimum():
         return (dl.render(scene, light) - target).reshape(-1)
 
     at = jnp.asarray([math.degrees(float(lt.theta)), math.degrees(float(lt.phi))])
-    step = np.linalg.lstsq(np.asarray(jax.jacfwd(residuals)(at)),
-                           -np.asarray(residuals(at)), rcond=None)[0]
+    jac, r = np.asarray(jax.jacfwd(residuals)(at)), np.asarray(residuals(at))
+    step = np.linalg.lstsq(jac, -r, rcond=None)[0]
+    chi2_drop = np.sum((jac @ step) ** 2) / (np.sum(r**2) / r.size)
+    assert chi2_drop < StopRule(max_steps=1, rtol=0, atol=0, ftol=0).chi2_tol, chi2_drop
+    # ... which is far inside the reported uncertainty
     std = np.array([res.std[0]["theta_deg"], res.std[0]["phi_deg"]])
-    assert np.all(np.abs(step) < 0.01 * std), (step, std)
+    assert np.all(np.abs(step) < 0.4 * std), (step, std)
 
 
 def test_float32_fit_stops_at_the_rounding_floor(tmp_path):
