@@ -123,7 +123,7 @@ def fit_options(args) -> FitOptions:
     replaced per candidate)."""
     return FitOptions(model="d3d9" if args.model == "all" else args.model,
                       solver=args.solver, shading=args.shading, mask=args.mask,
-                      max_steps=args.max_steps, exposure=args.exposure,
+                      init=args.init, max_steps=args.max_steps, exposure=args.exposure,
                       multistart=args.multistart)
 
 
@@ -238,6 +238,10 @@ def _add_fit_arguments(f: argparse.ArgumentParser) -> None:
     f.add_argument("--mask", default=d.mask,
                    help="auto (covered, unclipped pixels), none (every pixel) or MASK.png "
                    "(non-zero = fit)")
+    f.add_argument("--init", choices=("auto", "scene"), default=d.init,
+                   help="first guess: 'auto' reads the cone and brightness from the target "
+                        "(kept where it fits better than the scene's light), 'scene' uses "
+                        "the scene's light as written")
     f.add_argument("--max-steps", type=_int_in(1, 100_000), default=d.max_steps,
                    help="iteration limit of each solve stage")
     f.add_argument("--multistart", type=_int_in(1, 1000), default=d.multistart,

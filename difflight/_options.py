@@ -52,6 +52,11 @@ class FitOptions(eqx.Module):
         shading: ``vertex`` (Gouraud) or ``pixel``; ``None``: the scene's.
         mask: ``"auto"`` (covered, unclipped pixels; code-0 channels censored), ``"none"``
             (every pixel), a mask image path or an (H, W) array (non-zero = fit).
+        init: ``"auto"``: the first guess of the cone (theta, phi, falloff, and the axis
+            when ``direction`` is free) and of the brightness read from the target on the
+            known geometry, kept only where it fits better than the scene's light (see
+            :mod:`difflight._init`); ``"scene"``: the scene's (or ``lights``) as given. The
+            light's type and position always come from the scene.
         max_steps: iteration limit of each solve stage.
         rtol, atol: optimistix's step tolerances.
         ftol: stop when the loss fell by less than this fraction over the last 5 accepted
@@ -72,6 +77,7 @@ class FitOptions(eqx.Module):
     solver: str = "lm"
     shading: str | None = None
     mask: Any = "auto"
+    init: str = "auto"
     max_steps: int = 200
     rtol: float = 1e-6
     atol: float = 1e-9
@@ -93,6 +99,8 @@ class FitOptions(eqx.Module):
                              f"{', '.join(SOLVERS)}")
         if self.shading is not None and self.shading not in SHADINGS:
             raise ValueError(f"unknown shading {self.shading!r}; expected 'vertex' or 'pixel'")
+        if self.init not in ("auto", "scene"):
+            raise ValueError(f"unknown init {self.init!r}; expected 'auto' or 'scene'")
         mask = self.mask
         if isinstance(mask, str) and mask not in ("auto", "none") and not mask.strip():
             raise ValueError("FitOptions.mask: an empty path; give 'auto', 'none', a mask "

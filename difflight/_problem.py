@@ -23,6 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._init import auto_guess
 from ._options import FitOptions
 from ._params import ParamLayout, parse_free
 from ._renderer import apply_vertex_map, light_vertices, lighting_options, render
@@ -214,6 +215,7 @@ class Setup:
     model: str
     shading: str
     saturate: bool
+    init: str = "scene"  # how the first guess was made (difflight._init)
     _caches: dict = dataclasses.field(default_factory=dict, repr=False)
 
     @property
@@ -227,7 +229,8 @@ class Setup:
         return options.settings() | {
             "shading": self.shading, "saturate": self.saturate,
             "ftol": options.ftol_for(self.layout.initial(self.base).dtype),
-            "free": [list(f) for f in self.free], "samples": first.raster.samples,
+            "free": [list(f) for f in self.free], "first_guess": self.init,
+            "samples": first.raster.samples,
             "psf_sigma_px": first.raster.psf_sigma_px}
 
     def _cache_of(self, t: Target):
@@ -302,10 +305,20 @@ def build_problem(targets, scene, options: FitOptions, *, free, lights=None) -> 
     if not base:
         raise ValueError("the scene has no [[lights]]: give a first guess of the light to fit")
     free_per = free_lists(free, len(base))
-    layout = ParamLayout.build(base, free_per, options.exposure)
+    layout = ParamLayout.build(base, free_per, options.exposure)  # checks free first
+    init = "scene"
+    if options.init == "auto":
+        if len(base) == 1:
+            names = free_per[0]
+            brightness = next((n for n in ("attenuation", "diffuse") if n in names),
+                              "gain" if options.exposure else None)
+            maps = [_render_cache(t, "vertex") for t in prepared]
+            base[0], init = auto_guess(base[0], prepared, maps, names, brightness=brightness)
+        else:
+            init = "scene (auto reads one light only)"
     saturate = first_scene.saturate if options.saturate is None else options.saturate
     return Setup(targets=prepared, layout=layout, base=base, free=free_per,
-                 model=options.model, shading=shading, saturate=bool(saturate))
+                 model=options.model, shading=shading, saturate=bool(saturate), init=init)
 
 
 def precondition(problem: _Problem, sources) -> _Problem:
