@@ -33,12 +33,17 @@ Sections (``--sections``, a comma list; default all):
 * ``peers``: the tests' naive dense soft rasterizer (all faces at all pixels) where pixels x
   faces <= 1.5e8 and res <= 256, and Mitsuba 3 through ``experiments/peer_mitsuba.py`` (if
   importable and ``available()``), compared with difflight's 256^2 fit.
+* ``realistic``: targets difflight did not render (Blender Cycles and Mitsuba 3) from the
+  rough first guess a user would write, init auto and scene, against scipy least_squares on
+  the same per-pixel model and ``select_model`` against one fit (``bench_realistic.py``).
+  Run it on its own with a tag: ``--sections realistic --tag realistic-cpu``.
 * ``floor``: this machine's memory bandwidth and float32 matmul rate, and from them a lower
   bound on each fit iteration and each cached fwd+bwd render (formulas in the markdown).
 
 This file is the driver (options, the section registry, the targets summary); the sections
 live in ``bench_speed.py`` (render, scaling, memory, floor), ``bench_fits.py`` (fit,
-first_fit, batch, longrun) and ``bench_peers.py`` (peers), the helpers and the state they
+first_fit, batch, longrun), ``bench_peers.py`` (peers) and ``bench_realistic.py``
+(realistic), the helpers and the state they
 share in ``bench_core.py``.
 
 Usage::
@@ -62,11 +67,12 @@ import jax
 from bench_core import Bench, clean, machine_info, peak_rss_mb, say, write_atomic
 from bench_fits import section_batch, section_first_fit, section_fit, section_longrun
 from bench_peers import section_peers
+from bench_realistic import section_realistic
 from bench_speed import section_floor, section_memory, section_render, section_scaling
 from common import RESULTS
 
 SECTIONS = ("render", "fit", "first_fit", "scaling", "memory", "batch", "peers", "floor",
-            "longrun")
+            "longrun", "realistic")
 
 
 def config(quick: bool, repeats: int | None) -> dict:
@@ -131,7 +137,8 @@ def targets_md(b: Bench, results: dict, quick: bool) -> list[str]:
 
 RUNNERS = {"render": section_render, "fit": section_fit, "first_fit": section_first_fit,
            "scaling": section_scaling, "memory": section_memory, "batch": section_batch,
-           "peers": section_peers, "floor": section_floor, "longrun": section_longrun}
+           "peers": section_peers, "floor": section_floor, "longrun": section_longrun,
+           "realistic": section_realistic}
 
 
 def main(argv=None) -> int:
