@@ -14,7 +14,9 @@ d^2``, with the scene's light position) leaves the spot profile times a constant
   one: the levels where the binned profile leaves 0 and reaches 1 give the two cone
   cosines, and the slope of log profile against the log of that ratio the falloff;
 * the brightness: the least-squares scale of this model against the target, put into the
-  attenuation's level (or the light's colour, or the exposure gain: whichever is free).
+  attenuation's level (or the light's colour, whichever is free; an exposure gain starts at
+  1); with the attenuation free, the shape that fits best among the guess's own, constant
+  and inverse-square starts it.
 
 The position and type of the light always come from the scene. The guess replaces the
 scene's only where it is better: both are scored on the same per-pixel model, and a guess
@@ -30,6 +32,7 @@ import numpy as np
 
 from ._lights import PointLight, SpotLight
 from ._params import _replace
+from ._targets import scene_extra
 
 __all__ = ["INITS", "auto_guess"]
 
@@ -39,29 +42,49 @@ _BINS = 96  # bins of the off-axis cosine for the profile
 _EDGES = (0.02, 0.97)  # profile levels read as the outer and the inner cone
 
 
+def scene_pixels(target, vmap) -> dict:
+    """World position, unit normal and albedo (luminance) at every pixel the geometry
+    covers (more than half), from the render cache ``vmap``; computed once per scene (kept
+    with its fragments): ``index`` the flat pixel indices, ``pos``, ``nrm``, ``albedo``."""
+    def make():
+        coef = np.asarray(vmap.coef, np.float64)
+        h, w = coef.shape[:2]
+        coef = coef.reshape(h * w, -1)
+        vert = np.asarray(vmap.vertex).reshape(h * w, -1)
+        cover = coef.sum(-1)
+        index = np.flatnonzero(cover > 0.5)
+        coef, vert = coef[index] / cover[index, None], vert[index]
+        mesh = target.scene.mesh
+
+        def at(values):
+            v = np.asarray(values, np.float64)[vert]  # (P, U, ...)
+            return np.einsum("pu,pu...->p...", coef, v)
+
+        nrm = at(mesh.normals)
+        nrm /= np.maximum(np.linalg.norm(nrm, axis=-1, keepdims=True), 1e-12)
+        albedo = np.broadcast_to(np.asarray(mesh.material.diffuse, np.float64),
+                                 np.shape(mesh.vertices)).mean(-1)
+        return {"index": index, "pos": at(mesh.vertices), "nrm": nrm, "albedo": at(albedo)}
+    return scene_extra(target.scene, "pixel_geometry", make)
+
+
 def _pixel_geometry(target, vmap):
-    """(positions, normals, albedo (luminance), brightness) of the covered, fitted pixels."""
-    coef = np.asarray(vmap.coef, np.float64)
-    h, w = coef.shape[:2]
-    coef = coef.reshape(h * w, -1)
-    vert = np.asarray(vmap.vertex).reshape(h * w, -1)
-    cover = coef.sum(-1)
-    keep = (cover > 0.5) & np.asarray(target.mask).reshape(-1)
-    coef, vert, cover = coef[keep], vert[keep], cover[keep]
-    mesh = target.scene.mesh
+    """(positions, normals, albedo, RGB) of the covered pixels that the target fits."""
+    px = scene_pixels(target, vmap)
+    keep = np.asarray(target.mask).reshape(-1)[px["index"]]
+    img = np.asarray(target.image, np.float64).reshape(-1, 3)[px["index"][keep]]
+    return px["pos"][keep], px["nrm"][keep], px["albedo"][keep], img
 
-    def at(values):
-        v = np.asarray(values, np.float64)
-        return np.einsum("pu,pu...->p...", coef, v[vert]) / cover.reshape((-1,) + (1,) * (
-            v.ndim - 1))
 
-    pos = at(mesh.vertices)
-    nrm = at(mesh.normals)
-    nrm /= np.maximum(np.linalg.norm(nrm, axis=-1, keepdims=True), 1e-12)
-    albedo = np.broadcast_to(np.asarray(mesh.material.diffuse, np.float64),
-                             np.shape(mesh.vertices)).mean(-1)
-    img = np.asarray(target.image, np.float64).reshape(h * w, 3)[keep]
-    return pos, nrm, at(albedo), img
+class _Seen:
+    """What the light's position fixes about each fitted pixel: distance ``d``, unit
+    direction ``v`` from the light, and ``geo = albedo * cos(incidence)``."""
+
+    def __init__(self, position, pos, nrm, albedo):
+        to = pos - np.asarray(position, np.float64)
+        self.d = np.linalg.norm(to, axis=-1)
+        self.v = to / np.maximum(self.d, 1e-12)[:, None]
+        self.geo = albedo * np.maximum(-np.einsum("pc,pc->p", nrm, self.v), 0.0)
 
 
 def _spot(rho, c_theta, c_phi, falloff):
@@ -106,26 +129,22 @@ def _cone(rho, prof):
     return min(c_theta, 1.0 - 1e-7), max(c_phi, 1e-3), falloff
 
 
-def _model(light, pos, nrm, albedo):
-    """Per-pixel diffuse brightness of ``light`` (luminance, D3D9 profile) and the
-    attenuation-free part of it."""
-    to = pos - np.asarray(light.position, np.float64)
-    d = np.linalg.norm(to, axis=-1)
-    v = to / np.maximum(d, 1e-12)[:, None]
-    geo = albedo * np.maximum(-(nrm * v).sum(-1), 0.0) * float(np.mean(light.diffuse))
+def _model(light, seen: _Seen):
+    """Per-pixel diffuse brightness of ``light`` (luminance, D3D9 profile)."""
     a = np.asarray(light.attenuation, np.float64)
-    geo = geo / np.maximum(a[0] + a[1] * d + a[2] * d * d, 1e-12)
+    d = seen.d
+    out = seen.geo * float(np.mean(light.diffuse)) / np.maximum(a[0] + d * (a[1] + a[2] * d),
+                                                                1e-12)
     if isinstance(light, SpotLight):
         axis = np.asarray(light.direction, np.float64)
-        rho = v @ (axis / np.linalg.norm(axis))
-        geo = geo * _spot(rho, math.cos(float(light.theta) / 2), math.cos(float(light.phi) / 2),
-                          float(light.falloff))
-    return geo
+        rho = seen.v @ (axis / np.linalg.norm(axis))
+        out = out * _spot(rho, math.cos(float(light.theta) / 2),
+                          math.cos(float(light.phi) / 2), float(light.falloff))
+    return out
 
 
-def _score(light, data, scale=1.0) -> float:
-    pos, nrm, albedo, lum = data
-    return float(np.sum((scale * _model(light, pos, nrm, albedo) - lum) ** 2))
+def _score(light, seen: _Seen, lum) -> float:
+    return float(np.sum((_model(light, seen) - lum) ** 2))
 
 
 def auto_guess(light, targets: Sequence, maps: Sequence, free: Sequence[str], *,
@@ -138,13 +157,11 @@ def auto_guess(light, targets: Sequence, maps: Sequence, free: Sequence[str], *,
     parts = [_pixel_geometry(t, vm) for t, vm in zip(targets, maps)]
     pos, nrm, albedo, img = (np.concatenate(x) for x in zip(*parts))
     lum = img.mean(-1)
-    data = (pos, nrm, albedo, lum)
     if pos.shape[0] < _MIN_PIXELS:
         return light, "scene (too few fitted pixels)"
-    to = pos - np.asarray(light.position, np.float64)
-    d = np.linalg.norm(to, axis=-1)
-    v = to / np.maximum(d, 1e-12)[:, None]
-    geo = albedo * np.maximum(-(nrm * v).sum(-1), 0.0) / np.maximum(d * d, 1e-12)
+    seen = _Seen(light.position, pos, nrm, albedo)
+    v = seen.v
+    geo = seen.geo / np.maximum(seen.d**2, 1e-12)
     ok = geo > 1e-3 * geo.max()
     if ok.sum() < _MIN_PIXELS:
         return light, "scene (the light faces away from the fitted pixels)"
@@ -180,14 +197,14 @@ def auto_guess(light, targets: Sequence, maps: Sequence, free: Sequence[str], *,
                 vals["falloff"] = falloff
                 done.append("falloff")
         guess = _replace(light, {k: np.asarray(x, np.float64) for k, x in vals.items()})
-    if brightness is not None:
+    best = None
+    if brightness in ("attenuation", "diffuse"):  # an exposure gain stays at 1
         shapes = [np.asarray(guess.attenuation, np.float64)]
-        if brightness == "attenuation" and "attenuation" in free:
+        if brightness == "attenuation":
             shapes += [np.eye(3)[k] for k in (0, 2)]  # constant, inverse-square
-        best = None
         for shape in shapes:
             trial = _replace(guess, {"attenuation": shape})
-            m = _model(trial, pos, nrm, albedo)
+            m = _model(trial, seen)
             scale = float(np.sum(m * lum) / max(np.sum(m * m), 1e-300))
             if not (scale > 0 and math.isfinite(scale)):
                 continue
@@ -195,14 +212,15 @@ def auto_guess(light, targets: Sequence, maps: Sequence, free: Sequence[str], *,
                 trial = _replace(trial, {"attenuation": shape / scale})
             elif brightness == "diffuse":
                 trial = _replace(trial, {"diffuse": np.asarray(trial.diffuse) * scale})
-            score = _score(trial, data)
+            score = float(np.sum((scale * m - lum) ** 2))
             if best is None or score < best[0]:
                 best = (score, trial)
-        if best is not None and brightness != "gain":
+        if best is not None:
             guess = best[1]
             done.append("brightness")
     if not done:
         return light, "scene (no lit penumbra to read the cone from)"
-    if _score(guess, data) >= _score(light, data):
+    mine = best[0] if best is not None else _score(guess, seen, lum)
+    if mine >= _score(light, seen, lum):
         return light, f"scene (the image's estimate of {', '.join(done)} fitted worse)"
     return guess, "auto: " + ", ".join(done) + " from the image"

@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._init import auto_guess
+from ._init import auto_guess, scene_pixels
 from ._options import FitOptions
 from ._params import ParamLayout, parse_free
 from ._renderer import apply_vertex_map, light_vertices, lighting_options, render
@@ -269,18 +269,14 @@ def reference_distances(group: Sequence[Target], maps: Sequence[VertexMap], ligh
     sums = np.zeros(len(lights))
     weights = 0.0
     for t, vm in zip(group, maps):
-        w = (np.clip(np.asarray(t.image, np.float64), 0.0, None).mean(-1) * t.mask).reshape(-1)
-        coef = np.asarray(vm.coef, np.float64).reshape(w.size, -1)
-        vert = np.asarray(vm.vertex).reshape(w.size, -1)
-        cover = coef.sum(-1)
-        pts = np.einsum("pu,puc->pc", coef, np.asarray(t.scene.mesh.vertices, np.float64)[vert])
-        ok = cover > 1e-6
-        pts = pts[ok] / cover[ok, None]
-        weights += w[ok].sum()
+        px = scene_pixels(t, vm)
+        w = (np.clip(np.asarray(t.image, np.float64), 0.0, None).mean(-1)
+             * t.mask).reshape(-1)[px["index"]]
+        weights += w.sum()
         for i, lt in enumerate(lights):
             if hasattr(lt, "position"):
-                d = np.linalg.norm(pts - np.asarray(lt.position, np.float64), axis=-1)
-                sums[i] += (w[ok] * d).sum()
+                d = np.linalg.norm(px["pos"] - np.asarray(lt.position, np.float64), axis=-1)
+                sums[i] += (w * d).sum()
     out = sums / weights if weights > 0 else np.zeros(len(lights))
     return np.where(out > 1e-6, out, 1.0)
 

@@ -89,6 +89,10 @@ def select_model(targets, scene, options: FitOptions = FitOptions(), *, models=M
     replaced by each candidate's) and rank them by BIC.
 
     The two-spot candidate also frees the second spot's ``diffuse`` (its share of the light).
+    Work is shared: the targets are rasterized once and compiled programs are reused (both
+    are cached by scene), and each model's two-spot candidate starts from its one-spot fit
+    (the fitted spot plus a wider, dimmer spill, :func:`spill_guess`), so its solve refines
+    rather than starts over.
     """
     free = parse_free(free)
     monitor = Monitor() if monitor is None else monitor
@@ -101,11 +105,12 @@ def select_model(targets, scene, options: FitOptions = FitOptions(), *, models=M
             raise ValueError(f"unknown model {m!r}; expected one of {', '.join(MODELS)}")
     candidates = []
     for model in models:
+        start = spots[0]
         for n_lights in range(1, max_lights + 1):
             if n_lights == 1:
-                lights, free_per = [spots[0]], [free]
+                lights, free_per = [start], [free]
             else:
-                lights = [spots[0], spill_guess(spots[0])]
+                lights = [start, spill_guess(start)]
                 free_per = [free, tuple(dict.fromkeys(free + ("diffuse",)))]
             monitor.stage(f"candidate {model}, {n_lights} spot(s)")
             res = fit(targets, scene, options.replace(model=model), free=free_per,
@@ -113,6 +118,8 @@ def select_model(targets, scene, options: FitOptions = FitOptions(), *, models=M
             candidates.append(Candidate.of(model, n_lights, res))
             if res.status.value == "interrupted":
                 break
+            if n_lights == 1 and res.status.value not in ("nonfinite", "diverged"):
+                start = res.lights[0]
         if candidates and candidates[-1].result.status.value == "interrupted":
             break
     candidates.sort(key=lambda c: (c.bic, c.n_params))

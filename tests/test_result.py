@@ -53,7 +53,13 @@ def test_result_records_and_json(small):
     assert doc["version"] == dl.__version__
     assert doc["settings"]["model"] == "d3d9" and doc["settings"]["free"] == [["theta", "phi"]]
     assert doc["settings"]["max_steps"] == dl.FitOptions().max_steps
-    assert doc["initial_lights"][0]["theta_deg"] == pytest.approx(18.0)
+    # the first guess actually used: the image's (init auto), which replaced GUESS's 18
+    assert doc["settings"]["first_guess"].startswith("auto: ")
+    assert doc["initial_lights"][0]["theta_deg"] != pytest.approx(18.0)
+    as_written = dl.fit(target, scene, dl.FitOptions(init="scene"), lights=[GUESS],
+                        free="theta,phi").to_json()
+    assert as_written["settings"]["first_guess"] == "scene"
+    assert as_written["initial_lights"][0]["theta_deg"] == pytest.approx(18.0)
     assert doc["scene"] is None  # built in Python, not read from a file
     assert "time_s" in doc and "time_s" not in res.to_json(timings=False)
     assert doc["correlation"]["names"] == list(res.identifiability.names)

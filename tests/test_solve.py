@@ -80,3 +80,16 @@ def test_float32_fit_stops_at_the_rounding_floor(tmp_path):
     assert got["status"] == dl.FitStatus.CONVERGED.value
     assert abs(got["theta"] - 25) < 1e-3 and abs(got["phi"] - 50) < 1e-3
     assert _trailing_repeats(got["history"]) <= 2, got["history"]
+
+
+def test_a_stage_that_starts_at_its_optimum_ends_after_one_evaluation():
+    """The stationarity test runs at the start too (the solver's first step only evaluates
+    there): a fit started from a converged fit stops after that one iteration."""
+    scene = _scene(TRUE)
+    target = np.asarray(dl.render(scene))
+    target = target + np.random.default_rng(2).normal(0.0, 0.01, target.shape)
+    opts = dl.FitOptions(init="scene")
+    first = dl.fit(target, scene, opts, lights=[GUESS], free="theta,phi")
+    again = dl.fit(target, scene, opts, lights=first.lights, free="theta,phi")
+    assert first.iterations > 2 and again.iterations == 1, (first.iterations, again.iterations)
+    assert again.status is dl.FitStatus.CONVERGED
