@@ -15,8 +15,9 @@ d^2``, with the scene's light position) leaves the spot profile times a constant
   cosines, and the slope of log profile against the log of that ratio the falloff;
 * the brightness: the least-squares scale of this model against the target, put into the
   attenuation's level (or the light's colour, whichever is free; an exposure gain starts at
-  1); with the attenuation free, the shape that fits best among the guess's own, constant
-  and inverse-square starts it.
+  1). The attenuation's shape stays the guess's: starting it on a corner of its simplex
+  (constant or inverse-square, whichever scored better) put the solve at false stationary
+  points where a share's sigmoid had saturated (E3).
 
 The position and type of the light always come from the scene. The guess replaces the
 scene's only where it is better: both are scored on the same per-pixel model, and a guess
@@ -197,30 +198,20 @@ def auto_guess(light, targets: Sequence, maps: Sequence, free: Sequence[str], *,
                 vals["falloff"] = falloff
                 done.append("falloff")
         guess = _replace(light, {k: np.asarray(x, np.float64) for k, x in vals.items()})
-    best = None
+    score = None
     if brightness in ("attenuation", "diffuse"):  # an exposure gain stays at 1
-        shapes = [np.asarray(guess.attenuation, np.float64)]
-        if brightness == "attenuation":
-            shapes += [np.eye(3)[k] for k in (0, 2)]  # constant, inverse-square
-        for shape in shapes:
-            trial = _replace(guess, {"attenuation": shape})
-            m = _model(trial, seen)
-            scale = float(np.sum(m * lum) / max(np.sum(m * m), 1e-300))
-            if not (scale > 0 and math.isfinite(scale)):
-                continue
+        m = _model(guess, seen)
+        scale = float(np.sum(m * lum) / max(np.sum(m * m), 1e-300))
+        if scale > 0 and math.isfinite(scale):
             if brightness == "attenuation":
-                trial = _replace(trial, {"attenuation": shape / scale})
-            elif brightness == "diffuse":
-                trial = _replace(trial, {"diffuse": np.asarray(trial.diffuse) * scale})
+                guess = _replace(guess, {"attenuation": np.asarray(guess.attenuation) / scale})
+            else:
+                guess = _replace(guess, {"diffuse": np.asarray(guess.diffuse) * scale})
             score = float(np.sum((scale * m - lum) ** 2))
-            if best is None or score < best[0]:
-                best = (score, trial)
-        if best is not None:
-            guess = best[1]
             done.append("brightness")
     if not done:
         return light, "scene (no lit penumbra to read the cone from)"
-    mine = best[0] if best is not None else _score(guess, seen, lum)
+    mine = score if score is not None else _score(guess, seen, lum)
     if mine >= _score(light, seen, lum):
         return light, f"scene (the image's estimate of {', '.join(done)} fitted worse)"
     return guess, "auto: " + ", ".join(done) + " from the image"

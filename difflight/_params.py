@@ -250,6 +250,12 @@ class ParamLayout:
                 gain = jnp.exp(u[b.start])
         return out, gain
 
+    def shape_coordinates(self) -> list[int]:
+        """Indices of the attenuation shape coordinates (the last two of each attenuation
+        block): held in the solve's first stage (see :func:`difflight._solve.solve`)."""
+        return [k for b in self.blocks if b.name == "attenuation"
+                for k in range(b.start + b.size - 2, b.start + b.size)]
+
     # -- names ---------------------------------------------------------------------------
     def u_names(self) -> list[str]:
         """One name per unconstrained coordinate (for identifiability reports)."""

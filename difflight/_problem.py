@@ -48,6 +48,7 @@ class _Problem(eqx.Module):
     base: tuple
     u0: jax.Array
     scale: jax.Array  # solver coordinates z: u = u0 + z / scale (Jacobi preconditioning)
+    keep: jax.Array  # (p,) 1 for a coordinate the solver moves, 0 for one held (a stage)
     layout: ParamLayout = eqx.field(static=True)
     model: str = eqx.field(static=True)
     shading: str = eqx.field(static=True)
@@ -131,7 +132,7 @@ class _Problem(eqx.Module):
 
 
 # Fields of _Problem that differ between the images of a batch (stacked on a leading axis).
-_BATCHED = ("targets", "masks", "censored", "black", "sigma", "refs", "scale", "u0")
+_BATCHED = ("targets", "masks", "censored", "black", "sigma", "refs", "scale", "keep", "u0")
 
 
 def _fields(problem: _Problem) -> tuple:
@@ -160,6 +161,21 @@ def noise_rows(residual: np.ndarray, fit_values: np.ndarray) -> np.ndarray:
     r = np.asarray(residual, np.float64)
     rough = math.sqrt(float(np.mean(r**2))) if r.size else 0.0
     return np.asarray(fit_values) > 3 * rough
+
+
+def holding(problem: _Problem, held) -> _Problem:
+    """The problem with coordinates ``held`` (indices) kept where they are."""
+    keep = np.ones(problem.u0.shape[-1])
+    keep[list(held)] = 0.0
+    return dataclasses.replace(problem, keep=jnp.broadcast_to(
+        jnp.asarray(keep, problem.u0.dtype), problem.u0.shape))
+
+
+def restarted(problem: _Problem, u) -> _Problem:
+    """The problem started again at ``u``, every coordinate free and preconditioned there."""
+    fresh = dataclasses.replace(problem, u0=u, keep=jnp.ones_like(u),
+                                scale=jnp.ones_like(u))
+    return precondition(fresh, ["restart"], check=False)
 
 
 def with_censoring(problem: _Problem, u) -> _Problem:
@@ -249,7 +265,8 @@ class Setup:
         refs = reference_distances(group, [self._vertex_map_of(t) for t in group], self.base)
         u0 = self.layout.initial(self.base, refs)
         problem = _Problem(
-            u0=u0, scale=jnp.ones_like(u0), refs=jnp.asarray(refs, u0.dtype), scenes=tuple(t.scene.content() for t in group),
+            u0=u0, scale=jnp.ones_like(u0), keep=jnp.ones_like(u0),
+            refs=jnp.asarray(refs, u0.dtype), scenes=tuple(t.scene.content() for t in group),
             fragments=tuple(self._cache_of(t) for t in group),
             targets=tuple(jnp.asarray(t.image) for t in group),
             masks=tuple(jnp.asarray(t.mask[..., None] & ~t.censored, jnp.float32)
@@ -317,13 +334,13 @@ def build_problem(targets, scene, options: FitOptions, *, free, lights=None) -> 
                  model=options.model, shading=shading, saturate=bool(saturate), init=init)
 
 
-def precondition(problem: _Problem, sources) -> _Problem:
+def precondition(problem: _Problem, sources, check: bool = True) -> _Problem:
     """Jacobi preconditioning: scale each coordinate so the Jacobian's columns have equal norm
     at the first guess (Marquardt's scaling; optimistix damps with the identity). The norm
     COLUMN_NORM sets optimistix LM's initial damping (lambda = 1) to 1 / COLUMN_NORM^2 of
     the Gauss-Newton curvature, so the first steps are close to Gauss-Newton steps."""
     peaks, col = _first_look(problem, problem.u0)
-    if float(jnp.max(peaks)) <= 1e-6:
+    if check and float(jnp.max(peaks)) <= 1e-6:
         where = "" if len(sources) != 1 else f"{sources[0]}: "
         raise ValueError(f"{where}the first-guess light lights none of the fitted pixels: it "
                          "points away, is outside the view, or its cone falls between the "

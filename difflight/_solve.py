@@ -21,7 +21,7 @@ import numpy as np
 
 from ._monitor import Monitor
 from ._options import FitOptions
-from ._problem import _Problem, stack, unstack, with_censoring
+from ._problem import _Problem, holding, restarted, stack, unstack, with_censoring
 from ._solve_loop import _Compiled, _Config, compile_solve, config
 
 __all__ = ["Solution", "SolveStatus", "solve"]
@@ -132,19 +132,39 @@ def _starts(z0, scale, options: FitOptions) -> list:
         for _ in range(options.multistart - 1)]
 
 
+def _restart_all(problem: _Problem, z, batched: bool) -> _Problem:
+    """Every member started again at its point ``z[i]``, all coordinates free."""
+    members = [unstack(problem, i) for i in range(z.shape[0])] if batched else [problem]
+    fresh = [restarted(m, m.to_u(jnp.asarray(z[i], m.u0.dtype))) for i, m in enumerate(members)]
+    return stack(fresh) if batched else fresh[0]
+
+
 def solve(problem: _Problem, options: FitOptions, monitor: Monitor, *, censored: bool,
           batched: bool = False) -> Solution:
-    """Solve ``problem`` (a stacked batch when ``batched``): every start, the best kept,
-    then, when ``censored`` (some channel sits at the black level), a second stage with the
-    noise level from the first and those channels as censored observations (without them,
-    noise clipped at 0 biases the cone edges outward)."""
+    """Solve ``problem`` (a stacked batch when ``batched``) in up to three stages:
+
+    1. with the attenuation's shape held (only its level, the brightness, moves with the
+       other parameters): every start, the best kept. Far from the answer the shape
+       compensates for a wrong cone or position and its shares run into a bound of the
+       simplex, where their sigmoids saturate and the solve stopped at false stationary
+       points (E3: 1 of 140 starts reached the truth with the shape free from the start);
+    2. every parameter free, restarted (and preconditioned again) at stage 1's point: one
+       compiled program serves both (the held coordinates are data, not structure);
+    3. when ``censored`` (some channel sits at the black level), the censored stage: the
+       noise level from stage 2 and those channels as censored observations (without them,
+       noise clipped at 0 biases the cone edges outward).
+
+    The loss histories are joined; a stage that starts at its optimum ends after one
+    evaluation (:class:`~difflight._solve_loop.StopRule`)."""
     if batched and options.multistart > 1:
         raise ValueError("multistart is not available in a vectorized batch; use "
                          "FitOptions(vectorize=False)")
+    held = problem.layout.shape_coordinates()
     cfg = config(problem.u0, options)
     z0 = jnp.zeros_like(problem.u0)
+    first = holding(problem, held) if held else problem
     t0 = time.perf_counter()
-    compiled = compile_solve(problem, z0, cfg, batched)
+    compiled = compile_solve(first, z0, cfg, batched)
     t_compile = time.perf_counter() - t0
     t0 = time.perf_counter()
     best, stopped = None, False
@@ -152,7 +172,9 @@ def solve(problem: _Problem, options: FitOptions, monitor: Monitor, *, censored:
     for k, zs in enumerate(starts):
         if len(starts) > 1:
             monitor.stage(f"start {k + 1}/{len(starts)}")
-        run, stopped = _run(compiled, problem, zs, cfg, monitor, batched)
+        elif held:
+            monitor.stage("attenuation shape held")
+        run, stopped = _run(compiled, first, zs, cfg, monitor, batched)
         final = float(run[3][0, run[1][0]])
         if best is None or (math.isfinite(final) and final < best[1]) or not math.isfinite(
                 best[1]):
@@ -162,7 +184,16 @@ def solve(problem: _Problem, options: FitOptions, monitor: Monitor, *, censored:
     z, steps, done, hist = best[0]
     n = z.shape[0]
     histories = [hist[i, : steps[i] + 1] for i in range(n)]
-    members = [unstack(problem, i) for i in range(n)] if batched else [problem]
+    current = first
+    if held and not stopped and np.all(np.isfinite(z)):
+        monitor.stage("every parameter free")
+        current = _restart_all(first, z, batched)
+        (z2, steps2, done2, hist2), stopped = _run(compiled, current, z0, cfg, monitor,
+                                                   batched)
+        for i in range(n):
+            histories[i] = np.concatenate([histories[i], hist2[i, 1: steps2[i] + 1]])
+        z, steps, done = z2, steps + steps2, done2
+    members = [unstack(current, i) for i in range(n)] if batched else [current]
     stage_start: list = [None] * n
     finals = np.array([h[-1] for h in histories])
     if not stopped and censored and np.all(np.isfinite(finals)):
@@ -178,20 +209,20 @@ def solve(problem: _Problem, options: FitOptions, monitor: Monitor, *, censored:
         for i in range(n):
             h2 = hist2[i, : steps2[i] + 1]
             if stopped and not np.isfinite(h2[-1]):
-                continue  # stopped in stage 2 before a finite point: keep stage 1's
+                continue  # stopped in stage 3 before a finite point: keep stage 2's
             members[i] = censored_members[i]
             histories[i] = np.concatenate([histories[i], h2[1:]])
-            stage_start[i] = float(h2[0])  # stage 2 minimises its own objective
+            stage_start[i] = float(h2[0])  # stage 3 minimises its own objective
             z[i], steps[i], done[i] = z2[i], steps[i] + steps2[i], done2[i]
     t_solve = time.perf_counter() - t0
     us, statuses = [], []
     for i, m in enumerate(members):
         u = m.to_u(jnp.asarray(z[i], m.u0.dtype))
         history = [float(x) for x in histories[i]]
-        first = history[0] if stage_start[i] is None else stage_start[i]
+        first_loss = history[0] if stage_start[i] is None else stage_start[i]
         us.append(u)
         statuses.append(SolveStatus.INTERRUPTED if stopped else
-                        _status_of(history[-1], u, bool(done[i]), first))
+                        _status_of(history[-1], u, bool(done[i]), first_loss))
     return Solution(problems=members, u=us, steps=[int(s) for s in steps],
                     history=[[float(x) for x in h] for h in histories], status=statuses,
                     compile_s=t_compile, solve_s=t_solve)

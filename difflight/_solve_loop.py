@@ -28,8 +28,6 @@ from ._problem import COLUMN_NORM, _fields, _merge, _Problem
 # matrix costs ~8 ms at n = 196608, p = 6 on 2 CPU cores, the normal equations well under 1.
 # The Jacobi scaling of the coordinates keeps J^T J well conditioned.
 _LM_LINEAR_SOLVER = lx.Normal(lx.Cholesky())
-
-
 def _make_solver(name: str, rtol: float, atol: float):
     if name == "lm":
         return optx.LevenbergMarquardt(rtol=rtol, atol=atol, linear_solver=_LM_LINEAR_SOLVER)
@@ -188,7 +186,7 @@ def _loop(problem: _Problem, z_like, cfg: _Config):
         (z,), (dz,) = primals, tangents
 
         r, jac = problem.residuals_and_jac(problem.to_u(z))  # one pass: both
-        return r, (jac / problem.scale) @ dz
+        return r, (jac * (problem.keep / problem.scale)) @ dz  # held coordinates: no column
 
     # BFGS's line search may sit on one point for several steps: no ftol test there.
     use_ftol = cfg.solver != "bfgs"
@@ -245,15 +243,16 @@ def _loop(problem: _Problem, z_like, cfg: _Config):
 def _gauss_newton_step(f_info) -> tuple[jax.Array, jax.Array]:
     """``0.5 g^T (J^T J)^-1 g`` with ``g = J^T r``: the reduction of the loss the undamped
     Gauss-Newton step predicts at ``f_info``'s point, i.e. half the squared projection of
-    the residuals onto the Jacobian's columns (a relative ridge of 1e-6 keeps directions
-    the data does not determine from dividing by rounding). Computed from ``J^T r``, not from
+    the residuals onto the Jacobian's columns (a ridge of 1e-6 of each column's own
+    curvature keeps directions the data does not determine from dividing by rounding, in any
+    coordinate scale). Computed from ``J^T r``, not from
     a difference of losses, so it is accurate far below the loss's own float precision."""
     jac = f_info.jac.as_matrix()  # (n, p): the Jacobian the step just materialised
     g = jac.T @ f_info.residual
     a = jac.T @ jac
-    ridge = 1e-6 * jnp.max(jnp.diag(a)) + jnp.finfo(a.dtype).tiny
-    x = jax.scipy.linalg.solve(a + ridge * jnp.eye(a.shape[0], dtype=a.dtype), g,
-                               assume_a="pos")
+    diag = jnp.diag(a)
+    ridge = 1e-6 * diag + 1e-12 * jnp.max(diag) + jnp.finfo(a.dtype).tiny
+    x = jax.scipy.linalg.solve(a + jnp.diag(ridge), g, assume_a="pos")
     return 0.5 * jnp.dot(g, x), x
 
 
