@@ -20,8 +20,8 @@ import time
 
 import numpy as np
 from bench_core import Bench, Table, num, say
-from make_blender_targets import TARGETS as CYCLES, image_space_equivalent, smoothstep_profile
-from make_blender_targets import _pixel_rays
+from make_blender_targets import TARGETS as CYCLES, cast_pixels, d3d9_ramp
+from make_blender_targets import image_space_equivalent, smoothstep_profile
 from make_mitsuba_targets import TARGETS as MITSUBA
 
 import difflight as dl
@@ -82,37 +82,14 @@ def _guess_light(scene, guess: dict | None):
 def pixel_model(t: dict):
     """(residual function of (phi, theta, falloff, a0, a1, a2), target vector): the same
     per-pixel D3D9 model as difflight's pixel shading at pixel centres (numpy ray casting)."""
-    from make_mitsuba_targets import quad_frame
-
     image = np.asarray(dl.read_image(os.path.join(DATA, t["dir"], f"{t['name']}.exr")),
                        np.float64)[..., :3].mean(-1).reshape(-1)
-    eye, rays = _pixel_rays(t["res"])
-    best = np.full(rays.shape[0], np.inf)
-    hit, nrm, alb = np.zeros((rays.shape[0], 3)), np.zeros((rays.shape[0], 3)), np.zeros(
-        rays.shape[0])
-    for q in t["quads"]:
-        right, up, n = quad_frame(q)
-        den = rays @ n
-        s = ((np.asarray(q.center) - eye) @ n) / np.where(np.abs(den) > 1e-12, den, np.nan)
-        p = eye + s[:, None] * rays
-        rel = p - np.asarray(q.center)
-        ok = (np.abs(rel @ right) <= q.size[0] / 2) & (np.abs(rel @ up) <= q.size[1] / 2)
-        take = ok & (s > 0) & (s < best)
-        best[take], hit[take], nrm[take], alb[take] = s[take], p[take], n, q.reflectance
-    seen = np.isfinite(best)
-    to = hit[seen] - np.asarray(t["position"], float)
-    d = np.linalg.norm(to, axis=-1)
-    v = to / d[:, None]
-    axis = np.asarray(t["direction"], float) / np.linalg.norm(t["direction"])
-    rho = v @ axis
-    geo = alb[seen] * np.maximum(-(nrm[seen] * v).sum(-1), 0.0)
+    seen, rho, geo, d = cast_pixels(t["quads"], t["position"], t["direction"], t["res"])
     target = image[seen]
 
     def residual(x):
         phi, theta, falloff, a0, a1, a2 = x
-        c_phi, c_theta = math.cos(math.radians(phi) / 2), math.cos(math.radians(theta) / 2)
-        ramp = np.clip((rho - c_phi) / max(c_theta - c_phi, 1e-9), 0.0, 1.0) ** falloff
-        return geo * ramp / (a0 + a1 * d + a2 * d * d) - target
+        return geo * d3d9_ramp(rho, phi, theta, falloff) / (a0 + a1 * d + a2 * d * d) - target
 
     return residual, target
 
@@ -208,7 +185,7 @@ def section_realistic(b: Bench, md: list[str]) -> dict:
                    f"x{s['ratio']:.1f}"])
     except ImportError:
         say(md, "", "(scipy not installed: no scipy comparison)")
-    select = _select_vs_one(targets[0], md)
+    select = _select_vs_one(targets[0], md, quick)
     auto = [r for r in rows if r["init"] == "auto"]
     its = [r["iterations"] for r in auto]
     summary = {"median_iterations_auto": statistics.median(its), "max_iterations_auto": max(its),
@@ -224,16 +201,18 @@ def section_realistic(b: Bench, md: list[str]) -> dict:
     return {"rows": rows, "scipy": peers, "select_model": select, "summary": summary}
 
 
-def _select_vs_one(tg: dict, md: list[str]) -> dict:
-    """``dl.select_model`` (every model, one and two lights: the CLI's --model all) against
-    one default fit of the same target, both the second call in this process."""
+def _select_vs_one(tg: dict, md: list[str], quick: bool) -> dict:
+    """``dl.select_model`` (every model, one and two lights: the CLI's --model all; --quick:
+    d3d9 and paper, one light) against one default fit of the same target, both the second
+    call in this process."""
+    kw = dict(models=("d3d9", "paper"), max_lights=1) if quick else {}
     path = os.path.join(DATA, tg["dir"], tg["name"])
     scene = dl.load_scene(path + ".toml")
     lights = [_guess_light(scene, tg["guess"])]
     times = {}
     for label, call in (("one fit", lambda: dl.fit(path + ".exr", scene, lights=lights)),
                         ("select_model", lambda: dl.select_model(path + ".exr", scene,
-                                                                 free=dl.DEFAULT_FREE))):
+                                                                 free=dl.DEFAULT_FREE, **kw))):
         for k in range(2):
             t0 = time.perf_counter()
             out = call()

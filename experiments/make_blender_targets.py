@@ -121,15 +121,10 @@ def _pixel_rays(res: int):
     return eye, (d / np.linalg.norm(d, axis=-1, keepdims=True)).reshape(-1, 3)
 
 
-def image_space_equivalent(quads, position, direction, profile, nominal: dict,
-                           res: int = 128) -> dict:
-    """The D3D9 spot (phi, theta, falloff) whose image is closest, in least squares over
-    the pixels, to a renderer's spot profile ``profile(cos off-axis)`` on ``quads`` (direct
-    light, Lambertian, the same camera): the best any D3D9 light can do, which the fit
-    should find, as against the renderer's nominal cone (the two differ where the ramp
-    shapes do). Computed by ray casting in numpy, independent of difflight."""
-    from scipy.optimize import least_squares
-
+def cast_pixels(quads, position, direction, res: int):
+    """Ray-cast CAMERA's pixel centres onto ``quads`` (numpy, independent of difflight):
+    ``seen`` (res*res,) the pixels that hit a quad and, for those, the cosine ``rho`` off the
+    light's axis, ``geo = albedo * cos(incidence)`` and the distance ``d`` to the light."""
     from make_mitsuba_targets import quad_frame
 
     eye, rays = _pixel_rays(res)
@@ -146,20 +141,35 @@ def image_space_equivalent(quads, position, direction, profile, nominal: dict,
         inside = (np.abs(rel @ right) <= q.size[0] / 2) & (np.abs(rel @ up) <= q.size[1] / 2)
         take = inside & (t > 0) & (t < best_t)
         best_t[take], hit[take], nrm[take], alb[take] = t[take], p[take], n, q.reflectance
-    ok = np.isfinite(best_t)
-    to = hit[ok] - np.asarray(position, float)
+    seen = np.isfinite(best_t)
+    to = hit[seen] - np.asarray(position, float)
     d = np.linalg.norm(to, axis=-1)
     v = to / d[:, None]
     axis = np.asarray(direction, float) / np.linalg.norm(direction)
-    rho = v @ axis
-    geo = alb[ok] * np.maximum(-(nrm[ok] * v).sum(-1), 0.0) / d**2
+    geo = alb[seen] * np.maximum(-(nrm[seen] * v).sum(-1), 0.0)
+    return seen, v @ axis, geo, d
+
+
+def d3d9_ramp(rho, phi_deg: float, theta_deg: float, falloff: float):
+    c_phi, c_theta = math.cos(math.radians(phi_deg) / 2), math.cos(math.radians(theta_deg) / 2)
+    return np.clip((rho - c_phi) / max(c_theta - c_phi, 1e-9), 0.0, 1.0) ** falloff
+
+
+def image_space_equivalent(quads, position, direction, profile, nominal: dict,
+                           res: int = 128) -> dict:
+    """The D3D9 spot (phi, theta, falloff) whose image is closest, in least squares over
+    the pixels, to a renderer's spot profile ``profile(cos off-axis)`` on ``quads`` (direct
+    light, Lambertian, the same camera): the best any D3D9 light can do, which the fit
+    should find, as against the renderer's nominal cone (the two differ where the ramp
+    shapes do). Computed by ray casting in numpy, independent of difflight."""
+    from scipy.optimize import least_squares
+
+    _, rho, geo, d = cast_pixels(quads, position, direction, res)
+    geo = geo / d**2
     target = geo * profile(rho)
 
     def d3d9(x):
-        phi, theta, falloff = x
-        c_phi, c_theta = math.cos(math.radians(phi) / 2), math.cos(math.radians(theta) / 2)
-        ramp = np.clip((rho - c_phi) / max(c_theta - c_phi, 1e-9), 0.0, 1.0) ** falloff
-        return geo * ramp - target
+        return geo * d3d9_ramp(rho, *x) - target
 
     x0 = [nominal["phi_deg"], nominal["theta_deg"], nominal.get("falloff", 1.0)]
     sol = least_squares(d3d9, x0, bounds=([1.0, 0.1, 0.1], [179.0, 178.0, 20.0]),

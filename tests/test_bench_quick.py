@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import json
 
-SECTIONS = ("render", "fit", "scaling", "memory", "floor", "peers")
+SECTIONS = ("render", "fit", "scaling", "memory", "floor", "peers", "realistic")
 
 
 def test_bench_quick(tmp_path, capsys):
@@ -23,7 +23,8 @@ def test_bench_quick(tmp_path, capsys):
     assert doc["fit"]["rows"][0]["runs"][0]["status"]
     assert doc["scaling"]["slopes"] and doc["memory"]["render"] and doc["floor"]["machine"]
     assert "dense" in doc["peers"] and "mitsuba" in doc["peers"]
+    assert doc["realistic"]["rows"][0]["status"] and doc["realistic"]["summary"]
     text = (tmp_path / "bench.md").read_text()
     for title in ("## Render", "## Fit", "## Scaling", "## Memory", "## Floor", "## Peers",
-                  "## Targets"):
+                  "## Realistic targets", "## Targets"):
         assert title in text, title
