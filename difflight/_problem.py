@@ -255,14 +255,11 @@ class Setup:
             self._caches[key] = _render_cache(t, self.shading)
         return self._caches[key]
 
-    def _vertex_map_of(self, t: Target) -> VertexMap:
-        cache = self._cache_of(t)
-        return cache if isinstance(cache, VertexMap) else _render_cache(t, "vertex")
-
     def problem(self, group: Sequence[Target]) -> _Problem:
         """The preconditioned problem of fitting ``group`` jointly (see
         :func:`precondition`)."""
-        refs = reference_distances(group, [self._vertex_map_of(t) for t in group], self.base)
+        refs = reference_distances(group, [_render_cache(t, "vertex") for t in group],
+                                   self.base)
         u0 = self.layout.initial(self.base, refs)
         problem = _Problem(
             u0=u0, scale=jnp.ones_like(u0), keep=jnp.ones_like(u0),
