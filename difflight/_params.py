@@ -12,14 +12,17 @@ domain:
 * ``falloff = exp(u)`` (> 0);
 * attenuation through what the image sees of it: the denominator ``D(d) = a0 + a1 d + a2 d^2``
   over the narrow range of distances the lit pixels span. With ``x = d / d_ref`` (``d_ref``
-  the target-weighted mean distance of the fitted pixels, :func:`reference_distances`),
+  the target-weighted mean distance of the fitted pixels,
+  :func:`difflight._problem.reference_distances`),
   ``D = D(d_ref) (w0 + w1 x + w2 x^2)`` with ``w`` on the simplex, and the coordinates are
   ``s = log D(d_ref)`` (the brightness), the log slope ``p = w1 + 2 w2 = 2 sigmoid(u_p)`` and
   the curvature ``c = 2 w2 = lo + (p - lo) sigmoid(u_c)`` (``lo = max(0, 2 p - 2)``), so
   ``a >= 0`` everywhere. Level, slope and curvature change the image in nearly orthogonal
   ways (the raw coefficients are nearly collinear over a narrow range: a fit in them crawled
-  ~50 steps along the valley). When the light's ``diffuse`` (or the exposure gain) is free
-  too, intensity and attenuation share one scale: the gauge is fixed by keeping ``D(d_ref)``
+  ~50 steps along the valley). Near a bound of the simplex a sigmoid saturates and its
+  column vanishes, so the solve holds the shape in its first stage
+  (:meth:`ParamLayout.shape_coordinates`, :func:`difflight._solve.solve`). When the
+  light's ``diffuse`` (or the exposure gain) is free too, intensity and attenuation share one scale: the gauge is fixed by keeping ``D(d_ref)``
   at its first guess and fitting the shape ``(u_p, u_c)`` only;
 * ``diffuse = exp(u)`` per channel; with the exposure gain free its gauge is fixed the same way
   (the geometric mean of the channels is kept);
