@@ -22,8 +22,9 @@ domain:
   ~50 steps along the valley). Near a bound of the simplex a sigmoid saturates and its
   column vanishes, so the solve holds the shape in its first stage
   (:meth:`ParamLayout.shape_coordinates`, :func:`difflight._solve.solve`). When the
-  light's ``diffuse`` (or the exposure gain) is free too, intensity and attenuation share one scale: the gauge is fixed by keeping ``D(d_ref)``
-  at its first guess and fitting the shape ``(u_p, u_c)`` only;
+  light's ``diffuse`` (or the exposure gain) is free too, intensity and attenuation share
+  one scale: the gauge is fixed by keeping ``D(d_ref)`` at its first guess and fitting the
+  shape ``(u_p, u_c)`` only;
 * ``diffuse = exp(u)`` per channel; with the exposure gain free its gauge is fixed the same way
   (the geometric mean of the channels is kept);
 * ``position`` is free as is; ``direction = normalize(d0 + u1 e1 + u2 e2)`` with ``e1, e2`` an

@@ -20,8 +20,8 @@ import time
 
 import numpy as np
 from bench_core import Bench, Table, num, say
-from make_blender_targets import TARGETS as CYCLES, cast_pixels, d3d9_ramp
-from make_blender_targets import image_space_equivalent, smoothstep_profile
+from make_blender_targets import TARGETS as CYCLES
+from make_blender_targets import cast_pixels, d3d9_ramp, image_space_equivalent, smoothstep_profile
 from make_mitsuba_targets import TARGETS as MITSUBA
 
 import difflight as dl

@@ -43,8 +43,15 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
-from make_mitsuba_targets import CAMERA, FLOOR, OBLIQUE_WALL, WALL, _difflight_render, _peak
-from make_mitsuba_targets import scene_toml
+from make_mitsuba_targets import (
+    CAMERA,
+    FLOOR,
+    OBLIQUE_WALL,
+    WALL,
+    _difflight_render,
+    _peak,
+    scene_toml,
+)
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 DEFAULT_OUT = os.path.normpath(os.path.join(HERE, "..", "data", "blender"))

@@ -60,11 +60,12 @@ def test_attenuation_round_trips_through_level_and_shares():
 
 def test_reference_distance_is_where_the_target_is_lit():
     """The brightness-weighted mean distance from the light to the fitted pixels."""
+    from fit_scenes import _scene
+
     import difflight as dl
     from difflight._problem import reference_distances
     from difflight._shading import vertex_map
     from difflight._targets import prepare_targets
-    from fit_scenes import _scene
 
     scene = _scene(TRUE, res=32, subdiv=8)
     (t,) = prepare_targets([np.asarray(dl.render(scene))], scene, "auto", None)
