@@ -14,6 +14,10 @@ at its solution: uncertainties, identifiability, image metrics and BIC, assemble
 * Metrics: RMSE and PSNR in linear radiance over the fitted pixels, SSIM (scikit-image) on the
   whole sRGB-encoded images, mean CIEDE2000 (scikit-image) over the fitted pixels.
 * BIC: ``n ln(RSS / n) + k ln(n)`` with ``k`` the number of identifiable parameters.
+* Goodness (:func:`goodness`): the residuals against the noise of each target estimated
+  from the target alone (:mod:`difflight._noise`): reduced chi-square, their lag-1 spatial
+  autocorrelation, and the largest coherent blob of them. Reported only: they change no
+  status.
 """
 
 from __future__ import annotations
@@ -26,15 +30,17 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._lights import SpotLight
+from ._noise import estimate_noise
 from ._problem import Setup, _Problem, noise_rows
-from ._result import FitResult, FitStatus, Identifiability, ImageMetrics
+from ._result import FitResult, FitStatus, Goodness, Identifiability, ImageMetrics
 from ._solve import Solution
 
-__all__ = ["bic", "diagnose", "identifiability", "image_metrics"]
+__all__ = ["bic", "diagnose", "goodness", "identifiability", "image_metrics"]
 
 _RANK_RTOL = 1e-4
 _MIN_R2 = 0.5  # a converged fit explaining less of the target's variance is "poor_fit"
 
+_BLOB_SDS = 2.0  # a blob: the 3x3-summed standardised residual beyond this many sd
 _INVOLVED = 0.01  # relative image effect above which a null direction involves a parameter
 _GRAM_RTOL = 1e-6  # below this singular-value ratio the Gram matrix is too coarse: SVD of J
 
@@ -185,6 +191,71 @@ def image_metrics(fit: np.ndarray, target: np.ndarray, mask: np.ndarray) -> Imag
                         delta_e2000=float(np.mean(de)) if np.size(de) else math.nan)
 
 
+def _sum3(x: np.ndarray) -> np.ndarray:
+    """3x3 sums of (H, W) ``x``, zero outside."""
+    p = np.pad(x, 1)
+    rows = p[:-2] + p[1:-1] + p[2:]
+    return rows[:, :-2] + rows[:, 1:-1] + rows[:, 2:]
+
+
+def goodness(fits, targets, rank: int, noise=None) -> Goodness:
+    """The fit's residuals ``fit - target`` against each target's noise ``sd`` (estimated
+    from the target alone, :func:`~difflight._noise.estimate_noise`, unless ``noise`` gives
+    one :class:`~difflight._noise.NoiseEstimate` per target): reduced chi-square (``rank``
+    parameters), the lag-1 autocorrelation of the standardised residuals and their largest
+    blob, pooled over the targets (see :class:`~difflight.Goodness`).
+
+    The channels used are those of the mask that the target (3x3 mean) or the fit puts more
+    than 3 sd above the black level. Where both are darker, the noise is clipped at black,
+    the channels left are the ones the noise lifted, and their residuals are one-sided: a
+    correct fit of an 8-bit spot showed a coherent blob over most of its dark surround.
+    A censored channel (at most black) among those used has the residual
+    ``max(fit - black, 0)``: the least by which the fit is too bright there.
+    """
+    from scipy import ndimage
+
+    chi2, n, pair_sum, pairs, blob, pixels = 0.0, 0, 0.0, 0, 0, 0
+    per, sds, methods, floors = [], [], [], []
+    for i, (fit, t) in enumerate(zip(fits, targets)):
+        est = estimate_noise(t.image, t.mask, t.censored) if noise is None else noise[i]
+        fit = np.asarray(fit, np.float32)
+        cens = np.asarray(t.censored, bool)
+        lift = np.float32(t.black) + np.float32(3.0) * est.sd
+        f = t.mask[..., None] & ((est.level >= lift) | (fit >= lift))  # (H, W, 3)
+        r = np.where(cens, np.maximum(fit - np.float32(t.black), 0.0), fit - t.image)
+        z = np.where(f, r / est.sd, np.float32(0))
+        z2 = float(np.sum(np.square(z, dtype=np.float64)))
+        k = int(f.sum())
+        per.append(z2 / max(k - rank, 1))
+        chi2, n = chi2 + z2, n + k
+        # lag 1: z is 0 off the channels used, so only pairs of them add to the sum
+        pair_sum += float(np.sum(z[:, :-1] * z[:, 1:], dtype=np.float64)
+                          + np.sum(z[:-1] * z[1:], dtype=np.float64))
+        pairs += int(np.sum(f[:, :-1] & f[:, 1:]) + np.sum(f[:-1] & f[1:]))
+        # blobs: the residual summed over channels and 3x3, in sd of that sum under noise
+        # (sums over the channel axis as slices: numpy's reductions over a short last axis
+        # are slow)
+        zs = z[..., 0] + z[..., 1] + z[..., 2]
+        fs = f[..., 0].astype(np.float32) + f[..., 1] + f[..., 2]
+        px = fs > 0
+        score = np.where(px, _sum3(zs) / np.sqrt(np.maximum(_sum3(fs), 1.0)), 0.0)
+        for side in (score > _BLOB_SDS, score < -_BLOB_SDS):
+            labels, found = ndimage.label(side)
+            if found:
+                blob = max(blob, int(np.bincount(labels.reshape(-1))[1:].max()))
+        pixels += int(px.sum())
+        used = est.sd[f]
+        sds.append(float(np.median(used[:: max(1, used.size // 20000)])) if k else math.nan)
+        methods.append(est.method)
+        floors.append(float(est.floor[f].mean()) if k else math.nan)
+    dof = max(n - rank, 1)
+    autocorr = (pair_sum / pairs) / (chi2 / n) if pairs and chi2 > 0 else math.nan
+    return Goodness(chi2_red=chi2 / dof, dof=dof, autocorr=float(autocorr),
+                    blob_fraction=blob / max(pixels, 1), noise_sd=tuple(sds),
+                    noise_method=tuple(methods), floor_fraction=tuple(floors),
+                    chi2_red_per_target=tuple(per) if len(per) > 1 else ())
+
+
 def bic(rss: float, n: int, k: int) -> float:
     """Bayesian information criterion for Gaussian residuals."""
     return float(n * math.log(max(rss, 1e-300) / n) + k * math.log(n))
@@ -297,7 +368,7 @@ def _diagnose(setup: Setup, solution: Solution, i: int, targets, solver: str,
         status = FitStatus.NONFINITE
     if status is FitStatus.CONVERGED and record.rank == 0:
         status = FitStatus.UNDETERMINED
-    metrics = None
+    metrics = fit_quality = None
     if finite:
         tgt = np.concatenate([t.image[t.mask].reshape(-1) for t in targets])
         fit_px = np.concatenate([img[t.mask].reshape(-1) for img, t in zip(images, targets)])
@@ -309,6 +380,7 @@ def _diagnose(setup: Setup, solution: Solution, i: int, targets, solver: str,
         mean = {k: float(np.mean([getattr(p, k) for p in per]))
                 for k in ("rmse", "psnr", "ssim", "delta_e2000")}
         metrics = ImageMetrics(**mean, r2=r2, per_target=tuple(per) if len(per) > 1 else ())
+        fit_quality = goodness(images, targets, record.rank)
     message = status.message
     if record.at_bound:
         message += "; at a bound: " + "; ".join(record.at_bound)
@@ -318,5 +390,6 @@ def _diagnose(setup: Setup, solution: Solution, i: int, targets, solver: str,
         model=setup.model, status=status, message=message, iterations=solution.steps[i],
         loss_history=solution.history[i], time_s={}, lights=lights, gain=float(gain),
         std=std_lists, identifiability=record, metrics=metrics, n_residuals=n,
-        rss=float(rss), solver=solver, free=tuple(setup.free), settings=settings,
+        rss=float(rss), solver=solver, free=tuple(setup.free), goodness=fit_quality,
+        settings=settings,
         initial_lights=list(setup.base), images=images, targets=list(targets))

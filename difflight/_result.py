@@ -1,6 +1,7 @@
-"""What a fit returns: :class:`FitResult` with typed :class:`Identifiability` and
-:class:`ImageMetrics` records, its JSON form (:meth:`FitResult.to_json`), one flat table
-row (:meth:`FitResult.row`) and a readable summary in the user's units (degrees)."""
+"""What a fit returns: :class:`FitResult` with typed :class:`Identifiability`,
+:class:`ImageMetrics` and :class:`Goodness` records, its JSON form
+(:meth:`FitResult.to_json`), one flat table row (:meth:`FitResult.row`) and a readable
+summary in the user's units (degrees)."""
 
 from __future__ import annotations
 
@@ -13,7 +14,8 @@ import numpy as np
 
 from ._lights import SpotLight
 
-__all__ = ["FitResult", "FitStatus", "Identifiability", "ImageMetrics", "light_json"]
+__all__ = ["FitResult", "FitStatus", "Goodness", "Identifiability", "ImageMetrics",
+           "light_json"]
 
 
 class FitStatus(enum.Enum):
@@ -110,6 +112,51 @@ class ImageMetrics:
         return d
 
 
+@dataclasses.dataclass(frozen=True)
+class Goodness:
+    """How well the fit matches the target *to its noise*, the noise estimated from the
+    target alone (:mod:`difflight._noise`), over the fitted (not censored) channels; the
+    targets of a joint fit pooled.
+
+    ``chi2_red`` ``sum(r^2 / sd^2) / dof``, ``dof = n - rank`` (about 1 when the residuals
+    are the noise; a noise-free target makes it huge whatever the fit); ``autocorr`` the
+    lag-1 spatial autocorrelation of the standardised residual ``r / sd`` (horizontal and
+    vertical neighbours both fitted, per channel, not mean-subtracted: about 0 for noise,
+    towards 1 for a smooth misfit); ``blob_fraction`` the largest connected region (4
+    neighbours) where the standardised residual, summed over the channels and a 3x3 window,
+    is beyond 2 of its noise standard deviations with one sign, as a fraction of the fitted
+    pixels; per target ``noise_sd`` (median over the fitted channels, linear radiance),
+    ``noise_method`` and ``floor_fraction`` (the share of fitted channels whose noise is the
+    quantisation or float-rounding floor); ``chi2_red_per_target`` for joint fits.
+    """
+
+    chi2_red: float
+    dof: int
+    autocorr: float
+    blob_fraction: float
+    noise_sd: tuple[float, ...]
+    noise_method: tuple[str, ...]
+    floor_fraction: tuple[float, ...]
+    chi2_red_per_target: tuple[float, ...] = ()
+
+    def to_json(self) -> dict:
+        d = {"chi2_red": self.chi2_red, "dof": self.dof, "autocorr": self.autocorr,
+             "blob_fraction": self.blob_fraction, "noise_sd": list(self.noise_sd),
+             "noise_method": list(self.noise_method),
+             "floor_fraction": list(self.floor_fraction)}
+        if self.chi2_red_per_target:
+            d["chi2_red_per_target"] = list(self.chi2_red_per_target)
+        return d
+
+    def line(self) -> str:
+        """One line for :meth:`FitResult.summary`."""
+        sd = ", ".join(f"{s:.3g}" for s in self.noise_sd)
+        return (f"  goodness: chi2/dof {self.chi2_red:.3g} against noise sd {sd} "
+                f"({'; '.join(dict.fromkeys(self.noise_method))}), residual autocorrelation "
+                f"{self.autocorr:.2f}, largest residual blob {100 * self.blob_fraction:.1f}% "
+                "of the fitted pixels")
+
+
 def light_json(light) -> dict:
     """A light as JSON values in the user's units (angles in degrees)."""
     d: dict = {"type": {"SpotLight": "spot", "PointLight": "point",
@@ -140,8 +187,9 @@ class FitResult:
     same in the user's units; ``std`` one dict per light of standard deviations keyed like
     the JSON result (degrees for angles, ``None`` where the data cannot determine the
     parameter); ``identifiability`` and ``metrics`` typed records; ``images`` the fitted
-    renders (one per target); ``options``, ``initial_lights`` and ``scene`` what produced it.
-    ``print(result)`` shows :meth:`summary`.
+    renders (one per target); ``goodness`` the residuals against the target's own noise
+    (``None`` for a non-finite fit); ``options``, ``initial_lights`` and ``scene`` what
+    produced it. ``print(result)`` shows :meth:`summary`.
     """
 
     model: str
@@ -159,6 +207,7 @@ class FitResult:
     rss: float
     solver: str
     free: tuple[tuple[str, ...], ...]
+    goodness: Goodness | None = None
     settings: dict = dataclasses.field(default_factory=dict, repr=False)
     initial_lights: list = dataclasses.field(default_factory=list, repr=False)
     images: list[np.ndarray] = dataclasses.field(default_factory=list, repr=False)
@@ -200,6 +249,7 @@ class FitResult:
             "identifiability": self.identifiability.to_json(),
             "correlation": self.identifiability.correlation_json(),
             "metrics": {} if self.metrics is None else self.metrics.to_json(),
+            "goodness": {} if self.goodness is None else self.goodness.to_json(),
             "loss_history": self.loss_history,
             "free": [list(f) for f in self.free],
             "scene": self.scene,
@@ -232,6 +282,10 @@ class FitResult:
                    condition_number=self.identifiability.condition_number,
                    rmse=None if m is None else m.rmse, psnr=None if m is None else m.psnr,
                    r2=None if m is None else m.r2, rss=self.rss, n=self.n_residuals)
+        g = self.goodness
+        row.update(chi2_red=None if g is None else g.chi2_red,
+                   autocorr=None if g is None else g.autocorr,
+                   blob_fraction=None if g is None else g.blob_fraction)
         return row
 
     def summary(self) -> str:
@@ -256,6 +310,8 @@ class FitResult:
         if m is not None:
             lines.append(f"  RMSE {_fmt(m.rmse)}, PSNR {m.psnr:.1f} dB, SSIM {m.ssim:.4f}, "
                          f"mean dE2000 {m.delta_e2000:.3f}")
+        if self.goodness is not None:
+            lines.append(self.goodness.line())
         for u in self.identifiability.unidentified:
             lines.append(f"  undetermined: {u}")
         if self.status is not FitStatus.CONVERGED:
