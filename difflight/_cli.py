@@ -13,7 +13,14 @@ import os
 import sys
 import time
 
-from ._io import ImageError, check_output_path, json_bytes, write_bytes_atomically, write_image
+from ._io import (
+    COLOURSPACES,
+    ImageError,
+    check_output_path,
+    json_bytes,
+    write_bytes_atomically,
+    write_image,
+)
 from ._lighting import MODELS
 from ._options import DEFAULT_FREE, SOLVERS, FitOptions
 from ._shading import SHADINGS
@@ -124,7 +131,7 @@ def fit_options(args) -> FitOptions:
     return FitOptions(model="d3d9" if args.model == "all" else args.model,
                       solver=args.solver, shading=args.shading, mask=args.mask,
                       init=args.init, max_steps=args.max_steps, exposure=args.exposure,
-                      multistart=args.multistart)
+                      multistart=args.multistart, colourspace=args.colourspace)
 
 
 def _fit_document(targets, scene, args, free, monitor) -> tuple[dict, object]:
@@ -220,8 +227,8 @@ def _add_fit_arguments(f: argparse.ArgumentParser) -> None:
 
     d = FitOptions()
     f.add_argument("targets", nargs="*", metavar="TARGET",
-                   help="target image(s): EXR (linear) or PNG/JPEG (sRGB); several are fitted "
-                   "jointly")
+                   help="target image(s): EXR (linear) or PNG/JPEG, read as a viewer shows "
+                   "them (EXIF orientation, ICC profile); several are fitted jointly")
     f.add_argument("--scene", help="scene file (.toml) with the camera, geometry and a first "
                    "guess of the light (docs/scene-format.md)")
     f.add_argument("--model", choices=MODELS + ("all",), default=d.model,
@@ -238,6 +245,11 @@ def _add_fit_arguments(f: argparse.ArgumentParser) -> None:
     f.add_argument("--mask", default=d.mask,
                    help="auto (covered, unclipped pixels), none (every pixel) or MASK.png "
                    "(non-zero = fit)")
+    f.add_argument("--colourspace", "--colorspace", choices=COLOURSPACES,
+                   default=d.colourspace, metavar="NAME",
+                   help="what the targets' codes are, overriding their tags: "
+                   f"{', '.join(COLOURSPACES)} (default: each file's own ICC profile, PNG "
+                   "chunks or EXR chromaticities; untagged PNG/JPEG are sRGB, EXR Rec.709)")
     f.add_argument("--init", choices=("auto", "scene"), default=d.init,
                    help="first guess: 'auto' reads the cone and brightness from the target "
                         "(kept where it fits better than the scene's light), 'scene' uses "

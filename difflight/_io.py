@@ -1,13 +1,22 @@
 """Image files in and out: EXR, PNG and JPEG as linear RGB ``float32`` arrays of shape (H, W, 3).
 
-EXR holds linear radiance and is read as is. PNG and JPEG hold sRGB-encoded codes (8- or 16-bit)
-that are normalised and decoded to linear with the sRGB curve. The file's content picks the
-decoder, so a JPEG saved as ``.png`` still reads. Anything wrong with a file raises `ImageError`
-with one line naming the file. Writing encodes by extension and is atomic: the image goes to a
-temporary file in the target's folder, which then replaces the target, so a failed write leaves
-neither a half-written file nor a changed target.
+Images are read as a viewer shows them, in difflight's working space: linear RGB with the
+sRGB / Rec.709 primaries and the D65 white. EXR holds linear radiance, converted only when its
+``chromaticities`` attribute names other primaries. PNG and JPEG hold encoded codes (8- or
+16-bit) that are normalised, decoded to linear with the file's transfer curve (a lookup
+table) and converted with one 3x3 matrix from the file's colour space: an embedded ICC profile
+(sRGB, Display P3, Adobe RGB (1998), ProPhoto RGB, ITU-R BT.2020), PNG ``sRGB``/``gAMA``/
+``cHRM``/``cICP`` chunks, or sRGB when the file says nothing; ``colourspace=`` overrides the
+file (see `difflight._colour`). Colours outside sRGB's gamut come out above 1 or below 0 and
+are kept. The EXIF Orientation tag (JPEG, PNG ``eXIf``) is applied: the array is upright.
+The file's content picks the decoder, so a JPEG saved as ``.png`` still reads. Anything
+wrong with a file raises `ImageError` with one line naming the file. Writing encodes by
+extension (sRGB for PNG/JPEG, untagged) and is atomic: the image goes to a temporary file in
+the target's folder, which then replaces the target, so a failed write leaves neither a
+half-written file nor a changed target.
 
-The heavy libraries (OpenEXR, scikit-image, Pillow) are imported when first needed.
+The heavy libraries (OpenEXR, scikit-image, Pillow, colour-science) are imported when first
+needed.
 """
 
 from __future__ import annotations
@@ -19,15 +28,21 @@ import math
 import os
 import struct
 import tempfile
+import warnings
 import zlib
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-__all__ = ["ImageError", "ImageInfo", "read_image", "read_image_with_info", "write_image",
-           "srgb_to_linear", "linear_to_srgb"]  # fmt: skip
+from . import _colour
+from ._colour import Colour, ColourError, linear_to_srgb, srgb_to_linear
+from ._colour import _float as _float
 
+__all__ = ["ImageError", "ImageInfo", "read_image", "read_image_with_info", "write_image",
+           "srgb_to_linear", "linear_to_srgb", "COLOURSPACES"]  # fmt: skip
+
+COLOURSPACES = _colour.COLOURSPACES  # the names colourspace= takes
 _FORMATS = {".exr": "exr", ".png": "png", ".jpg": "jpeg", ".jpeg": "jpeg"}
 _MAGIC = {"exr": b"v/1\x01", "png": b"\x89PNG\r\n\x1a\n", "jpeg": b"\xff\xd8\xff"}
 _BIT_DEPTHS = {"exr": (32, 16), "png": (8, 16), "jpeg": (8,)}  # first is the default
@@ -43,49 +58,32 @@ class ImageInfo:
     """What `read_image_with_info` learned about a file.
 
     ``bit_depth`` is 8 or 16 for PNG/JPEG (1, 2 or 4 for low-bit grey PNG), 16 (half) or 32
-    (float) for EXR. ``clip_level`` is
-    the linear value at which pixels were clipped when the file was made (1.0 for PNG/JPEG,
-    whose brightest code means "this bright or brighter"), or None for EXR.
+    (float) for EXR. ``encoding`` is the transfer curve the codes were decoded with (see
+    `difflight._colour.decode`). ``clip_level`` is the linear value at which pixels were
+    clipped when the file was made (1.0 for PNG/JPEG, whose brightest code means "this bright
+    or brighter"), or None for EXR; it is in the file's own RGB, before ``matrix``.
+    ``orientation`` is the EXIF Orientation tag applied (1: none; 6: stored turned a quarter
+    counter-clockwise, as phones write). ``colourspace`` names the file's primaries and white
+    (colour-science's name: ``"sRGB"`` is also Rec.709; ``"grey"``; ``"custom (...)"``),
+    ``colour_source`` what said so (``"default"``, ``"ICC profile 'Display P3'"``, ``"PNG
+    cHRM chunk"``, ``"colourspace 'adobe-rgb'"``, ...), and ``matrix`` the 3x3 matrix (rows)
+    from the file's linear RGB to the working space, None for the identity.
     """
 
     path: str
     format: str  # "exr" | "png" | "jpeg"
     bit_depth: int
-    encoding: str  # "linear" | "srgb" | "gamma G" (a PNG gAMA other than sRGB's or 1)
+    encoding: str  # "linear" | "srgb" | "gamma G" | "adobe-rgb" | "prophoto" | "rec2020"
     clip_level: float | None
+    orientation: int = 1
+    colourspace: str = "sRGB"
+    colour_source: str = "default"
+    matrix: tuple | None = None
 
     def to_linear(self, codes: Any) -> np.ndarray:
-        """Code values in [0, 1] to linear radiance with this file's transfer curve."""
-        return _decode(self.encoding, codes)
-
-
-def _decode(encoding: str, codes: Any) -> np.ndarray:
-    if encoding == "srgb":
-        return srgb_to_linear(codes)
-    if encoding == "linear":
-        return _float(codes)
-    return _float(codes) ** np.float32(1.0 / float(encoding.split()[1]))
-
-
-def _float(x: Any) -> np.ndarray:
-    a = np.asarray(x)
-    return a.astype(np.result_type(a.dtype, np.float32), copy=False)
-
-
-def srgb_to_linear(x: Any) -> np.ndarray:
-    """Decode sRGB values (0..1) to linear with the piecewise sRGB curve (IEC 61966-2-1);
-    keeps float dtype. (The two-line standard formula, checked against colour-science's
-    ``cctf_decoding`` in the tests; importing colour-science costs about a second.)"""
-    a = _float(x)
-    out = np.where(a <= 0.04045, a / 12.92, ((np.maximum(a, 0.04045) + 0.055) / 1.055) ** 2.4)
-    return np.asarray(out, dtype=a.dtype)
-
-
-def linear_to_srgb(x: Any) -> np.ndarray:
-    """Encode linear values to sRGB with the piecewise sRGB curve (no clipping)."""
-    a = _float(x)
-    out = np.where(a <= 0.0031308, a * 12.92, 1.055 * np.maximum(a, 0.0031308) ** (1 / 2.4) - 0.055)
-    return np.asarray(out, dtype=a.dtype)
+        """Code values in [0, 1] to linear radiance with this file's transfer curve (in the
+        file's own RGB: ``matrix`` is not applied)."""
+        return _colour.decode(self.encoding, codes)
 
 
 def _format_of(name: str) -> str:
@@ -104,17 +102,32 @@ def _pixels(n: int) -> str:
     return f"{n} pixel{'s are' if n != 1 else ' is'}"
 
 
-def read_image(path: ImagePath, *, allow_nonfinite: bool = False) -> np.ndarray:
-    """Read an EXR/PNG/JPEG file as linear RGB radiance, ``float32`` of shape (H, W, 3)."""
-    return read_image_with_info(path, allow_nonfinite=allow_nonfinite)[0]
+def read_image(path: ImagePath, *, allow_nonfinite: bool = False,
+               colourspace: str | None = None) -> np.ndarray:
+    """Read an EXR/PNG/JPEG file as linear RGB radiance, ``float32`` of shape (H, W, 3),
+    upright and in the working space (see the module's docstring).
+
+    ``colourspace``: None reads what the file says (untagged PNG/JPEG: sRGB; EXR: linear
+    Rec.709). A name of `COLOURSPACES` (``srgb``, ``display-p3``, ``adobe-rgb``,
+    ``prophoto``, ``rec2020``, or ``linear-`` one of them for linear codes) says what the
+    codes are and overrides the file's own tags (ICC profile, PNG chunks, EXR chromaticities):
+    use it for untagged files that are not sRGB, or files whose tags are wrong. For EXR only
+    the primaries count (EXR values are linear).
+    """
+    return read_image_with_info(path, allow_nonfinite=allow_nonfinite,
+                                colourspace=colourspace)[0]
 
 
 def read_image_with_info(
-    path: ImagePath, *, allow_nonfinite: bool = False
+    path: ImagePath, *, allow_nonfinite: bool = False, colourspace: str | None = None
 ) -> tuple[np.ndarray, ImageInfo]:
-    """Like `read_image`, also returning an `ImageInfo` (format, bit depth, clip level)."""
+    """Like `read_image`, also returning an `ImageInfo` (format, bit depth, clip level,
+    orientation, colour space)."""
     name = os.fspath(path)
     _format_of(name)
+    if colourspace is not None and colourspace not in COLOURSPACES:
+        raise ValueError(f"unknown colourspace {colourspace!r}; expected one of "
+                         f"{', '.join(COLOURSPACES)}")
     if os.path.isdir(name):
         raise ImageError(f"{name}: is a folder, not an image file")
     try:
@@ -129,67 +142,30 @@ def read_image_with_info(
     fmt = next((f for f, magic in _MAGIC.items() if head.startswith(magic)), None)
     if fmt is None:
         raise ImageError(f"{name}: cannot read image (not a PNG/JPEG/EXR or truncated)")
-    encoding = "linear"
+    orientation = 1
     try:
         if fmt == "exr":
-            rgb, depth = _read_exr(name)
+            rgb, depth, colour = _read_exr(name, colourspace)
         else:
-            encoding = _transfer_curve(name)
-            rgb, depth = _read_srgb(name, fmt, head, encoding)
+            colour, orientation = _colour.file_colour(name, fmt, colourspace)
+            rgb, depth = _read_srgb(name, fmt, head, colour.encoding)
+            rgb = _colour.orient(rgb, orientation)
+        rgb = _colour.apply_matrix(rgb, colour.matrix)
     except ImageError:
         raise
+    except ColourError as e:
+        raise ImageError(f"{name}: {e}") from None
     except Exception as e:  # the decoders raise anything from OSError to IndexError
         reason = (str(e).strip().splitlines() or [type(e).__name__])[0]
         raise ImageError(f"{name}: cannot read image (bad {fmt.upper()}: {reason})") from None
     if not allow_nonfinite and (bad := _count_nonfinite(rgb)):
         raise ImageError(f"{name}: {_pixels(bad)} NaN or infinite")
     clip = None if fmt == "exr" else 1.0
-    return rgb, ImageInfo(name, fmt, depth, encoding, clip)
+    return rgb, ImageInfo(name, fmt, depth, colour.encoding, clip, orientation, colour.space,
+                          colour.source, colour.matrix)
 
 
-# PNG gAMA values (file gamma) read as the sRGB curve: 1/2.2 as most writers store it.
-_SRGB_GAMMA = 1.0 / 2.2
-
-
-def _transfer_curve(name: str) -> str:
-    """What the file says its codes mean: "srgb" (an sRGB chunk, an sRGB ICC profile, a
-    gAMA of 1/2.2, or nothing: the web's default), "linear" (gAMA 1.0), "gamma G" (another
-    gAMA, codes = linear^G). An ICC profile of another colour space is refused, naming it."""
-    from PIL import Image
-
-    with Image.open(name) as im:
-        info = dict(im.info)
-    icc = info.get("icc_profile")
-    if icc:
-        desc = _icc_description(icc)
-        if "srgb" not in desc.lower().replace(" ", ""):
-            raise ImageError(f"{name}: embedded ICC profile {desc!r} is not sRGB; difflight "
-                             "reads sRGB, linear and gAMA-tagged images only: convert the "
-                             "file to sRGB first")
-        return "srgb"
-    if "srgb" in info or "gamma" not in info:
-        return "srgb"
-    g = float(info["gamma"])
-    if not (math.isfinite(g) and g > 0):
-        raise ImageError(f"{name}: invalid PNG gAMA value {g}")
-    if abs(g - 1.0) < 1e-3:
-        return "linear"
-    if abs(g - _SRGB_GAMMA) < 5e-3:
-        return "srgb"
-    return f"gamma {g:.5g}"
-
-
-def _icc_description(icc: bytes) -> str:
-    from PIL import ImageCms
-
-    try:
-        profile = ImageCms.ImageCmsProfile(io.BytesIO(icc))
-        return (ImageCms.getProfileDescription(profile) or "unnamed").strip()
-    except Exception:  # a damaged profile: say so rather than guess
-        return "unreadable profile"
-
-
-def _read_exr(name: str) -> tuple[np.ndarray, int]:
+def _read_exr(name: str, colourspace: str | None) -> tuple[np.ndarray, int, Colour]:
     import OpenEXR
 
     with OpenEXR.File(name, separate_channels=True) as f:
@@ -198,6 +174,8 @@ def _read_exr(name: str) -> tuple[np.ndarray, int]:
         chans = {k: np.asarray(c.pixels) for k, c in f.parts[0].channels.items()}
         header = f.parts[0].header
         data_win, display_win = header.get("dataWindow"), header.get("displayWindow")
+        chroma = header.get("chromaticities")
+    colour = _colour.exr_colour(chroma, colourspace)
     if all(k in chans for k in "RGB"):  # separate_channels: never an interleaved "RGB(A)"
         planes = [chans[k] for k in "RGB"]
     elif "Y" in chans and not {"RY", "BY"} & chans.keys():
@@ -211,7 +189,7 @@ def _read_exr(name: str) -> tuple[np.ndarray, int]:
     rgb = np.stack(planes, axis=-1).astype(np.float32)
     if data_win is not None and display_win is not None:
         rgb = _display_window(name, rgb, data_win, display_win)
-    return rgb, depth
+    return rgb, depth, colour
 
 
 def _display_window(name: str, rgb: np.ndarray, data_win, display_win) -> np.ndarray:
@@ -235,7 +213,10 @@ def _read_srgb(name: str, fmt: str, head: bytes, encoding: str = "srgb"
     bits, ctype = (head[24], head[25]) if fmt == "png" and head[12:16] == b"IHDR" else (0, -1)
     if ctype == 4:  # Pillow turns 16-bit grey+alpha into RGBA, so check the header
         raise ImageError(f"{name}: expected 3 colour channels (RGB), got 2 (grey+alpha)")
-    codes = _read_png16_rgb(name) if bits == 16 and ctype in (2, 6) else skimage.io.imread(name)
+    with warnings.catch_warnings():  # a damaged EXIF block is ignored, as viewers do
+        warnings.simplefilter("ignore", UserWarning)
+        codes = (_read_png16_rgb(name) if bits == 16 and ctype in (2, 6)
+                 else skimage.io.imread(name))
     if codes.ndim == 2:
         codes = codes[..., None]
     chans = codes.shape[-1] if codes.ndim == 3 else 0
@@ -247,7 +228,7 @@ def _read_srgb(name: str, fmt: str, head: bytes, encoding: str = "srgb"
     if codes.dtype not in (np.uint8, np.uint16):
         raise ImageError(f"{name}: unsupported pixel type {codes.dtype}")
     top = np.iinfo(codes.dtype).max
-    lut = _decode(encoding, np.arange(top + 1, dtype=np.float32) / np.float32(top))  # fast
+    lut = _colour.decode(encoding, np.arange(top + 1, dtype=np.float32) / np.float32(top))
     rgb = lut[codes[..., :3] if chans >= 3 else np.repeat(codes, 3, axis=-1)]
     if bits in (1, 2, 4) and ctype != 3:  # low-bit grey PNG (palette images index 8 bits)
         return rgb, int(bits)

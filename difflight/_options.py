@@ -16,6 +16,7 @@ from typing import Any
 import equinox as eqx
 import numpy as np
 
+from ._colour import COLOURSPACES
 from ._lighting import MODELS
 from ._shading import SHADINGS
 
@@ -69,6 +70,11 @@ class FitOptions(eqx.Module):
         saturate: clamp the lit colour at 1 as D3D9 does; ``None``: the scene's.
         levels: ``(black, white)`` censoring levels of array targets (linear); image files
             know their own (code 0 and the top code).
+        colourspace: the colour space of the target image files, overriding what they say
+            (one of ``srgb``, ``display-p3``, ``adobe-rgb``, ``prophoto``, ``rec2020``, or
+            ``linear-`` one of them); ``None``: each file's own (ICC profile, PNG chunks,
+            EXR chromaticities; untagged PNG/JPEG are sRGB). See
+            :func:`~difflight.read_image`.
         vectorize: :func:`~difflight.fit_batch` only: ``True`` one vmapped solve, ``False``
             one fit after another, ``None`` vmapped on an accelerator and not on the CPU.
     """
@@ -88,6 +94,7 @@ class FitOptions(eqx.Module):
     learning_rate: float = 0.05
     saturate: bool | None = None
     levels: tuple[float, float] | None = None
+    colourspace: str | None = None
     vectorize: bool | None = None
 
     def __check_init__(self):
@@ -125,6 +132,9 @@ class FitOptions(eqx.Module):
             if getattr(self, name) is not None and not isinstance(getattr(self, name),
                                                                   (bool, np.bool_)):
                 raise ValueError(f"FitOptions.{name} must be True, False or None")
+        if self.colourspace is not None and self.colourspace not in COLOURSPACES:
+            raise ValueError(f"unknown colourspace {self.colourspace!r}; expected one of "
+                             f"{', '.join(COLOURSPACES)}")
         if self.levels is not None:
             try:
                 black, white = (float(x) for x in self.levels)

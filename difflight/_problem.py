@@ -308,7 +308,8 @@ def free_lists(free, n_lights: int) -> list[tuple[str, ...]]:
 
 def build_problem(targets, scene, options: FitOptions, *, free, lights=None) -> Setup:
     """Read and check the targets and lay out the free parameters (see :class:`Setup`)."""
-    prepared = prepare_targets(targets, scene, options.mask, options.levels)
+    prepared = prepare_targets(targets, scene, options.mask, options.levels,
+                               options.colourspace)
     first_scene = prepared[0].scene
     shading = first_scene.shading if options.shading is None else options.shading
     base = list(first_scene.lights if lights is None else lights)

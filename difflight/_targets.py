@@ -36,6 +36,7 @@ class Target:
     censored: np.ndarray  # (H, W, 3) channels at the black level (code 0) on covered pixels
     black: float  # linear value of half a code step: below it a channel reads as 0
     fragments: object = dataclasses.field(repr=False, default=None)  # the scene's Fragments
+    info: object = dataclasses.field(repr=False, default=None)  # the file's ImageInfo
 
 
 def _clip_level(info) -> float | None:
@@ -96,7 +97,8 @@ def _check_front_facing(scene: Scene, frags, covered: np.ndarray, source: str) -
                          "face)")
 
 
-def prepare_targets(targets, scenes, mask="auto", levels=None) -> list[Target]:
+def prepare_targets(targets, scenes, mask="auto", levels=None, colourspace=None
+                    ) -> list[Target]:
     """Read (if paths) and check targets, pair them with scenes and build the masks.
 
     ``mask="auto"`` keeps pixels the geometry covers and drops clipped pixels (any channel at
@@ -104,7 +106,8 @@ def prepare_targets(targets, scenes, mask="auto", levels=None) -> list[Target]:
     fit treats them as "at most the black level", not as 0). ``"none"`` keeps every pixel; a
     path or an (H, W) array is a user mask (non-zero = fit) combined with the geometry
     coverage. ``levels=(black, white)`` gives the censoring levels of array targets (linear;
-    files know their own).
+    files know their own). ``colourspace`` overrides what image files say their colour space
+    is (see `difflight.read_image`); clipping is judged in the file's own RGB.
     """
     if isinstance(targets, (str, os.PathLike, np.ndarray, jax.Array)):
         targets = [targets]
@@ -117,9 +120,9 @@ def prepare_targets(targets, scenes, mask="auto", levels=None) -> list[Target]:
     out = []
     rasterized: dict = {}  # id(scene) -> (fragments, covered): targets of one scene share them
     for t, scene in zip(targets, scenes):
-        black = None
+        black = info = None
         if isinstance(t, (str, os.PathLike)):
-            image, info = read_image_with_info(t)
+            image, info = read_image_with_info(t, colourspace=colourspace)
             if info.bit_depth < 8:  # fine for a mask, not for a photo of a light
                 raise ValueError(f"{os.fspath(t)}: {info.bit_depth}-bit image; expected 8 or "
                                  "16 bits per channel")
@@ -137,8 +140,9 @@ def prepare_targets(targets, scenes, mask="auto", levels=None) -> list[Target]:
                 raise ValueError("target array has NaN or infinite pixels")
         h, w = scene.camera.height, scene.camera.width
         if image.shape[:2] != (h, w):
-            raise ValueError(f"{source}: image is {image.shape[1]}x{image.shape[0]} but the "
-                             f"scene's camera is {w}x{h}")
+            turned = _turned(info, image.shape)
+            raise ValueError(f"{source}: image is {image.shape[1]}x{image.shape[0]}{turned} but "
+                             f"the scene's camera is {w}x{h}")
         if id(scene) not in rasterized:
             frags = scene_fragments(scene)
             _check_front_facing(scene, frags, np.asarray(frags.background) < 0.5, source)
@@ -147,8 +151,8 @@ def prepare_targets(targets, scenes, mask="auto", levels=None) -> list[Target]:
         frags, covered = rasterized[id(scene)]
         clipped = np.zeros((h, w), bool)
         dark = np.zeros((h, w, 3), bool)
-        if clip is not None:
-            clipped = np.any(image >= clip - 1e-6, axis=-1)  # white: no information
+        if clip is not None:  # white: no information; judged on the file's own RGB
+            clipped = np.any(_file_rgb(image, info) >= clip - 1e-6, axis=-1)
         if black is not None:
             dark = image <= black  # channels at code 0: censored, "at most black"
         if isinstance(mask, str) and mask == "auto":
@@ -157,7 +161,8 @@ def prepare_targets(targets, scenes, mask="auto", levels=None) -> list[Target]:
             m = np.ones((h, w), bool)
         else:
             if isinstance(mask, (str, os.PathLike)):
-                user = read_image_with_info(mask)[0].max(-1) > 0
+                # only non-zero counts: colour tags are not read (nor refused)
+                user = read_image_with_info(mask, colourspace="linear-srgb")[0].max(-1) > 0
                 mname = os.fspath(mask)
             else:
                 user = np.asarray(mask) > 0
@@ -180,8 +185,27 @@ def prepare_targets(targets, scenes, mask="auto", levels=None) -> list[Target]:
             else np.zeros_like(dark)
         out.append(Target(image=image.astype(np.float32), mask=m, scene=scene, source=source,
                           clipped=int((clipped & covered).sum()), censored=censored,
-                          black=0.0 if black is None else black, fragments=frags))
+                          black=0.0 if black is None else black, fragments=frags,
+                          info=info))
     return out
+
+
+def _turned(info, shape) -> str:
+    """Why an image's size is not the stored one: its EXIF orientation (or nothing)."""
+    k = getattr(info, "orientation", 1)
+    if k == 1:
+        return ""
+    h, w = (shape[1], shape[0]) if k >= 5 else shape[:2]
+    return (f" (turned upright as its EXIF orientation tag {k} says; its pixels are stored "
+            f"{w}x{h})")
+
+
+def _file_rgb(image: np.ndarray, info) -> np.ndarray:
+    """A target back in its file's linear RGB (before the matrix to the working space)."""
+    matrix = getattr(info, "matrix", None)
+    if matrix is None:
+        return image
+    return image @ np.linalg.inv(np.asarray(matrix, np.float64)).T.astype(np.float32)
 
 
 # ------------------------------------------------------------------------------------------

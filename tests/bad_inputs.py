@@ -103,13 +103,35 @@ def _window_exr(d, name):
 
 
 def _lab_png(d, name):
-    """The demo target with an embedded ICC profile that is not sRGB (CIE Lab)."""
+    """The demo target with an embedded ICC profile for CIE Lab data, not RGB."""
     from PIL import Image, ImageCms
 
     with Image.open(os.path.join(d, "t.png")) as im:
         im.load()
         icc = ImageCms.ImageCmsProfile(ImageCms.createProfile("LAB")).tobytes()
         im.save(os.path.join(d, name), icc_profile=icc)
+    return name
+
+
+def _mystery_icc_jpg(d, name):
+    """The demo target as a JPEG with an ICC profile of primaries no known space has."""
+    from colour_files import icc_profile
+    from PIL import Image
+
+    icc = icc_profile("Mystery RGB", ((0.70, 0.29), (0.25, 0.70), (0.12, 0.08)),
+                      (0.3127, 0.329))
+    with Image.open(os.path.join(d, "t.png")) as im:
+        im.convert("RGB").save(os.path.join(d, name), icc_profile=icc, quality=95)
+    return name
+
+
+def _turned_png(d, name):
+    """A 48x40 image with EXIF orientation 6 (a phone's quarter turn): 40x48 upright."""
+    from colour_files import exif_bytes
+    from PIL import Image
+
+    Image.fromarray(np.full((40, 48, 3), 90, np.uint8)).save(os.path.join(d, name),
+                                                             exif=exif_bytes(6))
     return name
 
 
@@ -241,8 +263,8 @@ CASES = [
      "--report writes a PNG figure"),
     ("EXR data window short of its display window", lambda d: [
         _window_exr(d, "win.exr"), "--scene", "s.toml"], 2, "does not cover the display"),
-    ("PNG with a non-sRGB ICC profile", lambda d: [_lab_png(d, "lab.png"), "--scene",
-                                                   "s.toml"], 2, "is not sRGB"),
+    ("PNG with an ICC profile for Lab data", lambda d: [_lab_png(d, "lab.png"), "--scene",
+                                                        "s.toml"], 2, "for Lab data, not RGB"),
     ("a mesh too large for memory", lambda d: ["t.png", "--scene", _scene(
         d, "huge.toml", "subdivisions = 12", "subdivisions = 1000000000")], 2,
      "would make 1e+18 vertices"),
@@ -252,6 +274,12 @@ CASES = [
                                          "-1"], 2, "psf_sigma_px must be in [0, 64]"),
     ("samples in the scene file out of range", lambda d: ["t.png", "--scene", _scene(
         d, "ss.toml", "[render]", "[render]\nsamples = 40")], 2, "samples must be"),
+    ("JPEG with an ICC profile of an unknown colour space", lambda d: [
+        _mystery_icc_jpg(d, "mystery.jpg"), "--scene", "s.toml"], 2,
+     "'Mystery RGB' matches none of the colour spaces"),
+    ("photo turned by its EXIF orientation to another size", lambda d: [
+        _turned_png(d, "turned.png"), "--scene", "s.toml"], 2,
+     "turned upright as its EXIF orientation tag 6 says"),
 ]
 
 

@@ -169,3 +169,68 @@ def test_batch_out_dir_is_made_when_its_parent_exists(demo_files, tmp_path, caps
                              "--quiet"])
     err = capsys.readouterr().err.strip()
     assert code == 2 and "no parent folder" in err and len(err.splitlines()) == 1
+
+
+@pytest.fixture(scope="module")
+def photo_files(tmp_path_factory):
+    """Issue 15's photos: a 48x40 render under an orange light (an sRGB PNG, upright), the
+    same stored as phones and wide-gamut cameras write it (turned, with EXIF orientation 6;
+    in Display P3 with its ICC profile; in Display P3 untagged), one tagged 6 but stored
+    upright, and a first guess with a white light and the cone off."""
+    import colour_files as cf
+    from PIL import Image
+
+    d = tmp_path_factory.mktemp("photo")
+    text = open(DEMO).read().replace("width = 256", "width = 48").replace(
+        "height = 256", "height = 40").replace("subdivisions = 64", "subdivisions = 16").replace(
+        "diffuse = [1.0, 1.0, 1.0]", "diffuse = [1.0, 0.55, 0.25]")
+    (d / "true.toml").write_text(text)
+    (d / "guess.toml").write_text(text.replace("theta_deg = 25.0", "theta_deg = 18.0").replace(
+        "phi_deg = 50.0", "phi_deg = 58.0"))
+    assert main(["render", str(d / "true.toml"), "--out", str(d / "upright.png"),
+                 "--quiet"]) == 0
+    with Image.open(d / "upright.png") as im:
+        im.load()
+    cf.stored_for(im, 6).save(d / "rot6.png", exif=cf.exif_bytes(6))
+    im.save(d / "sideways.png", exif=cf.exif_bytes(6))
+    codes = cf.encode_in(read_image(d / "upright.png"), "Display P3")
+    Image.fromarray(codes).save(d / "p3.png", icc_profile=cf.space_profile("Display P3"))
+    Image.fromarray(codes).save(d / "p3_untagged.png")
+    return d
+
+
+def _fitted(target, d, *extra):
+    """(theta, phi, falloff, rmse) of a fit of ``target`` from the guess."""
+    out = d / (os.path.basename(target) + "".join(extra) + ".json")
+    code = fit_light_params([str(target), "--scene", str(d / "guess.toml"), "--free",
+                             "theta,phi,falloff", "--out", str(out), "--quiet", "--force",
+                             *extra])
+    assert code == 0
+    doc = json.loads(out.read_text())
+    light = doc["lights"][0]
+    return np.array([light["theta_deg"], light["phi_deg"], light["falloff"],
+                     doc["metrics"]["rmse"]])
+
+
+def test_cli_fit_photos_read_as_shown(photo_files, capsys):
+    """Issue 15 end to end: a target turned by its EXIF orientation fits exactly as the
+    upright one; a Display P3 one (profile embedded, or untagged with --colourspace) as the
+    sRGB one within its 8-bit quantisation, while read as if sRGB its colours miss the
+    light's. A tagged image whose upright size is not the camera's says it was turned."""
+    d = photo_files
+    upright = _fitted(d / "upright.png", d)
+    assert abs(upright[0] - 25) < 0.3 and abs(upright[1] - 50) < 0.3
+    np.testing.assert_array_equal(_fitted(d / "rot6.png", d), upright)
+    p3 = _fitted(d / "p3.png", d)
+    np.testing.assert_allclose(p3[:3], upright[:3], atol=0.05)
+    assert p3[3] < 2 * upright[3]  # quantised in P3, then converted
+    np.testing.assert_array_equal(_fitted(d / "p3_untagged.png", d, "--colourspace",
+                                          "display-p3"), p3)
+    as_srgb = _fitted(d / "p3.png", d, "--colourspace", "srgb")
+    assert as_srgb[3] > 3 * upright[3]  # the profile matters
+    assert fit_light_params([str(d / "sideways.png"), "--scene", str(d / "guess.toml"),
+                             "--quiet"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.endswith("sideways.png: image is 40x48 (turned upright as its EXIF orientation "
+                        "tag 6 says; its pixels are stored 48x40) but the scene's camera is "
+                        "48x40"), err

@@ -5,12 +5,13 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+import colour_files as cf
 import numpy as np
 import OpenEXR
 import pytest
 from PIL import Image
 
-from difflight import _io
+from difflight import _colour, _io
 from difflight._io import (
     ImageError,
     linear_to_srgb,
@@ -412,7 +413,7 @@ def _png_with(path, codes, *, gamma=None, icc=None, srgb=False):
 
 def test_png_transfer_curves_are_read_from_the_file(tmp_path):
     """gAMA 1.0 is linear data, 1/2.2 and sRGB chunks and sRGB ICC profiles are sRGB, another
-    gAMA is its power law; an ICC profile of another space is refused, naming it."""
+    gAMA is its power law; an ICC profile of Lab data is refused, naming it."""
     from PIL import ImageCms
 
     from difflight._io import ImageError, read_image_with_info, srgb_to_linear
@@ -430,7 +431,8 @@ def test_png_transfer_curves_are_read_from_the_file(tmp_path):
         assert info.encoding == encoding, kw
         np.testing.assert_allclose(rgb, want, atol=1e-6)
     lab_icc = ImageCms.ImageCmsProfile(ImageCms.createProfile("LAB")).tobytes()
-    with pytest.raises(ImageError, match="embedded ICC profile .* is not sRGB"):
+    with pytest.raises(ImageError, match="embedded ICC profile 'Lab identity built-in' is "
+                       "for Lab data, not RGB; .* --colourspace"):
         read_image_with_info(_png_with(tmp_path / "lab.png", codes, icc=lab_icc))
 
 
@@ -454,3 +456,370 @@ def test_exr_display_window(tmp_path):
     np.testing.assert_array_equal(got, rgb[1:5, 2:8])
     with pytest.raises(ImageError, match=r"data window \(2,1\)-\(13,8\) does not cover"):
         read_image(write("part.exr", ((2, 1), (13, 8)), ((0, 0), (13, 8))))
+
+
+# --- orientation (issue 15) -------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("orientation", range(1, 9))
+def test_exif_orientation_png_and_jpeg(tmp_path: Path, orientation: int) -> None:
+    """Stored turned or mirrored with an EXIF Orientation tag, as phones write them: read
+    upright (the PNG equals the upright image; the JPEG equals Pillow's exif_transpose of its
+    stored pixels), the tag recorded."""
+    from PIL import ImageOps
+
+    up = Image.fromarray(_srgb_codes(12, 20))  # not square: a quarter turn shows
+    stored = cf.stored_for(up, orientation)
+    stored.save(tmp_path / "s.png", exif=cf.exif_bytes(orientation))
+    stored.save(tmp_path / "s.jpg", exif=cf.exif_bytes(orientation), quality=95)
+    out, info = read_image_with_info(tmp_path / "s.png")
+    assert out.shape == (12, 20, 3) and info.orientation == orientation
+    np.testing.assert_array_equal(out, srgb_to_linear(np.asarray(up) / np.float32(255)))
+    out, info = read_image_with_info(tmp_path / "s.jpg")
+    assert out.shape == (12, 20, 3) and info.orientation == orientation
+    with Image.open(tmp_path / "s.jpg") as im:
+        want = np.asarray(ImageOps.exif_transpose(im))
+    np.testing.assert_array_equal(out, srgb_to_linear(want / np.float32(255)))
+
+
+@pytest.mark.parametrize("orientation", [3, 5, 6, 8])
+def test_exif_orientation_png16_with_exif_after_the_image_data(tmp_path: Path,
+                                                               orientation: int) -> None:
+    """A 16-bit PNG (difflight's own decoder) whose eXIf chunk follows the image data."""
+    up = _srgb_codes(12, 20, top=65535)
+    stored = np.stack([np.asarray(cf.stored_for(Image.fromarray(up[..., c]), orientation))
+                       for c in range(3)], -1)
+    exif = cf.exif_bytes(orientation).removeprefix(b"Exif\0\0")  # eXIf holds bare TIFF
+    png = cf.with_chunks(_io._png16_bytes(stored), [(b"eXIf", exif)], late=True)
+    (tmp_path / "s.png").write_bytes(png)
+    out, info = read_image_with_info(tmp_path / "s.png")
+    assert info.orientation == orientation and info.bit_depth == 16
+    np.testing.assert_array_equal(out, srgb_to_linear(up / np.float32(65535)))
+
+
+def test_invalid_or_damaged_exif_is_ignored(tmp_path: Path) -> None:
+    codes = _srgb_codes(12, 20)
+    Image.fromarray(codes).save(tmp_path / "o9.jpg", exif=cf.exif_bytes(9))
+    assert read_image_with_info(tmp_path / "o9.jpg")[1].orientation == 1
+    png = cf.with_chunks((Image.fromarray(codes).save(tmp_path / "a.png"),
+                          (tmp_path / "a.png").read_bytes())[1], [(b"eXIf", b"MM\0*junk")])
+    (tmp_path / "bad.png").write_bytes(png)
+    out, info = read_image_with_info(tmp_path / "bad.png")
+    assert info.orientation == 1 and out.shape == (12, 20, 3)
+
+
+# --- colour spaces (issue 15) -----------------------------------------------------------------
+
+SPACES = ["Display P3", "Adobe RGB (1998)", "ProPhoto RGB", "ITU-R BT.2020"]
+
+
+def _working():
+    return cf.derived("sRGB")
+
+
+def _reference(codes, space, top: int = 255) -> np.ndarray:
+    """The independent route: colour-science decodes with the space's cctf and converts with
+    a Bradford adaptation, in float64 (matrices derived from the chromaticities)."""
+    colour = pytest.importorskip("colour")
+    return colour.RGB_to_RGB(np.asarray(codes, np.float64) / top, cf.derived(space), _working(),
+                             "Bradford", apply_cctf_decoding=True)
+
+
+def _quantisation(codes, space, top: int = 255) -> np.ndarray:
+    """How far from the truth half a code step can put each linear working-space channel."""
+    colour = pytest.importorskip("colour")
+    decode = colour.RGB_COLOURSPACES[space].cctf_decoding
+    x, h = np.asarray(codes, np.float64) / top, 0.5 / top
+    step = np.maximum(decode(np.minimum(x + h, 1.0)) - decode(x),
+                      decode(x) - decode(np.maximum(x - h, 0.0)))
+    m = np.abs(colour.matrix_RGB_to_RGB(cf.derived(space), _working(), "Bradford"))
+    return step @ m.T + 1e-6
+
+
+def _in_gamut(h: int = 24, w: int = 36, seed: int = 2) -> np.ndarray:
+    """Linear sRGB, inside every space's gamut (sRGB is inside each of them)."""
+    return np.random.default_rng(seed).uniform(0.0, 1.0, (h, w, 3))
+
+
+def test_srgb_colorants_match_colour_science() -> None:
+    colour = pytest.importorskip("colour")
+    s = colour.RGB_COLOURSPACES["sRGB"]
+    np.testing.assert_allclose(_colour._SRGB_D50, cf.colorants_d50(s.primaries, s.whitepoint),
+                               atol=2e-6)
+    np.testing.assert_allclose(_colour._SRGB_D65, colour.normalised_primary_matrix(
+        s.primaries, s.whitepoint), atol=2e-6)
+
+
+@pytest.mark.parametrize("bits", [8, 16])
+@pytest.mark.parametrize("space", SPACES)
+def test_icc_png_reads_as_its_srgb_twin(tmp_path: Path, space: str, bits: int) -> None:
+    """A PNG encoded in another space, with that space's ICC profile embedded, reads as
+    colour-science converts its codes, and as the truth (its sRGB twin) within the
+    quantisation of its codes."""
+    top = 2**bits - 1
+    linear = _in_gamut()
+    codes = cf.encode_in(linear, space, bits)
+    path = tmp_path / "p.png"
+    if bits == 8:
+        Image.fromarray(codes).save(path, icc_profile=cf.space_profile(space))
+    else:  # iCCP in difflight's own 16-bit PNG
+        path.write_bytes(cf.with_chunks(_io._png16_bytes(codes),
+                                        [cf.iccp(cf.space_profile(space))]))
+    out, info = read_image_with_info(path)
+    assert (info.colourspace, info.colour_source) == (space, f"ICC profile {space!r}")
+    assert out.dtype == np.float32 and out.shape == linear.shape
+    np.testing.assert_allclose(out, _reference(codes, space, top), atol=3e-6)
+    assert np.all(np.abs(out - linear) <= _quantisation(codes, space, top))
+    write_image(tmp_path / "twin.png", linear, bit_depth=bits)
+    twin = read_image(tmp_path / "twin.png")
+    assert np.abs(out - twin).max() <= 2.5 * np.abs(twin - linear).max() + \
+        _quantisation(codes, space, top).max()
+
+
+@pytest.mark.parametrize("space", ["Display P3", "Adobe RGB (1998)"])
+def test_icc_jpeg(tmp_path: Path, space: str) -> None:
+    """A JPEG with a Display P3 (phones) or Adobe RGB (cameras) profile: its decoded codes
+    converted as colour-science does, close to the sRGB truth."""
+    y, x = np.mgrid[0:32, 0:48] / np.array([32, 48])[:, None, None]
+    linear = np.stack([x, y, (x + y) / 2], axis=-1) ** 2.2
+    Image.fromarray(cf.encode_in(linear, space)).save(
+        tmp_path / "p.jpg", icc_profile=cf.space_profile(space), quality=95, subsampling=0)
+    out, info = read_image_with_info(tmp_path / "p.jpg")
+    assert info.colourspace == space and info.format == "jpeg"
+    with Image.open(tmp_path / "p.jpg") as im:
+        np.testing.assert_allclose(out, _reference(np.asarray(im), space), atol=3e-6)
+    err = np.abs(linear_to_srgb(out) - linear_to_srgb(linear))
+    assert err.mean() < 0.005 and np.abs(out - linear).max() < 0.04  # JPEG loses more
+
+
+def test_icc_profile_curves() -> None:
+    """A profile's tone curves: its space's, sRGB's (para or a table), linear or a pure gamma
+    are read as such; any other curve is refused."""
+    colour = pytest.importorskip("colour")
+    p3 = colour.RGB_COLOURSPACES["Display P3"]
+
+    def read(curve):
+        return _colour.from_icc(cf.icc_profile("P3 test", p3.primaries, p3.whitepoint, curve))
+
+    assert read(("para", *cf.SRGB_PARA)).encoding == "srgb"
+    assert read(("table", _colour.srgb_to_linear, 1024)).encoding == "srgb"
+    assert read(("gamma", 1.0)).encoding == "linear"
+    assert read(("gamma", 2.4)).encoding == f"gamma {256 / 614:.6g}"  # u8.8: 614/256
+    assert read(("gamma", 2.4)).space == "Display P3"
+    with pytest.raises(_colour.ColourError, match="'P3 test' has a tone curve that is neither"):
+        read(("table", lambda x: 0.5 * x + 0.5 * x**3, 256))
+
+
+def test_unknown_or_damaged_icc_profile_is_refused_naming_it(tmp_path: Path) -> None:
+    """Primaries of no known space (DCI-P3's white is not D65 either), or a damaged profile:
+    one line naming the profile and suggesting --colourspace, never a guess."""
+    colour = pytest.importorskip("colour")
+    codes = _srgb_codes()
+    dci = colour.RGB_COLOURSPACES["DCI-P3"]
+    for name, icc in [("Mystery RGB", cf.icc_profile("Mystery RGB", ((0.70, 0.29), (0.25, 0.70),
+                                                                    (0.12, 0.08)),
+                                                     (0.3127, 0.329))),
+                      ("DCI-P3", cf.icc_profile("DCI-P3", dci.primaries, dci.whitepoint))]:
+        for ext in ("png", "jpg"):
+            Image.fromarray(codes).save(tmp_path / f"m.{ext}", icc_profile=icc)
+            message = _error(f"m.{ext}", read_image, tmp_path / f"m.{ext}")
+            assert f"embedded ICC profile {name!r} matches none of the colour spaces" in message
+            assert "--colourspace" in message
+    Image.fromarray(codes).save(tmp_path / "d.png", icc_profile=b"not a profile" * 20)
+    assert "unreadable" in _error("d.png", read_image, tmp_path / "d.png")
+
+
+def test_grey_icc_profile(tmp_path: Path) -> None:
+    codes = _srgb_codes(c=1)[..., 0]
+    Image.fromarray(codes).save(tmp_path / "g.png", icc_profile=cf.icc_profile(
+        "Grey Gamma 2.2", curve=("gamma", 2.2)))
+    out, info = read_image_with_info(tmp_path / "g.png")
+    assert info.colourspace == "grey" and info.encoding == "gamma 0.454707"
+    np.testing.assert_allclose(out[..., 1], (codes / 255.0) ** (563 / 256), atol=2e-6)
+
+
+def _chrm(white, primaries) -> tuple[bytes, bytes]:
+    import struct
+
+    values = [*white, *np.ravel(primaries)]
+    return b"cHRM", struct.pack(">8I", *(round(v * 100000) for v in values))
+
+
+def _gama(gamma: float) -> tuple[bytes, bytes]:
+    import struct
+
+    return b"gAMA", struct.pack(">I", round(gamma * 100000))
+
+
+def _tagged_png(path: Path, codes: np.ndarray, chunks) -> Path:
+    Image.fromarray(codes).save(path)
+    path.write_bytes(cf.with_chunks(path.read_bytes(), chunks))
+    return path
+
+
+def test_png_chrm_and_gama(tmp_path: Path) -> None:
+    """cHRM gives the primaries and white, gAMA the power law: Adobe RGB's are named as such,
+    other primaries are converted as given; sRGB's cost nothing; a broken cHRM is refused."""
+    colour = pytest.importorskip("colour")
+    codes = _srgb_codes()
+    adobe = colour.RGB_COLOURSPACES["Adobe RGB (1998)"]
+    out, info = read_image_with_info(_tagged_png(tmp_path / "a.png", codes, [
+        _chrm(adobe.whitepoint, adobe.primaries), _gama(256 / 563)]))
+    assert (info.colourspace, info.colour_source) == ("Adobe RGB (1998)",
+                                                      "PNG cHRM chunk and gAMA")
+    np.testing.assert_allclose(out, _reference(codes, "Adobe RGB (1998)"), atol=2e-5)
+
+    prims, white = np.array([[0.66, 0.32], [0.28, 0.65], [0.14, 0.07]]), np.array([0.32, 0.34])
+    out, info = read_image_with_info(_tagged_png(tmp_path / "c.png", codes, [
+        _chrm(white, prims), _gama(0.5)]))
+    assert info.colourspace.startswith("custom (0.66, 0.32") and info.encoding == "gamma 0.5"
+    custom = colour.RGB_Colourspace("custom", prims, white, use_derived_matrix_RGB_to_XYZ=True,
+                                    use_derived_matrix_XYZ_to_RGB=True)
+    want = colour.RGB_to_RGB((codes / 255.0) ** 2, custom, _working(), "Bradford")
+    np.testing.assert_allclose(out, want, atol=2e-6)
+
+    srgb = colour.RGB_COLOURSPACES["sRGB"]
+    out, info = read_image_with_info(_tagged_png(tmp_path / "s.png", codes, [
+        _chrm(srgb.whitepoint, srgb.primaries), _gama(1 / 2.2)]))
+    assert (info.colourspace, info.matrix) == ("sRGB", None)
+    np.testing.assert_array_equal(out, srgb_to_linear(codes / np.float32(255)))
+
+    _tagged_png(tmp_path / "bad.png", codes, [_chrm((0.3, 0.0), srgb.primaries)])
+    assert "invalid PNG cHRM chunk" in _error("bad.png", read_image, tmp_path / "bad.png")
+
+
+def test_png_cicp(tmp_path: Path) -> None:
+    """cICP Display P3 with the sRGB curve is read; HDR (BT.2020 PQ) is refused, not guessed."""
+    codes = _srgb_codes()
+    out, info = read_image_with_info(_tagged_png(tmp_path / "p3.png", codes, [
+        (b"cICP", bytes([12, 13, 0, 1]))]))
+    assert (info.colourspace, info.colour_source) == ("Display P3", "PNG cICP chunk")
+    np.testing.assert_allclose(out, _reference(codes, "Display P3"), atol=3e-6)
+    _tagged_png(tmp_path / "pq.png", codes, [(b"cICP", bytes([9, 16, 0, 1]))])
+    message = _error("pq.png", read_image, tmp_path / "pq.png")
+    assert "cICP chunk (primaries 9, transfer 16" in message and "--colourspace" in message
+
+
+def _exr(path: Path, rgb: np.ndarray, chromaticities=None) -> Path:
+    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+    if chromaticities is not None:
+        header["chromaticities"] = tuple(float(v) for v in chromaticities)
+    with OpenEXR.File(header, {"RGB": np.ascontiguousarray(rgb, np.float32)}) as f:
+        f.write(str(path))
+    return path
+
+
+@pytest.mark.parametrize("space", ["ITU-R BT.2020", "ProPhoto RGB"])
+def test_exr_chromaticities(tmp_path: Path, space: str) -> None:
+    """An EXR whose chromaticities attribute names other primaries (and, for ProPhoto, the D50
+    white) is converted to linear Rec.709 D65; colours outside sRGB's gamut stay negative or
+    above 1, not clipped."""
+    colour = pytest.importorskip("colour")
+    cs = colour.RGB_COLOURSPACES[space]
+    data = np.random.default_rng(4).uniform(0.0, 4.0, (8, 12, 3)).astype(np.float32)
+    data[0, 0] = (0.0, 1.0, 0.0)  # the space's green: outside sRGB
+    out, info = read_image_with_info(_exr(tmp_path / "c.exr", data,
+                                          [*np.ravel(cs.primaries), *cs.whitepoint]))
+    assert (info.colourspace, info.colour_source) == (space, "EXR chromaticities")
+    want = colour.RGB_to_RGB(data.astype(np.float64), cf.derived(space), _working(), "Bradford")
+    np.testing.assert_allclose(out, want, rtol=2e-6, atol=2e-6)
+    assert out[0, 0].min() < -0.05 and out.dtype == np.float32
+    np.testing.assert_array_equal(read_image(_exr(tmp_path / "r.exr", data, [
+        0.64, 0.33, 0.30, 0.60, 0.15, 0.06, 0.3127, 0.329])), data)  # Rec.709: as is
+    option = {"ITU-R BT.2020": "rec2020", "ProPhoto RGB": "prophoto"}[space]
+    np.testing.assert_allclose(read_image(tmp_path / "r.exr", colourspace=option), want,
+                               rtol=2e-6, atol=2e-5)  # the option overrides the attribute
+
+
+def test_colourspace_option(tmp_path: Path) -> None:
+    """colourspace= says what untagged codes are, and overrides a file's tags."""
+    colour = pytest.importorskip("colour")
+    codes = _srgb_codes()
+    Image.fromarray(codes).save(tmp_path / "u.png")
+    srgb = srgb_to_linear(codes / np.float32(255))
+    out, info = read_image_with_info(tmp_path / "u.png")
+    assert (info.colourspace, info.colour_source) == ("sRGB", "default")
+    np.testing.assert_array_equal(out, srgb)
+    out, info = read_image_with_info(tmp_path / "u.png", colourspace="display-p3")
+    assert (info.colourspace, info.colour_source) == ("Display P3", "colourspace 'display-p3'")
+    np.testing.assert_allclose(out, _reference(codes, "Display P3"), atol=3e-6)
+    np.testing.assert_array_equal(read_image(tmp_path / "u.png", colourspace="linear-srgb"),
+                                  codes / np.float32(255))
+    m = colour.matrix_RGB_to_RGB(cf.derived("ITU-R BT.2020"), _working(), "Bradford")
+    np.testing.assert_allclose(read_image(tmp_path / "u.png", colourspace="linear-rec2020"),
+                               (codes / 255.0) @ m.T, atol=2e-6)
+    for name in ("adobe-rgb", "prophoto", "rec2020"):
+        space = _colour.SPACES[name]
+        np.testing.assert_allclose(read_image(tmp_path / "u.png", colourspace=name),
+                                   _reference(codes, space), atol=3e-6)
+    tagged = tmp_path / "t.png"  # a Display P3 profile, and a profile difflight refuses
+    Image.fromarray(codes).save(tagged, icc_profile=cf.space_profile("Display P3"))
+    np.testing.assert_array_equal(read_image(tagged, colourspace="srgb"), srgb)
+    Image.fromarray(codes).save(tagged, icc_profile=cf.icc_profile(
+        "Mystery RGB", ((0.70, 0.29), (0.25, 0.70), (0.12, 0.08)), (0.3127, 0.329)))
+    np.testing.assert_array_equal(read_image(tagged, colourspace="srgb"), srgb)
+    with pytest.raises(ValueError, match="unknown colourspace 'p3'; expected one of srgb, "):
+        read_image(tmp_path / "u.png", colourspace="p3")
+    import difflight as dl
+
+    with pytest.raises(ValueError, match="unknown colourspace 'p3'"):
+        dl.FitOptions(colourspace="p3")
+    assert dl.FitOptions(colourspace="display-p3").settings()["colourspace"] == "display-p3"
+
+
+def test_camera_adobe_rgb_jpeg_without_profile(tmp_path: Path) -> None:
+    """A camera set to Adobe RGB writes no profile, only EXIF ColorSpace "uncalibrated" and
+    the interoperability index R03 (DCF 2.0): read as Adobe RGB (1998)."""
+    codes = _srgb_codes()
+    Image.fromarray(codes).save(tmp_path / "dsc.jpg", exif=cf.dcf_adobe_exif(), quality=95)
+    out, info = read_image_with_info(tmp_path / "dsc.jpg")
+    assert info.colourspace == "Adobe RGB (1998)" and info.encoding == "adobe-rgb"
+    with Image.open(tmp_path / "dsc.jpg") as im:
+        np.testing.assert_allclose(out, _reference(np.asarray(im), "Adobe RGB (1998)"),
+                                   atol=3e-6)
+
+
+def test_srgb_files_do_not_import_colour_science(tmp_path: Path) -> None:
+    """colour-science (a second to import) is imported only for spaces other than sRGB."""
+    import subprocess
+    import sys
+
+    from PIL import ImageCms
+
+    codes = _srgb_codes()
+    srgb_icc = ImageCms.ImageCmsProfile(ImageCms.createProfile("sRGB")).tobytes()
+    Image.fromarray(codes).save(tmp_path / "icc.jpg", icc_profile=srgb_icc)
+    Image.fromarray(codes).save(tmp_path / "plain.png", exif=cf.exif_bytes(6))
+    _tagged_png(tmp_path / "chrm.png", codes, [_chrm((0.3127, 0.329), [[0.64, 0.33],
+                                                                       [0.3, 0.6],
+                                                                       [0.15, 0.06]])])
+    write_image(tmp_path / "x.exr", _linear_image())
+    script = ("import sys; from difflight._io import read_image\n"
+              f"for n in ('icc.jpg', 'plain.png', 'chrm.png', 'x.exr'): "
+              f"read_image({str(tmp_path)!r} + '/' + n)\n"
+              "assert 'colour' not in sys.modules, 'imported colour-science'")
+    subprocess.run([sys.executable, "-c", script], check=True)
+
+
+def test_target_clipping_is_judged_in_the_files_rgb(tmp_path: Path) -> None:
+    """A Display P3 target: a saturated red that is not clipped in the file but above 1 in
+    linear sRGB (outside its gamut, kept) is fitted; a channel at the top code is clipped."""
+    import difflight as dl
+    from difflight._targets import prepare_targets
+
+    demo = Path(__file__).parent.parent / "data" / "demo_scene.toml"
+    (tmp_path / "s.toml").write_text(demo.read_text().replace("width = 256", "width = 48")
+                                     .replace("height = 256", "height = 40")
+                                     .replace("subdivisions = 64", "subdivisions = 8"))
+    scene = dl.load_scene(tmp_path / "s.toml")
+    codes = np.full((40, 48, 3), 40, np.uint8)
+    codes[..., 0] = 240 + np.arange(48) % 10
+    patch = np.zeros((40, 48), bool)
+    patch[:10, :10] = True
+    codes[patch] = (255, 120, 120)
+    Image.fromarray(codes).save(tmp_path / "t.png", icc_profile=cf.space_profile("Display P3"))
+    (t,) = prepare_targets([tmp_path / "t.png"], scene)
+    assert t.info.colourspace == "Display P3" and t.info.orientation == 1
+    assert np.all(t.image[~patch, 0] > 1.0)  # above sRGB's white: not clipped at 1
+    assert t.clipped == patch.sum()
+    np.testing.assert_array_equal(t.mask, ~patch)
