@@ -1,37 +1,41 @@
 """The target's noise level, estimated from the image alone (independent of any fit): the
 yardstick of the goodness-of-fit numbers in :mod:`difflight._diagnostics`.
 
-A 2x2 high-pass ``(a - b - c + d) / 2`` of each channel (``a, b`` one row, ``c, d`` the next)
-has the standard deviation ``s`` of white noise of standard deviation ``s`` and cancels every
-image of the form ``f(x) + g(y)``: planes, and the smooth ramps of a spot's falloff along
-rows or columns, leave only their small mixed curvature. Its spread is taken over the
-fitted pixels' *interior* (2x2 blocks wholly inside the mask, no channel at the black level)
-with a 3-sigma clipped RMS (robust to the few blocks on an edge; unlike the median absolute
-deviation it does not jump between the steps of quantised values).
+The high-pass is the fourth difference ``[1, -2, 1] x [1, -2, 1] / 6`` of each channel on
+non-overlapping 3x3 blocks (independent values; unit gain on white noise). It cancels every
+cubic in x and y: the smooth ramps of a spot's penumbra leave ~10-20 times less than the
+2x2 difference ``(a - b - c + d) / 2`` does (which cancels only ``f(x) + g(y)``: measured on
+the Cycles and Mitsuba EXRs of ``data/``, whose nearly noise-free penumbrae read as 1e-4
+"noise" through the 2x2 difference, 5e-6 through this one); ``highpass="2x2"`` is kept for
+comparison. It is taken on the blocks wholly inside the mask with no channel at the black
+level (for codes: at code 0 or the top code, clipped values), and its spread is a 3-sigma
+clipped RMS (robust to the few blocks on an edge; unlike the median absolute deviation it
+does not jump between the steps of quantised values).
 
 * **8/16-bit images** (sRGB or linear codes; recognised from the values: every pixel on the
-  decoded code lattice) are high-passed in *code values*, and each block's difference is
-  mapped to linear radiance through the derivative of the decoding at the block's code
-  (``sd_lin ~ sd_code * d lin / d code``). Quantisation to steps of ``q = 1`` code is
-  uniform noise of ``q / sqrt(12)``: the floor of the estimate, so a noise-free 8-bit
-  render still gets a non-zero noise level.
+  decoded code lattice) are high-passed in *code values*, and mapped to linear radiance
+  through the derivative of the decoding at the level (``sd_lin ~ sd_code * d lin / d
+  code``). Rounding to steps of ``q = 1`` code is uniform noise of ``q / sqrt(12)``: the
+  floor, so a noise-free 8-bit render still gets a non-zero noise level.
 * **Float images** (EXR half or float, and arrays off any code lattice) are high-passed in
   linear radiance. The floor is the rounding of the float type at the pixel's level (at
-  least at 1e-3 of the peak): a noise-free render gets a tiny noise level, honestly; its
-  residuals then measure the model's error in units of rounding.
+  least at 1e-3 of the peak): a noise-free render gets a tiny noise level, honestly, and a
+  fit's residuals against it measure the model's error, not the noise (a render of 1%
+  model error is then "thousands of sd" off).
 
 The noise may depend on the level (shot noise, noise added in linear then encoded), so the
-blocks are binned by level and a *noise level function* is fitted to the bins' variances
-(non-negative least squares, relative errors)::
+blocks are binned by level (up to 8 bins of at least 100 blocks) and a *noise level
+function* is fitted to the bins' variances beyond the floor (non-negative least squares,
+relative errors)::
 
     var_lin(L) = a + b L + c (d lin / d code (L))^2
 
 ``a``: noise constant in linear radiance; ``b L``: shot noise (Poisson-Gaussian, Foi et al.
-2008); ``c``: noise constant in code values (float images have no ``c``). Bins whose level is
-below 3 of their standard deviations are left out (noise clipped at black is narrower). Each
-pixel's standard deviation is the function at the pixel's 3x3 mean level, or the floor.
-``model="code"`` is the plain estimate: one standard deviation in code values (linear for
-float images) for the whole image.
+2008); ``c``: noise constant in code values (float images have no ``c``). Bins darker than 3
+of their standard deviations are left out (noise clipped at black is narrower). Each pixel's
+variance is the function at its 3x3 mean level plus the floor's. ``model="code"`` is the
+plain estimate: one standard deviation in code values (in linear radiance for float
+images) for the whole image, as also used when there are too few blocks to bin.
 """
 
 from __future__ import annotations
@@ -60,9 +64,10 @@ class NoiseEstimate:
     level it was taken at (the 3x3 mean of the image; of its codes, decoded); ``encoding``
     what the values were recognised as (``"srgb"`` or ``"linear"`` codes of ``bit_depth``
     8 or 16, or ``"float"`` of ``bit_depth`` 16 or 32); ``model`` ``"level"`` or
-    ``"code"``; ``terms`` per channel the level function's ``(a, b, c)`` (``c`` in codes^2;
-    NaN where not fitted); ``floor`` (H, W, 3) where the floor (quantisation or float
-    rounding) is the estimate; ``blocks`` the 2x2 blocks it used (all channels).
+    ``"code"``; ``highpass`` ``"3x3"`` or ``"2x2"``; ``terms`` per channel the level
+    function's ``(a, b, c)`` (``c`` in codes^2; NaN where not fitted); ``floor`` (H, W, 3)
+    where the floor (quantisation or float rounding) is at least half the variance;
+    ``blocks`` the blocks it used (all channels).
     """
 
     sd: np.ndarray = dataclasses.field(repr=False)
@@ -70,6 +75,7 @@ class NoiseEstimate:
     encoding: str
     bit_depth: int
     model: str
+    highpass: str
     terms: tuple[tuple[float, float, float], ...]
     floor: np.ndarray = dataclasses.field(repr=False)
     blocks: int
@@ -79,7 +85,7 @@ class NoiseEstimate:
         """One line: the values, the high-pass and the model (the JSON's ``noise_method``)."""
         what = (f"{self.bit_depth}-bit {self.encoding} codes" if self.encoding != "float"
                 else f"float{self.bit_depth} linear")
-        return f"{what}, 2x2 high-pass, {self.model}"
+        return f"{what}, {self.highpass} high-pass, {self.model}"
 
 
 # -- the values ----------------------------------------------------------------------------
@@ -180,27 +186,50 @@ def _code_tables(encoding: str, top: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _fit_terms(levels, variances, counts, slopes2, quantised: bool):
-    """Non-negative (a, b, c) of ``a + b L + c slope^2`` fitted to the bins' variances
-    (relative errors, weighted by the blocks per bin). With fewer bins than terms, the
-    first ones of (c, a, b) for codes, (a, b) for floats; terms not fitted are 0 (c: NaN
-    for floats)."""
+    """Non-negative (a, b, c) of ``a + b L + c slope^2`` fitted to the bins' noise
+    variances beyond the rounding floor (``variances - floor``; for codes the floor is
+    ``slope^2 / 12``; relative to the bins' whole variances, weighted by their blocks).
+    With fewer bins than terms, the first ones of (c, a, b) for codes, (a, b) for floats;
+    terms not fitted are 0 (c: NaN for floats)."""
     from scipy.optimize import nnls
 
+    excess = variances - (slopes2 / 12.0 if quantised else 0.0)
     cols = {"a": np.ones_like(levels), "b": levels, "c": slopes2}
     use = (["c", "a", "b"] if quantised else ["a", "b"])[:len(levels)]
     A = np.stack([cols[k] for k in use], 1)
     w = np.sqrt(counts) / np.maximum(variances, 1e-300)
     Aw = A * w[:, None]
     scale = np.maximum(np.abs(Aw).max(0), 1e-300)
-    x = nnls(Aw / scale, variances * w)[0] / scale
+    x = nnls(Aw / scale, excess * w)[0] / scale
     out = {"a": 0.0, "b": 0.0, "c": 0.0 if quantised else math.nan}
     out.update(zip(use, (float(v) for v in x)))
     return out["a"], out["b"], out["c"]
 
 
+_HIGHPASS = {  # weights (rows of the block), their norm, the lattice step on integer codes
+    "2x2": (np.array([[1.0, -1.0], [-1.0, 1.0]]), 2.0, 0.5),
+    "3x3": (np.outer([1.0, -2.0, 1.0], [1.0, -2.0, 1.0]), 6.0, 1.0 / 6.0),
+}
+
+
+def _highpass(v: np.ndarray, ok: np.ndarray, name: str):
+    """The high-pass of ``v`` (H, W, C) on non-overlapping blocks (independent values):
+    (values, block means, blocks wholly in ``ok``, the values' step on integer ``v``),
+    each (H // k, W // k, C) but the step. Unit gain on white noise."""
+    weights, norm, step = _HIGHPASS[name]
+    k = weights.shape[0]
+    hh, ww = v.shape[0] - v.shape[0] % k, v.shape[1] - v.shape[1] % k
+    cells = [(i, j) for i in range(k) for j in range(k)]
+    q = {c: v[c[0]:hh:k, c[1]:ww:k] for c in cells}
+    diff = sum(np.float32(weights[c] / norm) * q[c] for c in cells)
+    mean = sum(q.values()) * np.float32(1.0 / (k * k))
+    inside = np.logical_and.reduce([ok[i:hh:k, j:ww:k] for i, j in cells])
+    return diff, mean, inside, step
+
+
 def estimate_noise(image: np.ndarray, mask: np.ndarray | None = None,
-                   censored: np.ndarray | None = None, *, model: str = "level"
-                   ) -> NoiseEstimate:
+                   censored: np.ndarray | None = None, *, model: str = "level",
+                   highpass: str = "3x3") -> NoiseEstimate:
     """The noise of linear ``image`` (H, W, 3) from its 2x2 high-pass over the blocks of
     ``mask`` (H, W; default every pixel) with no channel in ``censored`` (H, W, 3; channels
     at the black level, whose noise is clipped). ``model`` ``"level"`` (the noise level
@@ -208,6 +237,8 @@ def estimate_noise(image: np.ndarray, mask: np.ndarray | None = None,
     values, linear for float images). Linear radiance throughout."""
     if model not in ("level", "code"):
         raise ValueError(f"model must be 'level' or 'code', got {model!r}")
+    if highpass not in _HIGHPASS:
+        raise ValueError(f"highpass must be '3x3' or '2x2', got {highpass!r}")
     x = np.asarray(image, np.float32)
     h, w, nch = x.shape
     m = np.ones((h, w), bool) if mask is None else np.asarray(mask, bool)
@@ -244,15 +275,9 @@ def estimate_noise(image: np.ndarray, mask: np.ndarray | None = None,
         ftype = np.float16 if depth == 16 else np.float32
         at = np.maximum(np.abs(lvl_pix), np.float32(_FLOAT_FLOOR_LEVEL * max(peak, 1e-30)))
         floor2 = np.spacing(at.astype(ftype)).astype(np.float32) ** 2 / np.float32(12)
-    # Non-overlapping 2x2 blocks: independent differences, a quarter of the work.
-    hh, ww = h - h % 2, w - w % 2
-    corners = ((0, 0), (1, 0), (0, 1), (1, 1))
-    q = [v[i:hh:2, j:ww:2] for i, j in corners]
-    ok = np.broadcast_to(ok, x.shape)
-    inside = np.logical_and.reduce([ok[i:hh:2, j:ww:2] for i, j in corners])
-    diff = (q[0] - q[1] - q[2] + q[3]) * np.float32(0.5)
-    mean = (q[0] + q[1] + q[2] + q[3]) * np.float32(0.25)
-    least = 0.5 if quantised else 0.0  # half a code: the step of the differences
+    diff, mean, inside, least = _highpass(v, np.broadcast_to(ok, x.shape), highpass)
+    if not quantised:
+        least = 0.0
     coef = np.zeros((3, nch))  # per channel (a, b, c): var = a + b level + c slope^2
     terms: list[tuple[float, float, float]] = []
     blocks = 0
@@ -276,7 +301,10 @@ def estimate_noise(image: np.ndarray, mask: np.ndarray | None = None,
             t = _fit_terms(lv, vv, nn, gg, quantised)
         else:  # model "code", a small image, or every bin near black: one sd of v
             s2 = _core_var(d, least)
-            t = (math.nan, math.nan, s2) if quantised else (s2, math.nan, math.nan)
+            if quantised:  # beyond the rounding (1/12 code^2), which the floor adds back
+                t = (math.nan, math.nan, max(s2 - 1.0 / 12.0, 0.0))
+            else:
+                t = (s2, math.nan, math.nan)
         terms.append(t)
         coef[:, ch] = np.nan_to_num(t)
     a, b, c = coef.astype(np.float32)
@@ -285,7 +313,8 @@ def estimate_noise(image: np.ndarray, mask: np.ndarray | None = None,
         var = var + b * np.maximum(lvl_pix, np.float32(0))
     if quantised:
         var = var + c * s2_pix
-    floor_at = var <= floor2
-    sd = np.sqrt(np.maximum(var, floor2))
+    floor_at = var <= floor2  # the floor is at least half the variance
+    sd = np.sqrt(var + floor2)
     return NoiseEstimate(sd=sd, level=lvl_pix, encoding=encoding, bit_depth=depth,
-                         model=model, terms=tuple(terms), floor=floor_at, blocks=blocks)
+                         model=model, highpass=highpass, terms=tuple(terms), floor=floor_at,
+                         blocks=blocks)
