@@ -57,6 +57,9 @@ _EDGE = 1e-4  # keeps sigmoid arguments of the first guess finite at a closed bo
 _C_EPS = 1e-6
 _C_TOP = 1.0 - 1e-6
 _ATT_START = 0.02  # slope and curvature start at least this far inside their (0, 1) ranges
+# A sigmoid coordinate beyond this (sigmoid within 1e-3 of 0 or 1, slope under 1e-3) sits at
+# its bound: the parameter has under a thousandth of its range left to go there.
+SATURATED = 6.9
 
 
 def parse_free(free: str | Sequence[str]) -> tuple[str, ...]:
@@ -259,6 +262,19 @@ class ParamLayout:
         block): held in the solve's first stage (see :func:`difflight._solve.solve`)."""
         return [k for b in self.blocks if b.name == "attenuation"
                 for k in range(b.start + b.size - 2, b.start + b.size)]
+
+    def bounded_coordinates(self) -> list[int]:
+        """Indices of the coordinates mapped through a sigmoid onto a bounded range (the cone
+        angles' cosines, the attenuation shape): where one has run far out (``|u| >``
+        :data:`SATURATED`) the parameter sits at its bound for every practical purpose (see
+        :class:`difflight._solve_loop.StopRule`)."""
+        out = []
+        for b in self.blocks:
+            if b.name in ("theta", "phi"):
+                out.append(b.start)
+            elif b.name == "attenuation":
+                out.extend(range(b.start + b.size - 2, b.start + b.size))
+        return out
 
     # -- names ---------------------------------------------------------------------------
     def u_names(self) -> list[str]:

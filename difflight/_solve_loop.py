@@ -18,9 +18,11 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import lineax as lx
+import numpy as np
 import optimistix as optx
 
 from ._options import FitOptions
+from ._params import SATURATED
 from ._problem import COLUMN_NORM, _fields, _merge, _Problem
 
 # The damped Gauss-Newton system [J; sqrt(lambda) I] dz = [r; 0] is solved through its normal
@@ -67,7 +69,9 @@ class StopRule(eqx.Module):
       float ulps: at the rounding floor of a noise-free fit, the residuals' rounding alone
       moves the Gauss-Newton solution by a few ulps (measured up to 4.7 at 256^2, 131072
       faces). Tested at every accepted point and at the start (the solvers' first step only
-      evaluates there), so a stage that starts at its optimum ends after one evaluation;
+      evaluates there), so a stage that starts at its optimum ends after one evaluation. A
+      bounded coordinate run out to its bound that the step would push further is left
+      out of the test (an optimum on a bound, such as inverse-square attenuation);
     * Adam: the loss changed by less than ``rtol`` (relative) plus ``atol`` over 10 steps;
     * a non-finite loss.
     """
@@ -209,14 +213,18 @@ def _loop(problem: _Problem, z_like, cfg: _Config):
 
     eps = jnp.finfo(z_like.dtype).eps
 
+    bounded = np.zeros(z_like.shape[-1], bool)
+    bounded[problem.layout.bounded_coordinates()] = True
+
     def stationary(f_info, z, loss):
         # The Gauss-Newton step left at the accepted point z, against what the data can tell
         # (standard errors) and what float arithmetic can tell (ulps): see StopRule.
-        pred, x = _gauss_newton_step(f_info)
+        u = problem.to_u(z)
+        pred, x = _gauss_newton_step(f_info, jnp.asarray(bounded) & (jnp.abs(u) > SATURATED),
+                                     jnp.sign(u))
         # Float resolution of u = u0 + z / scale, in z units. The transforms make every
         # coordinate of u order one (angles through sigmoids, log intensities, metres,
         # direction offsets), so a step below eps max(|u|, 1) moves the image by rounding.
-        u = problem.to_u(z)
         ulp = eps * (jnp.abs(z) + problem.scale * (jnp.abs(problem.u0)
                                                    + jnp.maximum(jnp.abs(u), 1.0)))
         return cfg.stop.is_stationary(pred, x, loss, f_info.residual.size, ulp)
@@ -240,20 +248,36 @@ def _loop(problem: _Problem, z_like, cfg: _Config):
     return loss_of, start, step
 
 
-def _gauss_newton_step(f_info) -> tuple[jax.Array, jax.Array]:
-    """``0.5 g^T (J^T J)^-1 g`` with ``g = J^T r``: the reduction of the loss the undamped
-    Gauss-Newton step predicts at ``f_info``'s point, i.e. half the squared projection of
-    the residuals onto the Jacobian's columns (a ridge of 1e-6 of each column's own
-    curvature keeps directions the data does not determine from dividing by rounding, in any
-    coordinate scale). Computed from ``J^T r``, not from
-    a difference of losses, so it is accurate far below the loss's own float precision."""
+def _gauss_newton_step(f_info, saturated, side) -> tuple[jax.Array, jax.Array]:
+    """``(0.5 g^T (J^T J)^-1 g, (J^T J)^-1 g)`` with ``g = J^T r``: the reduction of the loss
+    the undamped Gauss-Newton step ``-x`` predicts at ``f_info``'s point, i.e. half the
+    squared projection of the residuals onto the Jacobian's columns (a ridge of 1e-6 of each
+    column's own curvature keeps directions the data does not determine from dividing by
+    rounding, in any coordinate scale). Computed from ``J^T r``, not from a difference of
+    losses, so it is accurate far below the loss's own float precision.
+
+    Bounds (the KKT conditions): a coordinate ``saturated`` at the bound on its ``side``
+    (sign of ``u``) whose step would push it further out is dropped and the step solved
+    again on the rest. Its optimum lies at the bound, at infinity in ``u``; without this the
+    step predicted a reduction there that no finite step reaches (an attenuation at the
+    inverse-square corner, which physically based renders sit at: 10-20 iterations of
+    rejected or nearly flat steps before another test stopped the solve)."""
     jac = f_info.jac.as_matrix()  # (n, p): the Jacobian the step just materialised
     g = jac.T @ f_info.residual
     a = jac.T @ jac
     diag = jnp.diag(a)
     ridge = 1e-6 * diag + 1e-12 * jnp.max(diag) + jnp.finfo(a.dtype).tiny
-    x = jax.scipy.linalg.solve(a + jnp.diag(ridge), g, assume_a="pos")
-    return 0.5 * jnp.dot(g, x), x
+
+    def solve(active):
+        aa = jnp.where(active[:, None] & active[None, :], a + jnp.diag(ridge),
+                       jnp.eye(a.shape[0], dtype=a.dtype))
+        ga = jnp.where(active, g, 0.0)
+        x = jax.scipy.linalg.solve(aa, ga, assume_a="pos")
+        return 0.5 * jnp.dot(ga, x), x
+
+    pred, x = solve(jnp.ones(g.shape, bool))
+    outward = saturated & (-x * side > 0)  # the step -x moves u away from 0
+    return jax.lax.cond(jnp.any(outward), lambda: solve(~outward), lambda: (pred, x))
 
 
 def _start_impl(problem: _Problem, z0, cfg: _Config):

@@ -93,3 +93,40 @@ def test_a_stage_that_starts_at_its_optimum_ends_after_one_evaluation():
     again = dl.fit(target, scene, opts, lights=first.lights, free="theta,phi")
     assert first.iterations > 2 and again.iterations == 1, (first.iterations, again.iterations)
     assert again.status is dl.FitStatus.CONVERGED
+
+
+class _Jac:
+    def __init__(self, m):
+        self.m = m
+
+    def as_matrix(self):
+        return self.m
+
+
+class _Info:
+    def __init__(self, jac, residual):
+        self.jac, self.residual = _Jac(jnp.asarray(jac)), jnp.asarray(residual)
+
+
+def test_gauss_newton_test_leaves_out_a_coordinate_pushed_past_its_bound():
+    """KKT at a bound: a saturated coordinate whose step points further out adds nothing to
+    the predicted reduction; one whose step points back inside still counts."""
+    from difflight._solve_loop import _gauss_newton_step
+
+    rng = np.random.default_rng(0)
+    jac = rng.normal(size=(50, 2)).astype(np.float32)
+    # residual along column 0 only: the whole predicted reduction comes from coordinate 0
+    r = (2.0 * jac[:, 0]).astype(np.float32)
+    full, x = _gauss_newton_step(_Info(jac, r), jnp.array([False, False]), jnp.ones(2))
+    assert float(full) > 0 and float(x[0]) > 0  # the step -x lowers u[0]
+    # u[0] saturated on the negative side: the step -x (< 0) pushes it further out
+    out, x_out = _gauss_newton_step(_Info(jac, r), jnp.array([True, False]),
+                                    jnp.array([-1.0, 1.0]))
+    assert float(x_out[0]) == 0.0
+    j1 = jac[:, 1].astype(np.float64)
+    only_1 = 0.5 * float(j1 @ r) ** 2 / float(j1 @ j1)  # what column 1 alone explains
+    np.testing.assert_allclose(float(out), only_1, rtol=1e-4)
+    assert only_1 < 0.1 * float(full)
+    # saturated on the positive side: the step moves it back inside, so it counts
+    back, _ = _gauss_newton_step(_Info(jac, r), jnp.array([True, False]), jnp.ones(2))
+    np.testing.assert_allclose(float(back), float(full), rtol=1e-6)
