@@ -1,10 +1,18 @@
 """The identifiability diagnostics against a plain SVD reference (they work on the Gram
-matrix, falling back to the SVD of J near singularity)."""
+matrix, falling back to the SVD of J near singularity); the goodness of fit against the
+target's own noise, on known residuals and on a right and a deliberately wrong fit."""
+
+import math
 
 import numpy as np
 import pytest
+from common import EIGHT_BIT, photo
+from fit_scenes import GUESS, TRUE, _scene
 
-from difflight._diagnostics import identifiability
+import difflight as dl
+from difflight._diagnostics import goodness, identifiability
+from difflight._noise import NoiseEstimate
+from difflight._targets import Target
 
 NAMES = [f"p{i}" for i in range(5)]
 
@@ -45,3 +53,89 @@ def test_identifiability_rank_deficient_falls_back_to_the_svd():
     # The SVD resolves the null singular value to rounding (the Gram matrix only to ~1e-8).
     assert out["condition_number"] > 1e12
     assert np.isfinite(out["std"][[2, 3]]).all() and out["std"][2] > 0
+
+
+def _known(sd, level=0.0, shape=(96, 96, 3)):
+    """A flat target at ``level`` with a noise estimate of ``sd`` everywhere, for known
+    residuals."""
+    target = Target(image=np.full(shape, level, np.float32), mask=np.ones(shape[:2], bool),
+                    scene=None, source="<array>", clipped=0,
+                    censored=np.zeros(shape, bool), black=0.0)
+    noise = NoiseEstimate(sd=np.full(shape, sd, np.float32),
+                          level=np.full(shape, level, np.float32),
+                          encoding="float", bit_depth=32, model="level", highpass="3x3",
+                          terms=((sd**2, 0.0, math.nan),) * 3,
+                          floor=np.zeros(shape, bool), blocks=0)
+    return target, noise
+
+
+def test_goodness_of_known_residuals():
+    """White residuals of the noise's sd: chi2_red 1 (to its sampling error, here 1%), no
+    autocorrelation, only specks beyond 2 sd. A smooth bump of 1 sd over a third of the
+    image: autocorrelation near 1 and one blob of about that size. Doubling the residuals
+    quadruples chi2_red; the rank counts against the degrees of freedom."""
+    target, noise = _known(0.01, 0.5)
+    rng = np.random.default_rng(0)
+    white = rng.normal(0.0, 0.01, target.image.shape).astype(np.float32)
+    g = goodness([0.5 + white], [target], 0, noise=[noise])
+    assert g.chi2_red == pytest.approx(1.0, abs=0.03) and abs(g.autocorr) < 0.03
+    assert g.blob_fraction < 0.01 and g.dof == white.size
+    assert g.noise_sd == (pytest.approx(0.01),) and g.floor_fraction == (0.0,)
+    assert goodness([0.5 + 2 * white], [target], 0, noise=[noise]).chi2_red == pytest.approx(
+        4 * g.chi2_red, rel=1e-4)
+    assert goodness([0.5 + white], [target], 5, noise=[noise]).dof == white.size - 5
+    yy, xx = np.mgrid[0:96, 0:96]
+    bump = np.where(np.hypot(xx - 30, yy - 40) < 31, 0.01, 0.0)[..., None]
+    g = goodness([(0.5 + white + bump).astype(np.float32)], [target], 0, noise=[noise])
+    share = float(np.mean(bump > 0))  # 0.33
+    assert g.chi2_red == pytest.approx(1.0 + share, abs=0.03)
+    # neighbours' products: the bump's share of 1 sd^2 each, over the mean square 1 + share
+    assert g.autocorr == pytest.approx(share / (1 + share), abs=0.03)
+    assert share - 0.05 < g.blob_fraction < share + 0.03
+
+
+def test_goodness_pools_targets_and_skips_dark_channels():
+    """Two targets pool into one chi2_red with one per target; where both target and fit
+    are darker than 3 sd above black the residuals are left out (one-sided there)."""
+    target, noise = _known(0.01)
+    lit, lit_noise = _known(0.01, 0.5)
+    rng = np.random.default_rng(1)
+    a = rng.normal(0.0, 0.01, target.image.shape).astype(np.float32)
+    g = goodness([a, 0.5 + 2 * a], [target, lit], 0, noise=[noise, lit_noise])
+    # the dark target: only the channels whose fit is above 0.03 count
+    used = int((a >= 0.03).sum())
+    assert g.dof == used + a.size
+    assert g.chi2_red_per_target[1] == pytest.approx(4.0, rel=0.05)
+    assert len(g.noise_sd) == 2 and len(g.noise_method) == 2
+    assert "chi2_red_per_target" in g.to_json() and "goodness: chi2/dof" in g.line()
+
+
+@pytest.fixture(scope="module")
+def photo_fits():
+    """A right fit of an 8-bit photo-like render (1% noise) and a wrong one (phi held 10
+    degrees wide), 128^2 (at 64^2 the level function has too few blocks to bin)."""
+    scene = _scene(TRUE, res=128)
+    target = photo(np.asarray(dl.render(scene)), np.random.default_rng(7))
+    opts = dl.FitOptions(levels=EIGHT_BIT)
+    right = dl.fit(target, scene, opts, lights=[GUESS])
+    wide = dl.SpotLight(TRUE.position, TRUE.direction, theta=TRUE.theta,
+                        phi=TRUE.phi + math.radians(10), falloff=TRUE.falloff,
+                        attenuation=TRUE.attenuation)
+    wrong = dl.fit(target, scene, opts, lights=[wide], free="theta,falloff,attenuation")
+    return right, wrong
+
+
+def test_goodness_tells_a_wrong_fit_from_a_right_one(photo_fits):
+    """The right fit's residuals are the noise: chi2_red 1 within 10%, autocorrelation
+    within 0.05 of 0, no blob over 2% of the pixels. The wrong one converges too, with
+    R^2 above 0.99, but chi2_red > 2, autocorrelation > 0.5 and a blob over a tenth of the
+    pixels (measured: 3.9, 0.74, 0.19)."""
+    right, wrong = photo_fits
+    assert right.converged and wrong.converged and wrong.metrics.r2 > 0.99
+    g = right.goodness
+    assert g.chi2_red == pytest.approx(1.0, abs=0.1), g
+    assert abs(g.autocorr) < 0.05 and g.blob_fraction < 0.02, g
+    assert g.noise_method == ("8-bit srgb codes, 3x3 high-pass, level",)
+    assert g.noise_sd[0] == pytest.approx(0.01 * float(right.targets[0].image.max()), rel=0.2)
+    w = wrong.goodness
+    assert w.chi2_red > 2 and w.autocorr > 0.5 and w.blob_fraction > 0.1, w

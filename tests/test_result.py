@@ -1,5 +1,5 @@
 """What a fit returns (difflight._result): the JSON form of a forced non-finite solve, the
-summary in degrees, the table row, the records' types."""
+summary in degrees, the table row, the records' types, the goodness record in the JSON."""
 
 import json
 import math
@@ -10,6 +10,7 @@ from fit_scenes import GUESS, TRUE, _scene
 
 import difflight as dl
 from difflight._io import json_bytes
+from difflight._result import Goodness
 
 
 @pytest.fixture(scope="module")
@@ -38,6 +39,7 @@ def test_forced_nonfinite_solve_writes_nulls(small, tmp_path):
     path.write_bytes(json_bytes(doc))
     assert json.loads(path.read_text(), parse_constant=_strict) == doc
     assert doc["status"] == "nonfinite" and doc["metrics"] == {}
+    assert res.goodness is None and doc["goodness"] == {}
     assert doc["identifiability"]["condition_number"] is None
     assert doc["identifiability"]["noise_sigma"] is None
     assert "identifiability.condition_number: inf" in doc["nonfinite"]
@@ -63,6 +65,17 @@ def test_result_records_and_json(small):
     assert doc["scene"] is None  # built in Python, not read from a file
     assert "time_s" in doc and "time_s" not in res.to_json(timings=False)
     assert doc["correlation"]["names"] == list(res.identifiability.names)
+    # goodness: the residuals against the target's own noise (a noise-free float render
+    # here, whose noise is float32 rounding; the fit of its own model matches to that)
+    assert isinstance(res.goodness, Goodness)
+    g = doc["goodness"]
+    assert set(g) == {"chi2_red", "dof", "autocorr", "blob_fraction", "noise_sd",
+                      "noise_method", "floor_fraction"}
+    # the channels it uses: lit (above 3 noise sd) in the target or the fit
+    assert 0 < g["dof"] < res.n_residuals - res.identifiability.rank
+    assert g["noise_method"] == ["float32 linear, 3x3 high-pass, level"]
+    assert g["noise_sd"][0] < 1e-7 and g["chi2_red"] < 10 and 0 <= g["blob_fraction"] <= 1
+    json.dumps(g, allow_nan=False)
 
 
 def test_summary_and_row_in_degrees(small):
@@ -74,4 +87,6 @@ def test_summary_and_row_in_degrees(small):
     row = res.row()
     assert row["theta_deg"] == pytest.approx(25.0, abs=1e-3)
     assert row["std_theta_deg"] > 0 and row["rank"] == 2 and row["status"] == "converged"
+    assert row["chi2_red"] == res.goodness.chi2_red and "autocorr" in row
+    assert "  goodness: chi2/dof " in text and "residual autocorrelation" in text
     assert res.light_dicts()[0]["phi_deg"] == pytest.approx(50.0, abs=1e-3)
