@@ -214,7 +214,7 @@ def goodness(fits, targets, rank: int, noise=None) -> Goodness:
     """
     from scipy import ndimage
 
-    chi2, n, pair_sum, pairs, blob, pixels = 0.0, 0, 0.0, 0, 0, 0
+    chi2, n, pair_sum, first, second, blob, pixels = 0.0, 0, 0.0, 0.0, 0.0, 0, 0
     per, sds, methods, floors = [], [], [], []
     for i, (fit, t) in enumerate(zip(fits, targets)):
         est = estimate_noise(t.image, t.mask, t.censored) if noise is None else noise[i]
@@ -228,10 +228,12 @@ def goodness(fits, targets, rank: int, noise=None) -> Goodness:
         k = int(f.sum())
         per.append(z2 / max(k - rank, 1))
         chi2, n = chi2 + z2, n + k
-        # lag 1: z is 0 off the channels used, so only pairs of them add to the sum
-        pair_sum += float(np.sum(z[:, :-1] * z[:, 1:], dtype=np.float64)
-                          + np.sum(z[:-1] * z[1:], dtype=np.float64))
-        pairs += int(np.sum(f[:, :-1] & f[:, 1:]) + np.sum(f[:-1] & f[1:]))
+        # lag 1: z is 0 off the channels used, so only pairs of them add to the sums
+        for a, b, fa, fb in ((z[:, :-1], z[:, 1:], f[:, :-1], f[:, 1:]),
+                             (z[:-1], z[1:], f[:-1], f[1:])):
+            pair_sum += float(np.sum(a * b, dtype=np.float64))
+            first += float(np.sum(np.square(a, dtype=np.float64), where=fb))
+            second += float(np.sum(np.square(b, dtype=np.float64), where=fa))
         # blobs: the residual summed over channels and 3x3, in sd of that sum under noise
         # (sums over the channel axis as slices: numpy's reductions over a short last axis
         # are slow)
@@ -249,7 +251,8 @@ def goodness(fits, targets, rank: int, noise=None) -> Goodness:
         methods.append(est.method)
         floors.append(float(est.floor[f].mean()) if k else math.nan)
     dof = max(n - rank, 1)
-    autocorr = (pair_sum / pairs) / (chi2 / n) if pairs and chi2 > 0 else math.nan
+    norm = math.sqrt(first * second)
+    autocorr = pair_sum / norm if norm > 0 else math.nan
     return Goodness(chi2_red=chi2 / dof, dof=dof, autocorr=float(autocorr),
                     blob_fraction=blob / max(pixels, 1), noise_sd=tuple(sds),
                     noise_method=tuple(methods), floor_fraction=tuple(floors),

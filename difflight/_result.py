@@ -115,19 +115,22 @@ class ImageMetrics:
 @dataclasses.dataclass(frozen=True)
 class Goodness:
     """How well the fit matches the target *to its noise*, the noise estimated from the
-    target alone (:mod:`difflight._noise`), over the fitted (not censored) channels; the
-    targets of a joint fit pooled.
+    target alone (:mod:`difflight._noise`), over the fitted channels that the target or the
+    fit puts more than 3 noise sd above black (see :func:`difflight._diagnostics.goodness`);
+    the targets of a joint fit pooled. Reported only: no status depends on it.
 
-    ``chi2_red`` ``sum(r^2 / sd^2) / dof``, ``dof = n - rank`` (about 1 when the residuals
-    are the noise; a noise-free target makes it huge whatever the fit); ``autocorr`` the
-    lag-1 spatial autocorrelation of the standardised residual ``r / sd`` (horizontal and
-    vertical neighbours both fitted, per channel, not mean-subtracted: about 0 for noise,
-    towards 1 for a smooth misfit); ``blob_fraction`` the largest connected region (4
-    neighbours) where the standardised residual, summed over the channels and a 3x3 window,
-    is beyond 2 of its noise standard deviations with one sign, as a fraction of the fitted
-    pixels; per target ``noise_sd`` (median over the fitted channels, linear radiance),
-    ``noise_method`` and ``floor_fraction`` (the share of fitted channels whose noise is the
-    quantisation or float-rounding floor); ``chi2_red_per_target`` for joint fits.
+    ``chi2_red`` ``sum(z^2) / dof`` of the standardised residuals ``z = (fit - target) /
+    sd``, ``dof = n - rank`` (about 1 when the residuals are the noise; above it by the
+    model error's share, so a nearly noise-free target makes it huge even for the best
+    fit); ``autocorr`` their lag-1 spatial autocorrelation ``sum z_i z_j / sqrt(sum z_i^2
+    sum z_j^2)`` over horizontal and vertical neighbours ``i, j`` both used, per channel,
+    not mean-subtracted (about 0 for noise, towards 1 for a smooth misfit or an offset);
+    ``blob_fraction`` the largest connected region (4 neighbours) where ``z`` summed over
+    the channels and a 3x3 window is beyond 2 of its noise sd with one sign, as a fraction
+    of the pixels used; per target ``noise_sd`` (median over the channels used, linear
+    radiance), ``noise_method`` and ``floor_fraction`` (the share of those channels whose
+    noise is mostly the quantisation or float-rounding floor); ``chi2_red_per_target`` for
+    joint fits.
     """
 
     chi2_red: float

@@ -163,11 +163,14 @@ def separation(rows: list[dict]) -> list[str]:
 _RULES = [
     ("chi2_red > 1.5", lambda r: r["chi2"] > 1.5),
     ("chi2_red > 2", lambda r: r["chi2"] > 2.0),
+    ("chi2_red > 3", lambda r: r["chi2"] > 3.0),
     ("autocorr > 0.3", lambda r: r["autocorr"] > 0.3),
     ("autocorr > 0.5", lambda r: r["autocorr"] > 0.5),
-    ("blob > 0.05", lambda r: r["blob"] > 0.05),
+    ("autocorr > 0.6", lambda r: r["autocorr"] > 0.6),
     ("blob > 0.1", lambda r: r["blob"] > 0.1),
-    ("chi2_red > 1.5 and autocorr > 0.3", lambda r: r["chi2"] > 1.5 and r["autocorr"] > 0.3),
+    ("blob > 0.25", lambda r: r["blob"] > 0.25),
+    ("chi2_red > 2 and autocorr > 0.5", lambda r: r["chi2"] > 2.0 and r["autocorr"] > 0.5),
+    ("chi2_red > 3 or autocorr > 0.6", lambda r: r["chi2"] > 3.0 or r["autocorr"] > 0.6),
 ]
 
 
