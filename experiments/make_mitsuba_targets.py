@@ -1,7 +1,9 @@
 """Physically based fitting targets rendered by Mitsuba 3 (``scalar_rgb``, ``path`` integrator).
 
-Each target is a diffuse scene lit by one Mitsuba ``spot`` emitter. For every target NAME the
-script writes, into ``--out-dir`` (default ``data/mitsuba``):
+Each target is a diffuse scene lit by one Mitsuba ``spot`` emitter (``TARGETS``), or by two
+separate ones (``TWO_LIGHT_TARGETS``: ``two_spots_wall``, a model-selection target whose scene
+file still holds ONE guessed spot). For every target NAME the script writes, into
+``--out-dir`` (default ``data/mitsuba``):
 
 * ``NAME.exr``: the Mitsuba render, linear RGB float32 radiance (via ``difflight.write_image``);
 * ``NAME.toml``: a difflight scene with the SAME camera, geometry (quads, 64 subdivisions) and
@@ -85,7 +87,14 @@ class Target:
     quads: tuple[Quad, ...]
     light: Light
     max_depth: int
-    guess: dict = field(default_factory=dict)  # first-guess theta_deg, phi_deg (full angles)
+    # First-guess theta_deg, phi_deg (full angles); optionally position / direction (default:
+    # the true ``light``'s).
+    guess: dict = field(default_factory=dict)
+    extra_lights: tuple[Light, ...] = ()  # further true emitters (not in the guess)
+
+    @property
+    def lights(self) -> tuple[Light, ...]:
+        return (self.light,) + self.extra_lights
 
 
 def _rot_z(v, deg):
@@ -118,6 +127,23 @@ TARGETS = {
         (OBLIQUE_WALL,), Light("spot", (0.0, -1.2, 0.0), (0.0, 1.0, 0.0), 30.0, 10.0, 1.0), 2,
         {"theta_deg": 30.0, "phi_deg": 45.0}),
 }
+
+# Two separate spots on the spot_wall setup, for model selection (one light vs two). Kept out of
+# TARGETS: the benchmarks that iterate over TARGETS (bench_realistic, goodness_check) take its
+# ``light`` as THE true light. A sits where spot_wall's light is, aimed left of and above the
+# centre; B 0.4 to the right, narrower and half as intense, aimed right of and below the
+# centre. The lit discs (inside the cutoffs) do not overlap, about 9 px apart at 128x128, and
+# both lie inside the frame (``light_layout`` in the JSON).
+TWO_LIGHT_TARGETS = {
+    "two_spots_wall": Target(
+        "two_spots_wall", "spot_wall's wall lit by two separate spots: A at spot_wall's place "
+        "aimed left of and above the centre, B 0.4 to the right, narrower (cutoff 15 / "
+        "beam_width 10) and half as intense, aimed right of and below the centre; direct only",
+        (WALL,), Light("spot", (0.0, -1.2, 0.0), (-0.3, 1.2, 0.15), 25.0, 12.5, 1.0), 2,
+        {"theta_deg": 20.0, "phi_deg": 60.0, "direction": (0.0, 1.0, 0.0)},
+        (Light("spot", (0.4, -1.2, 0.0), (0.2, 1.2, -0.3), 15.0, 10.0, 0.5),)),
+}
+ALL_TARGETS = {**TARGETS, **TWO_LIGHT_TARGETS}
 
 GUESS = {"falloff": 1.0, "attenuation": [0.5, 0.1, 0.5], "diffuse": [1.0, 1.0, 1.0]}
 
@@ -202,19 +228,27 @@ def sensor_dict(mi, res: int, spp: int, sampler: str) -> dict:
     }
 
 
-def mitsuba_scene_dict(quads, light: Light, res: int, spp: int, max_depth: int) -> dict:
+def _as_lights(light) -> tuple[Light, ...]:
+    return (light,) if isinstance(light, Light) else tuple(light)
+
+
+def mitsuba_scene_dict(quads, light, res: int, spp: int, max_depth: int) -> dict:
     """The Mitsuba scene: perspective sensor matching ``difflight.Camera.look_at`` (Mitsuba's
     ``look_at`` + ``fov_axis='x'`` gives the same image orientation: x right, row 0 at the top;
-    checked by ``geometry_check``), box pixel filter, one rectangle per quad."""
+    checked by ``geometry_check``), box pixel filter, one rectangle per quad; ``light`` is one
+    ``Light`` or a sequence of them (emitters ``light``, ``light_1``, ...)."""
     mi = _mitsuba()
+    lights = _as_lights(light)
     side = math.isqrt(spp)
     sampler = "stratified" if side * side == spp else "independent"
     scene = {
         "type": "scene",
         "integrator": {"type": "path", "max_depth": max_depth},
         "sensor": sensor_dict(mi, res, spp, sampler),
-        "light": _emitter(mi, light),
+        "light": _emitter(mi, lights[0]),
     }
+    for i, extra in enumerate(lights[1:], 1):
+        scene[f"light_{i}"] = _emitter(mi, extra)
     for i, q in enumerate(quads):
         scene[f"quad_{i}_{q.name}"] = {
             "type": "rectangle", "to_world": mi.ScalarTransform4f(quad_to_world(q)),
@@ -223,7 +257,7 @@ def mitsuba_scene_dict(quads, light: Light, res: int, spp: int, max_depth: int) 
     return scene
 
 
-def render_mitsuba(quads, light: Light, res: int, spp: int, max_depth: int,
+def render_mitsuba(quads, light, res: int, spp: int, max_depth: int,
                    passes: int = 1) -> tuple[np.ndarray, float, float | None]:
     """Render with ``passes`` independent seeds of ``spp // passes`` samples each and average.
 
@@ -293,8 +327,9 @@ def scene_toml(quads, light_tables: list[dict], res: int, comment: str,
 
 
 def guess_light_table(t: Target) -> dict:
-    return {"type": "spot", "position": list(t.light.position),
-            "direction": list(t.light.direction), "diffuse": GUESS["diffuse"],
+    return {"type": "spot", "position": list(t.guess.get("position", t.light.position)),
+            "direction": list(t.guess.get("direction", t.light.direction)),
+            "diffuse": GUESS["diffuse"],
             "theta_deg": t.guess["theta_deg"], "phi_deg": t.guess["phi_deg"],
             "falloff": GUESS["falloff"], "attenuation": GUESS["attenuation"]}
 
@@ -411,44 +446,136 @@ def _print_check(r: dict) -> None:
 # ----------------------------------------------------------------------------------------
 
 
+def _light_info(lt: Light) -> dict:
+    return {
+        "type": "spot", "position": list(lt.position), "direction": list(lt.direction),
+        "direction_unit": (np.asarray(lt.direction) / np.linalg.norm(lt.direction)).tolist(),
+        "cutoff_angle_deg": lt.cutoff_angle, "beam_width_deg": lt.beam_width,
+        "cutoff_angle_full_deg": 2 * lt.cutoff_angle,
+        "beam_width_full_deg": 2 * lt.beam_width,
+        "intensity": lt.intensity,
+        "intensity_units": "radiant intensity, W/sr (RGB [I, I, I]); surface radiance = "
+                           "albedo/pi * I * cos / d^2 * profile",
+        "profile": "1 for angle <= beam_width, (cutoff - angle)/(cutoff - beam_width) "
+                   "linear in angle up to cutoff_angle, 0 beyond (half angles)"}
+
+
+def _light_text(lt: Light) -> str:
+    return (f"cutoff_angle {lt.cutoff_angle:g}, beam_width {lt.beam_width:g} deg (half angles; "
+            f"D3D9 full phi ~ {2 * lt.cutoff_angle:g}, theta ~ {2 * lt.beam_width:g}),\n"
+            f"intensity {lt.intensity:g} W/sr (D3D9: diffuse {lt.intensity / math.pi:.4f} "
+            f"with attenuation [0, 0, 1])")
+
+
+def light_layout(quads, lights, res: int) -> dict:
+    """Where each light's cone (inside ``cutoff_angle``) meets the first quad's plane, per pixel
+    of the res x res camera image (pixel-centre rays, exact geometry, no rendering): pixels
+    per light, pixels inside two cones, the smallest pixel distance between two lights' discs,
+    each disc's bounding rows/cols and whether it reaches the image border."""
+    q = quads[0]
+    eye, tgt = np.asarray(CAMERA["eye"], float), np.asarray(CAMERA["target"], float)
+    fwd = (tgt - eye) / np.linalg.norm(tgt - eye)
+    right = np.cross(fwd, CAMERA["up"])
+    right /= np.linalg.norm(right)
+    up = np.cross(right, fwd)
+    half = math.tan(math.radians(CAMERA["fov_deg"]) / 2)
+    u = ((np.arange(res) + 0.5) / res * 2 - 1) * half
+    cols, rows = np.meshgrid(u, -u)
+    rays = fwd + cols[..., None] * right + rows[..., None] * up
+    n = np.asarray(q.normal, float)
+    s = np.dot(np.asarray(q.center, float) - eye, n) / (rays @ n)
+    pts = eye + s[..., None] * rays
+    masks = []
+    for lt in lights:
+        d = np.asarray(lt.direction, float) / np.linalg.norm(lt.direction)
+        v = pts - np.asarray(lt.position, float)
+        v /= np.linalg.norm(v, axis=-1, keepdims=True)
+        masks.append(np.degrees(np.arccos(np.clip(v @ d, -1.0, 1.0))) < lt.cutoff_angle)
+    out = {"method": "pixel-centre camera rays onto the wall plane; a pixel is in a light's "
+                     "disc where its angle from the spot axis is below cutoff_angle",
+           "lights": []}
+    for m in masks:
+        idx = np.argwhere(m)
+        out["lights"].append({
+            "pixels": int(m.sum()),
+            "rows": [int(idx[:, 0].min()), int(idx[:, 0].max())] if len(idx) else None,
+            "cols": [int(idx[:, 1].min()), int(idx[:, 1].max())] if len(idx) else None,
+            "touches_border": bool(m[0].any() or m[-1].any() or m[:, 0].any()
+                                   or m[:, -1].any())})
+    both = np.zeros((res, res), int)
+    for m in masks:
+        both += m
+    out["pixels_in_two_or_more_discs"] = int((both >= 2).sum())
+    gaps = []
+    for i in range(len(masks)):
+        for j in range(i + 1, len(masks)):
+            a, b = np.argwhere(masks[i]), np.argwhere(masks[j])
+            gaps.append(float(np.sqrt(((a[:, None] - b[None]) ** 2).sum(-1)).min()))
+    out["min_gap_px"] = round(min(gaps), 3) if gaps else None
+    return out
+
+
 def make_target(t: Target, out_dir: str, res: int, spp: int, passes: int) -> dict:
     import difflight as dl
 
     mi = _mitsuba()
-    img, seconds, noise = render_mitsuba(t.quads, t.light, res, spp, t.max_depth, passes)
+    lights = t.lights
+    img, seconds, noise = render_mitsuba(t.quads, lights, res, spp, t.max_depth, passes)
     exr = os.path.join(out_dir, f"{t.name}.exr")
     dl.write_image(exr, img)
     lt = t.light
-    comment = (f"difflight FIRST GUESS for the Mitsuba 3 target {t.name}.exr "
-               f"(written by experiments/make_mitsuba_targets.py).\n"
-               f"{t.description}.\n"
-               f"True light (Mitsuba spot, see {t.name}.json): cutoff_angle {lt.cutoff_angle:g}"
-               f", beam_width {lt.beam_width:g} deg (half angles; D3D9 full phi ~ "
-               f"{2 * lt.cutoff_angle:g}, theta ~ {2 * lt.beam_width:g}),\n"
-               f"intensity {lt.intensity:g} W/sr (D3D9: diffuse {lt.intensity / math.pi:.4f} "
-               f"with attenuation [0, 0, 1]). The light below is deliberately off.\n"
-               f"  fit-light-params {t.name}.exr --scene {t.name}.toml\n"
-               f"Angles are in degrees in this file; colours are linear RGB.")
+    head = (f"difflight FIRST GUESS for the Mitsuba 3 target {t.name}.exr "
+            f"(written by experiments/make_mitsuba_targets.py).\n"
+            f"{t.description}.\n")
+    if len(lights) == 1:
+        comment = (head + f"True light (Mitsuba spot, see {t.name}.json): {_light_text(lt)}. "
+                   f"The light below is deliberately off.\n"
+                   f"  fit-light-params {t.name}.exr --scene {t.name}.toml\n")
+    else:
+        comment = head + f"True lights ({len(lights)} Mitsuba spots, see {t.name}.json):\n"
+        for k, x in enumerate(lights):
+            comment += (f"{chr(65 + k)}: at {list(x.position)} toward {list(x.direction)}, "
+                        f"{_light_text(x)}.\n")
+        g = guess_light_table(t)
+        comment += (f"The guess below is ONE spot (at {g['position']}, toward "
+                    f"{g['direction']}: the wall centre), deliberately off, as from a user who\n"
+                    f"believes there is one light; model selection should find two:\n"
+                    f"  fit-light-params {t.name}.exr --scene {t.name}.toml --model all\n")
+    comment += "Angles are in degrees in this file; colours are linear RGB."
     toml_path = os.path.join(out_dir, f"{t.name}.toml")
     with open(toml_path, "w") as fh:
         fh.write(scene_toml(t.quads, [guess_light_table(t)], res, comment))
     dl.load_scene(toml_path)  # must load
 
-    # How far the D3D9 model is from this target at its closest parameters (not a fit).
-    eq = d3d9_equivalent(lt)
-    eq_table = {"type": "spot", "position": list(lt.position), "direction": list(lt.direction),
-                "diffuse": eq["diffuse"], "theta_deg": eq["theta_deg"],
-                "phi_deg": eq["phi_deg"], "falloff": eq["falloff"],
-                "attenuation": eq["attenuation"]}
+    # How far the D3D9 model is from this target at its closest parameters (not a fit); with
+    # several lights, all their equivalents rendered together.
+    eqs = [d3d9_equivalent(x) for x in lights]
+    eq_tables = [{"type": "spot", "position": list(x.position), "direction": list(x.direction),
+                  "diffuse": eq["diffuse"], "theta_deg": eq["theta_deg"],
+                  "phi_deg": eq["phi_deg"], "falloff": eq["falloff"],
+                  "attenuation": eq["attenuation"]} for x, eq in zip(lights, eqs)]
     with tempfile.TemporaryDirectory() as tmp:
         p = os.path.join(tmp, "eq.toml")
         with open(p, "w") as fh:
-            fh.write(scene_toml(t.quads, [eq_table], res, "d3d9 equivalent"))
+            fh.write(scene_toml(t.quads, eq_tables, res, "d3d9 equivalent"))
         eq_img = _difflight_render(p)
     peak = float(img.max())
     rms = float(np.sqrt(np.mean((eq_img - img) ** 2)))
-    eq["rms_diff_vs_target_over_max"] = round(rms / peak, 5)
-    eq["max_abs_diff_vs_target_over_max"] = round(float(np.abs(eq_img - img).max()) / peak, 5)
+    diffs = {"rms_diff_vs_target_over_max": round(rms / peak, 5),
+             "max_abs_diff_vs_target_over_max":
+                 round(float(np.abs(eq_img - img).max()) / peak, 5)}
+    if len(lights) == 1:
+        eq = eqs[0]
+        eq.update(diffs)
+        light_keys = {"light": _light_info(lt)}
+    else:
+        eq = {"lights": eqs, **diffs,
+              "note": "each light's D3D9 equivalent as for one light; the differences are "
+                      "for all of them rendered together"}
+        light_keys = {"n_lights": len(lights),
+                      "lights": [{"label": chr(65 + k), **_light_info(x)}
+                                 for k, x in enumerate(lights)],
+                      "light_layout": light_layout(t.quads, lights, res)}
 
     info = {
         "name": t.name, "description": t.description,
@@ -464,22 +591,15 @@ def make_target(t: Target, out_dir: str, res: int, spp: int, passes: int) -> dic
         "quads": [{"name": q.name, "center": list(q.center), "normal": list(q.normal),
                    "up": list(q.up), "size": list(q.size), "reflectance": q.reflectance}
                   for q in t.quads],
-        "light": {
-            "type": "spot", "position": list(lt.position), "direction": list(lt.direction),
-            "direction_unit": (np.asarray(lt.direction) / np.linalg.norm(lt.direction)).tolist(),
-            "cutoff_angle_deg": lt.cutoff_angle, "beam_width_deg": lt.beam_width,
-            "cutoff_angle_full_deg": 2 * lt.cutoff_angle,
-            "beam_width_full_deg": 2 * lt.beam_width,
-            "intensity": lt.intensity,
-            "intensity_units": "radiant intensity, W/sr (RGB [I, I, I]); surface radiance = "
-                               "albedo/pi * I * cos / d^2 * profile",
-            "profile": "1 for angle <= beam_width, (cutoff - angle)/(cutoff - beam_width) "
-                       "linear in angle up to cutoff_angle, 0 beyond (half angles)"},
+        **light_keys,
         "d3d9_equivalent": eq,
         "first_guess": guess_light_table(t),
     }
+    if len(lights) > 1:
+        info["first_guess_note"] = ("ONE spot at light A's position aimed at the wall centre "
+                                    "(a user who believes there is one light)")
     if t.max_depth > 2:  # share of the light that bounced more than once
-        direct, s2, _ = render_mitsuba(t.quads, lt, res, spp, 2, passes)
+        direct, s2, _ = render_mitsuba(t.quads, lights, res, spp, 2, passes)
         seconds += s2
         lit = direct.mean(-1) > 0.02 * direct.max()
         frac = (img - direct).mean(-1)[lit] / np.maximum(img.mean(-1)[lit], 1e-12)
@@ -492,7 +612,7 @@ def make_target(t: Target, out_dir: str, res: int, spp: int, passes: int) -> dic
     noise_txt = f", noise std {noise:.2e} ({noise / peak:.2e} of max)" if noise else ""
     print(f"{t.name}: {res}x{res}, {spp} spp, max_depth {t.max_depth}: rendered in "
           f"{info['render_seconds']:.2f} s{noise_txt}; max {peak:.4f}; d3d9-equivalent rms "
-          f"diff {100 * eq['rms_diff_vs_target_over_max']:.2f}% of max -> {exr}")
+          f"diff {100 * diffs['rms_diff_vs_target_over_max']:.2f}% of max -> {exr}")
     return info
 
 
@@ -505,7 +625,7 @@ def main(argv=None) -> int:
     ap.add_argument("--res", type=int, default=None, help="image size (default 128; quick 32)")
     ap.add_argument("--spp", type=int, default=None,
                     help="samples per pixel (default 512 = 2 seeds x 256; quick 4)")
-    ap.add_argument("--only", nargs="+", choices=sorted(TARGETS), default=None)
+    ap.add_argument("--only", nargs="+", choices=sorted(ALL_TARGETS), default=None)
     ap.add_argument("--no-check", action="store_true", help="skip the geometry check")
     args = ap.parse_args(argv)
 
@@ -517,7 +637,7 @@ def main(argv=None) -> int:
     res = args.res or (32 if args.quick else 128)
     spp = args.spp or (4 if args.quick else 512)
     passes = 2 if spp >= 2 and spp % 2 == 0 else 1
-    names = args.only or (["spot_wall"] if args.quick else list(TARGETS))
+    names = args.only or (["spot_wall"] if args.quick else list(ALL_TARGETS))
     out_dir = args.out_dir or (tempfile.mkdtemp(prefix="mitsuba_targets_") if args.quick
                                else DEFAULT_OUT)
     os.makedirs(out_dir, exist_ok=True)
@@ -525,7 +645,7 @@ def main(argv=None) -> int:
           f"out dir {os.path.abspath(out_dir)}")
     t0 = time.perf_counter()
     for name in names:
-        make_target(TARGETS[name], out_dir, res, spp, passes)
+        make_target(ALL_TARGETS[name], out_dir, res, spp, passes)
     if not args.no_check:
         walls = ("front",) if args.quick else ("front", "oblique")
         for wall in walls:
