@@ -49,6 +49,7 @@ from ._scene_file import SceneError as SceneError
 from ._scene_file import load_scene as load_scene
 from ._select import Candidate as Candidate
 from ._select import Selection as Selection
+from ._select import model_error_floor as model_error_floor
 from ._select import select_model as select_model
 from ._shading import VertexMap as VertexMap
 from ._shading import interpolate as interpolate

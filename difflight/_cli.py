@@ -134,23 +134,28 @@ def fit_options(args) -> FitOptions:
                       multistart=args.multistart, colourspace=args.colourspace)
 
 
-def _fit_document(targets, scene, args, free, monitor) -> tuple[dict, object]:
-    """Fit (or select a model) and return the JSON document and the result."""
+def _fit_document(targets, scene, args, free, monitor) -> tuple[dict, object, str | None]:
+    """Fit (or select a model) and return the JSON document, the result and (``--model
+    all``) the ranking as text."""
     from ._fit import fit
     from ._select import select_model
 
     monitor.note(f"fitting {', '.join(map(str, targets))} with model {args.model}, solver "
                  f"{args.solver}, free {','.join(free)}")
     options = fit_options(args)
+    selection = None
     if args.model == "all":
         selection = select_model(targets, scene, options, free=free, monitor=monitor)
-        result, table = selection.best, selection.table()
+        result = selection.best
     else:
-        result, table = fit(targets, scene, options, free=free, monitor=monitor), None
+        result = fit(targets, scene, options, free=free, monitor=monitor)
     doc = result.to_json(timings=not args.no_timings)
-    if table is not None:
-        doc["models"] = table
-    return doc, result
+    if selection is None:
+        return doc, result, None
+    doc["models"] = selection.table()
+    doc["model_selection"] = {"floor_rmse": selection.floor_rmse,
+                              "notes": list(selection.notes)}
+    return doc, result, selection.ranking()
 
 
 def _fit(args) -> int:
@@ -178,13 +183,15 @@ def _fit(args) -> int:
         if out:
             check_output_path(out, overwrite=args.force)
     with SignalMonitor(quiet=args.quiet) as monitor:
-        doc, result = _fit_document(args.targets, scene, args, free, monitor)
+        doc, result, ranking = _fit_document(args.targets, scene, args, free, monitor)
     if args.out:
         write_bytes_atomically(args.out, json_bytes(doc), overwrite=args.force)
     if args.report:
         from ._report import save_report
 
         save_report(result, args.report, overwrite=args.force)
+    if ranking is not None:
+        print(ranking, file=sys.stderr if args.quiet else sys.stdout)
     print(result.summary(), file=sys.stderr if args.quiet else sys.stdout)
     if doc["status"] == "interrupted":
         return _exit_for_signal(monitor)
@@ -203,7 +210,8 @@ def _fit_batch(args, free, monitor) -> int:
     enable_persistent_cache()
 
     def fit_one(target, scene_path):
-        doc, _ = _fit_document([target], _scene_of(scene_path, args), args, free, monitor)
+        doc, _, _ = _fit_document([target], _scene_of(scene_path, args), args, free,
+                                  monitor)
         return doc
 
     summary = run_batch(args.batch, args.out_dir, fit_one, redo=args.force,

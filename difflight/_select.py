@@ -1,8 +1,17 @@
-"""Model selection: fit each lighting model with one and two spot lights, rank by BIC.
+"""Model selection: fit each lighting model with one and two spot lights, rank by BIC with a
+model-error floor.
 
-``BIC = n ln(RSS / n) + k ln(n)`` with ``k`` the number of *identifiable* parameters (the
-Jacobian's rank at the solution), so a parameter the image cannot determine costs nothing and
-earns nothing; the smallest model the data supports wins.
+``BIC = n ln(max(RSS / n, s_model^2)) + k ln(n)`` with ``k`` the number of *identifiable*
+parameters (the Jacobian's rank at the solution), so a parameter the image cannot determine
+costs nothing and earns nothing, and ``s_model = model_error x`` the target's peak (the
+99.5th percentile of the fitted pixels' brightest channel). The floor is what a light model
+is asked to explain: another renderer's spot (Blender's smoothstep blend, Mitsuba's linear
+ramp) differs from every D3D9 spot by a few thousandths of the peak, and two stacked D3D9
+spots shaped to that difference lowered the RSS tenfold on a single Cycles spot, which plain
+BIC with ~10^5 pixels then chose. Below the floor candidates tie on fit and the one with
+fewer parameters wins. So where the best one-spot fit already reaches the floor no two-spot
+candidate can win, and none is fitted (the selection's ``notes`` say so): the usual case,
+one light, costs one fit per model.
 """
 
 from __future__ import annotations
@@ -12,8 +21,8 @@ import math
 
 import equinox as eqx
 import jax.numpy as jnp
+import numpy as np
 
-from ._diagnostics import bic
 from ._fit import fit
 from ._lighting import MODELS
 from ._lights import SpotLight
@@ -22,7 +31,10 @@ from ._options import DEFAULT_FREE, FitOptions
 from ._params import parse_free
 from ._result import FitResult
 
-__all__ = ["Candidate", "Selection", "select_model", "spill_guess"]
+__all__ = ["Candidate", "Selection", "floored_bic", "model_error_floor", "select_model",
+           "spill_guess"]
+
+MODEL_ERROR = 0.01  # default floor: 1% of the target's peak brightness (RMSE)
 
 
 def spill_guess(light: SpotLight) -> SpotLight:
@@ -31,6 +43,26 @@ def spill_guess(light: SpotLight) -> SpotLight:
     return eqx.tree_at(lambda lt: (lt.phi, lt.theta, lt.diffuse), light,
                        (jnp.asarray(phi, light.phi.dtype),
                         jnp.asarray(0.3 * phi, light.theta.dtype), 0.3 * light.diffuse))
+
+
+def model_error_floor(result: FitResult, model_error: float = MODEL_ERROR) -> float:
+    """The floor ``s_model^2`` of ``RSS / n`` for the targets of ``result``: the mean over
+    them (by residual count) of ``(model_error x peak)^2``, with ``peak`` the 99.5th
+    percentile of a target's fitted pixels' brightest channel."""
+    total, count = 0.0, 0
+    for t in result.targets:
+        values = np.asarray(t.image)[np.asarray(t.mask)]
+        if not values.size:
+            continue
+        peak = float(np.percentile(values.max(-1), 99.5))
+        total += values.size * (model_error * peak) ** 2
+        count += values.size
+    return total / count if count else 0.0
+
+
+def floored_bic(rss: float, n: int, k: int, floor: float = 0.0) -> float:
+    """``n ln(max(RSS / n, floor)) + k ln(n)``; ``floor = 0`` is plain BIC."""
+    return n * math.log(max(rss / n, floor, 1e-300)) + k * math.log(n)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -44,13 +76,13 @@ class Candidate:
     bic: float
 
     @classmethod
-    def of(cls, model: str, lights: int, result: FitResult) -> Candidate:
+    def of(cls, model: str, lights: int, result: FitResult, floor: float = 0.0) -> Candidate:
         """A fit scored as :func:`select_model` scores its candidates (also for fits it
-        does not make itself): BIC with the identifiable parameters, inf where the fit
-        ended non-finite."""
+        does not make itself): BIC with the identifiable parameters and the model-error
+        ``floor`` of ``RSS / n`` (0: plain BIC), inf where the fit ended non-finite."""
         k = int(result.identifiability.rank)
-        score = (bic(result.rss, result.n_residuals, k) if math.isfinite(result.rss)
-                 else math.inf)
+        score = (floored_bic(result.rss, result.n_residuals, k, floor)
+                 if math.isfinite(result.rss) else math.inf)
         return cls(model, lights, result, k, score)
 
     def row(self) -> dict:
@@ -63,9 +95,12 @@ class Candidate:
 @dataclasses.dataclass(frozen=True)
 class Selection:
     """Every candidate of a model selection, best (lowest BIC, then fewest parameters)
-    first. ``best`` is the winner's :class:`~difflight.FitResult`."""
+    first. ``best`` is the winner's :class:`~difflight.FitResult`; ``floor_rmse`` the
+    model-error floor as an RMSE; ``notes`` what was not fitted and why."""
 
     candidates: tuple[Candidate, ...]
+    floor_rmse: float = 0.0
+    notes: tuple[str, ...] = ()
 
     @property
     def best(self) -> FitResult:
@@ -75,6 +110,17 @@ class Selection:
         """One row per candidate, best first (the JSON result's ``models``)."""
         return [c.row() for c in self.candidates]
 
+    def ranking(self) -> str:
+        """The ranking as a text table (what the CLI prints)."""
+        lines = [f"{'rank':>4}  {'model':8} {'spots':>5}  {'status':10} {'RMSE':>10} "
+                 f"{'k':>3} {'BIC':>14}"]
+        for i, c in enumerate(self.candidates, 1):
+            rmse = c.result.metrics.rmse if c.result.metrics is not None else math.nan
+            lines.append(f"{i:4d}  {c.model:8} {c.lights:5d}  {c.result.status.value:10} "
+                         f"{rmse:10.4g} {c.n_params:3d} {c.bic:14.6g}")
+        lines.append(f"model-error floor: RMSE {self.floor_rmse:.4g}")
+        return "\n".join(lines + list(self.notes))
+
     def get(self, model: str, lights: int = 1) -> Candidate:
         for c in self.candidates:
             if c.model == model and c.lights == lights:
@@ -82,17 +128,38 @@ class Selection:
         raise KeyError(f"no candidate {model!r} with {lights} light(s)")
 
 
-def select_model(targets, scene, options: FitOptions = FitOptions(), *, models=MODELS,
-                 max_lights: int = 2, free=DEFAULT_FREE, monitor: Monitor | None = None
-                 ) -> Selection:
-    """Fit every (model, number of spots) candidate with ``options`` (its ``model`` is
-    replaced by each candidate's) and rank them by BIC.
+class _Labelled(Monitor):
+    """Passes everything on to ``inner``, with each stage named after the candidate."""
 
-    The two-spot candidate also frees the second spot's ``diffuse`` (its share of the light).
-    Work is shared: the targets are rasterized once and compiled programs are reused (both
-    are cached by scene), and each model's two-spot candidate starts from its one-spot fit
-    (the fitted spot plus a wider, dimmer spill, :func:`spill_guess`), so its solve refines
-    rather than starts over.
+    def __init__(self, inner: Monitor, label: str):
+        self.inner, self.label = inner, label
+
+    def stage(self, name: str) -> None:
+        self.inner.stage(f"[{self.label}] {name}")
+
+    def progress(self, step: int, loss: float) -> None:
+        self.inner.progress(step, loss)
+
+    def note(self, text: str) -> None:
+        self.inner.note(f"[{self.label}] {text}")
+
+    def should_stop(self) -> bool:
+        return self.inner.should_stop()
+
+
+def select_model(targets, scene, options: FitOptions = FitOptions(), *, models=MODELS,
+                 max_lights: int = 2, free=DEFAULT_FREE, monitor: Monitor | None = None,
+                 model_error: float = MODEL_ERROR) -> Selection:
+    """Fit every (model, number of spots) candidate with ``options`` (its ``model`` is
+    replaced by each candidate's) and rank them by BIC with a model-error floor of
+    ``model_error`` times the target's peak (RMSE; 0 for plain BIC; see the module).
+
+    Every model is fitted with one spot first. Two-spot candidates (the second spot also
+    frees its ``diffuse``, its share of the light; it starts as a wider, dimmer spill of the
+    model's one-spot fit, :func:`spill_guess`) are fitted only where the best one-spot fit
+    is above the floor: otherwise none can score better. Work is shared: the targets are
+    rasterized once and compiled programs are reused (both are cached by scene). Progress
+    stages are labelled with the candidate.
     """
     free = parse_free(free)
     monitor = Monitor() if monitor is None else monitor
@@ -103,24 +170,48 @@ def select_model(targets, scene, options: FitOptions = FitOptions(), *, models=M
     for m in models:
         if m not in MODELS:
             raise ValueError(f"unknown model {m!r}; expected one of {', '.join(MODELS)}")
-    candidates = []
+    if not (math.isfinite(model_error) and model_error >= 0):
+        raise ValueError(f"model_error must be a number >= 0, got {model_error!r}")
+    singles: dict[str, FitResult] = {}
     for model in models:
-        start = spots[0]
-        for n_lights in range(1, max_lights + 1):
-            if n_lights == 1:
-                lights, free_per = [start], [free]
-            else:
-                lights = [start, spill_guess(start)]
-                free_per = [free, tuple(dict.fromkeys(free + ("diffuse",)))]
-            monitor.stage(f"candidate {model}, {n_lights} spot(s)")
-            res = fit(targets, scene, options.replace(model=model), free=free_per,
-                      lights=lights, monitor=monitor)
-            candidates.append(Candidate.of(model, n_lights, res))
+        res = _candidate_fit(targets, scene, options, model, [spots[0]], [free], monitor)
+        singles[model] = res
+        if res.status.value == "interrupted":
+            break
+    floor = model_error_floor(next(iter(singles.values())), model_error)
+
+    def scored(model, n_lights, res):
+        return Candidate.of(model, n_lights, res, floor)
+
+    candidates = [scored(m, 1, r) for m, r in singles.items()]
+    notes = []
+    interrupted = any(r.status.value == "interrupted" for r in singles.values())
+    finite = [c for c in candidates if math.isfinite(c.bic)]
+    best_ratio = (min(c.result.rss / c.result.n_residuals for c in finite) / floor
+                  if finite and floor > 0 else math.inf)
+    if max_lights >= 2 and not interrupted and best_ratio <= 1.0:
+        best = min(finite, key=lambda c: c.result.rss)
+        notes.append(f"two-spot candidates not fitted: the best one-spot fit ({best.model}, "
+                     f"RMSE {math.sqrt(best.result.rss / best.result.n_residuals):.4g}) is "
+                     f"within the model-error floor (RMSE {math.sqrt(floor):.4g}, "
+                     f"{100 * model_error:g}% of the peak), so no two-spot model can score "
+                     "better")
+    elif max_lights >= 2 and not interrupted:
+        free2 = [free, tuple(dict.fromkeys(free + ("diffuse",)))]
+        for model, single in singles.items():
+            start = spots[0] if single.status.value in ("nonfinite", "diverged") else \
+                single.lights[0]
+            res = _candidate_fit(targets, scene, options, model, [start, spill_guess(start)],
+                                 free2, monitor)
+            candidates.append(scored(model, 2, res))
             if res.status.value == "interrupted":
                 break
-            if n_lights == 1 and res.status.value not in ("nonfinite", "diverged"):
-                start = res.lights[0]
-        if candidates and candidates[-1].result.status.value == "interrupted":
-            break
     candidates.sort(key=lambda c: (c.bic, c.n_params))
-    return Selection(tuple(candidates))
+    return Selection(tuple(candidates), floor_rmse=math.sqrt(floor), notes=tuple(notes))
+
+
+def _candidate_fit(targets, scene, options, model, lights, free, monitor) -> FitResult:
+    label = f"{model}, {len(lights)} spot{'s' if len(lights) > 1 else ''}"
+    monitor.stage(f"candidate {label}")
+    return fit(targets, scene, options.replace(model=model), free=free, lights=lights,
+               monitor=_Labelled(monitor, label))

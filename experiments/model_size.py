@@ -76,14 +76,15 @@ def candidates(name, target, scene, guess, true_lights, models, options) -> list
     for model in models:
         out.append(sel.get(model, 1))
         if not two_lights:
-            out.append(sel.get(model, 2))
+            # a two-spot candidate is fitted only where one spot stays above the floor
+            out.extend(c for c in sel.candidates if c.model == model and c.lights == 2)
             continue
         g2 = [dl.SpotLight(lt.position + jnp.array([0.1, 0.0, -0.1]), lt.direction,
                            diffuse=lt.diffuse, theta=math.radians(15), phi=math.radians(50),
                            falloff=1.0, attenuation=(0.5, 0.1, 0.5)) for lt in true_lights]
         f = FREE + ("diffuse", "position", "direction")
         r = dl.fit(target, scene, options.replace(model=model), free=[f, f], lights=g2)
-        out.append(dl.Candidate.of(model, 2, r))
+        out.append(dl.Candidate.of(model, 2, r, sel.floor_rmse ** 2))
     return out
 
 

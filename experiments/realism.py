@@ -237,7 +237,10 @@ def fit_models(t: dict, max_lights: int, max_steps: int = 300) -> list[dict]:
     rows = []
     for model in dl.MODELS:
         for n in range(1, max_lights + 1):
-            c = sel.get(model, n)
+            try:
+                c = sel.get(model, n)
+            except KeyError:  # a two-spot candidate below the model-error floor: not fitted
+                continue
             rows.append(table_row(t, model, n, c.result, c.n_params, c.bic))
     return rows
 
@@ -246,7 +249,7 @@ def fit_one(t: dict, model: str, guess, max_steps: int = 300) -> dict:
     """One fit with one spot from ``guess``."""
     res = dl.fit(target_of(t), t["scene"], options(max_steps).replace(model=model), free=FREE,
                  lights=[guess])
-    c = dl.Candidate.of(model, 1, res)
+    c = dl.Candidate.of(model, 1, res, dl.model_error_floor(res))
     return table_row(t, model, 1, res, c.n_params, c.bic)
 
 
