@@ -2,7 +2,8 @@
 yardstick of the goodness-of-fit numbers in :mod:`difflight._diagnostics`.
 
 The high-pass is the fourth difference ``[1, -2, 1] x [1, -2, 1] / 6`` of each channel on
-non-overlapping 3x3 blocks (independent values; unit gain on white noise). It cancels every
+non-overlapping 3x3 blocks (independent values; unit gain on white noise; overlapping ones
+when a channel would have fewer than 800). It cancels every
 cubic in x and y: the smooth ramps of a spot's penumbra leave ~10-20 times less than the
 2x2 difference ``(a - b - c + d) / 2`` does (which cancels only ``f(x) + g(y)``: measured on
 the Cycles and Mitsuba EXRs of ``data/``, whose nearly noise-free penumbrae read as 1e-4
@@ -212,18 +213,20 @@ _HIGHPASS = {  # weights (rows of the block), their norm, the lattice step on in
 }
 
 
-def _highpass(v: np.ndarray, ok: np.ndarray, name: str):
-    """The high-pass of ``v`` (H, W, C) on non-overlapping blocks (independent values):
-    (values, block means, blocks wholly in ``ok``, the values' step on integer ``v``),
-    each (H // k, W // k, C) but the step. Unit gain on white noise."""
+def _highpass(v: np.ndarray, ok: np.ndarray, name: str, stride: int | None = None):
+    """The high-pass of ``v`` (H, W, C) on blocks ``stride`` apart (default: the block size,
+    non-overlapping, independent values): (values, block means, blocks wholly in ``ok``,
+    the values' step on integer ``v``), each (blocks down, blocks across, C) but the step.
+    Unit gain on white noise."""
     weights, norm, step = _HIGHPASS[name]
     k = weights.shape[0]
-    hh, ww = v.shape[0] - v.shape[0] % k, v.shape[1] - v.shape[1] % k
+    s = k if stride is None else stride
+    hh, ww = v.shape[0] - k + 1, v.shape[1] - k + 1  # block corners
     cells = [(i, j) for i in range(k) for j in range(k)]
-    q = {c: v[c[0]:hh:k, c[1]:ww:k] for c in cells}
+    q = {c: v[c[0]:c[0] + hh:s, c[1]:c[1] + ww:s] for c in cells}
     diff = sum(np.float32(weights[c] / norm) * q[c] for c in cells)
     mean = sum(q.values()) * np.float32(1.0 / (k * k))
-    inside = np.logical_and.reduce([ok[i:hh:k, j:ww:k] for i, j in cells])
+    inside = np.logical_and.reduce([ok[i:i + hh:s, j:j + ww:s] for i, j in cells])
     return diff, mean, inside, step
 
 
@@ -275,7 +278,11 @@ def estimate_noise(image: np.ndarray, mask: np.ndarray | None = None,
         ftype = np.float16 if depth == 16 else np.float32
         at = np.maximum(np.abs(lvl_pix), np.float32(_FLOAT_FLOOR_LEVEL * max(peak, 1e-30)))
         floor2 = np.spacing(at.astype(ftype)).astype(np.float32) ** 2 / np.float32(12)
-    diff, mean, inside, least = _highpass(v, np.broadcast_to(ok, x.shape), highpass)
+    ok = np.broadcast_to(ok, x.shape)
+    diff, mean, inside, least = _highpass(v, ok, highpass)
+    if inside.sum(axis=(0, 1)).min() < _MAX_BINS * _MIN_BIN:
+        # a small image or mask: overlapping blocks (correlated values, but more of them)
+        diff, mean, inside, least = _highpass(v, ok, highpass, stride=1)
     if not quantised:
         least = 0.0
     coef = np.zeros((3, nch))  # per channel (a, b, c): var = a + b level + c slope^2

@@ -129,7 +129,7 @@ def test_goodness_tells_a_wrong_fit_from_a_right_one(photo_fits):
     """The right fit's residuals are the noise: chi2_red 1 within 10%, autocorrelation
     within 0.05 of 0, no blob over 2% of the pixels. The wrong one converges too, with
     R^2 above 0.99, but chi2_red > 2, autocorrelation > 0.5 and a blob over a tenth of the
-    pixels (measured: 3.9, 0.74, 0.19)."""
+    pixels (measured: 4.0, 0.74, 0.19; the right one 1.00, 0.01, 0.003)."""
     right, wrong = photo_fits
     assert right.converged and wrong.converged and wrong.metrics.r2 > 0.99
     g = right.goodness

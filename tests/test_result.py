@@ -65,8 +65,10 @@ def test_result_records_and_json(small):
     assert doc["scene"] is None  # built in Python, not read from a file
     assert "time_s" in doc and "time_s" not in res.to_json(timings=False)
     assert doc["correlation"]["names"] == list(res.identifiability.names)
-    # goodness: the residuals against the target's own noise (a noise-free float render
-    # here, whose noise is float32 rounding; the fit of its own model matches to that)
+    # goodness: the residuals against the target's own noise. The target is a noise-free
+    # float render; its high-pass sees the Gouraud shading's kinks at the mesh's edges
+    # (every few pixels at 40^2), a "noise" far below a photo's, which the fit of the same
+    # model matches far better.
     assert isinstance(res.goodness, Goodness)
     g = doc["goodness"]
     assert set(g) == {"chi2_red", "dof", "autocorr", "blob_fraction", "noise_sd",
@@ -74,7 +76,9 @@ def test_result_records_and_json(small):
     # the channels it uses: lit (above 3 noise sd) in the target or the fit
     assert 0 < g["dof"] < res.n_residuals - res.identifiability.rank
     assert g["noise_method"] == ["float32 linear, 3x3 high-pass, level"]
-    assert g["noise_sd"][0] < 1e-7 and g["chi2_red"] < 10 and 0 <= g["blob_fraction"] <= 1
+    peak = float(target.max())
+    assert g["noise_sd"][0] < 0.002 * peak and g["chi2_red"] < 0.1
+    assert 0 <= g["blob_fraction"] <= 1
     json.dumps(g, allow_nan=False)
 
 
