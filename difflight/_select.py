@@ -11,7 +11,8 @@ spots shaped to that difference lowered the RSS tenfold on a single Cycles spot,
 BIC with ~10^5 pixels then chose. Below the floor candidates tie on fit and the one with
 fewer parameters wins. So where the best one-spot fit already reaches the floor no two-spot
 candidate can win, and none is fitted (the selection's ``notes`` say so): the usual case,
-one light, costs one fit per model.
+one light, costs one fit per model. Above it, the second spot is a light of its own where the
+one-spot fit leaves a region of light off its axis (:func:`separate_spot`), else a spill.
 """
 
 from __future__ import annotations
@@ -32,7 +33,7 @@ from ._params import parse_free
 from ._result import FitResult
 
 __all__ = ["Candidate", "Selection", "floored_bic", "model_error_floor", "select_model",
-           "spill_guess"]
+           "separate_spot", "spill_guess"]
 
 MODEL_ERROR = 0.01  # default floor: 1% of the target's peak brightness (RMSE)
 
@@ -63,6 +64,70 @@ def model_error_floor(result: FitResult, model_error: float = MODEL_ERROR) -> fl
 def floored_bic(rss: float, n: int, k: int, floor: float = 0.0) -> float:
     """``n ln(max(RSS / n, floor)) + k ln(n)``; ``floor = 0`` is plain BIC."""
     return n * math.log(max(rss / n, floor, 1e-300)) + k * math.log(n)
+
+
+def separate_spot(result: FitResult, floor: float) -> tuple[SpotLight | None, str]:
+    """A second spot aimed at light the one-spot fit ``result`` leaves unexplained, or None,
+    and a sentence saying why.
+
+    The unexplained light is the target minus the fit (mean of the channels, smoothed over
+    about 1.5 pixels) where it exceeds three times the floor RMSE, on the first target; its
+    largest connected region by excess light is taken. Seen from the fitted spot, its
+    weighted centre lies ``offset`` off the spot's axis, and its pixels spread over an
+    angular radius ``r`` about that centre (sqrt 2 times their RMS angle, a uniform disc's
+    radius). Where ``offset > r`` the spot's axis misses the region: a light of its own,
+    not a ring of the spot's profile (which is centred on the axis). The seed sits at the
+    spot's place, aimed at the centre, with ``phi = 2.5 r``, ``theta = 1.2 r`` and a
+    brightness in the ratio of the region's peak to the fit's.
+    """
+    from scipy import ndimage
+    from skimage.measure import label
+
+    from ._init import scene_pixels
+    from ._problem import _render_cache
+
+    light = result.lights[0]
+    if not (result.targets and result.images and isinstance(light, SpotLight)):
+        return None, "no one-spot fit to look at"
+    t, fit_img = result.targets[0], np.asarray(result.images[0], np.float64)
+    mask = np.asarray(t.mask, bool)
+    diff = (np.asarray(t.image, np.float64) - fit_img).mean(-1) * mask
+    weight = ndimage.gaussian_filter(mask.astype(np.float64), 1.5)
+    smooth = ndimage.gaussian_filter(diff, 1.5) / np.maximum(weight, 1e-12)
+    regions = label(mask & (smooth > 3.0 * math.sqrt(floor)), connectivity=2)
+    if regions.max() == 0:
+        return None, "no region of unexplained light above three times the floor"
+    excess = ndimage.sum(np.maximum(smooth, 0.0), regions, np.arange(1, regions.max() + 1))
+    best = int(np.argmax(excess)) + 1
+    px = scene_pixels(t, _render_cache(t, "vertex"))
+    row_of = np.full(mask.size, -1)
+    row_of[px["index"]] = np.arange(px["index"].size)  # flat pixel -> row of its geometry
+    rows = row_of[np.flatnonzero((regions == best).reshape(-1))]
+    rows = rows[rows >= 0]
+    if rows.size < 4:
+        return None, "the unexplained region is too small"
+    w = np.maximum(smooth.reshape(-1)[px["index"][rows]], 0.0)
+    p1 = np.asarray(light.position, np.float64)
+    d1 = np.asarray(light.direction, np.float64)
+    d1 = d1 / np.linalg.norm(d1)
+    v = px["pos"][rows] - p1
+    v /= np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-12)
+    centre = (w[:, None] * v).sum(0)
+    centre /= np.linalg.norm(centre)
+    offset = math.acos(float(np.clip(centre @ d1, -1.0, 1.0)))
+    spread = np.arccos(np.clip(v @ centre, -1.0, 1.0))
+    radius = math.sqrt(2.0 * float(np.sum(w * spread**2) / np.sum(w)))
+    where = (f"the largest region of unexplained light lies {math.degrees(offset):.1f} deg "
+             f"off the first spot's axis, radius {math.degrees(radius):.1f} deg")
+    if offset <= radius:
+        return None, where + ": the axis passes through it (a ring of the spot's profile)"
+    peak = float(np.max(fit_img.mean(-1)[mask])) if mask.any() else 0.0
+    ratio = float(np.max(smooth[regions == best])) / peak if peak > 0 else 0.5
+    phi = min(2.5 * radius, math.radians(170.0))
+    seed = SpotLight(light.position, centre, diffuse=float(np.clip(ratio, 0.05, 2.0))
+                     * light.diffuse, ambient=light.ambient, specular=light.specular,
+                     theta=0.48 * phi, phi=phi, falloff=1.0, attenuation=light.attenuation)
+    return seed, where + ": a second spot is aimed at it"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -154,10 +219,12 @@ def select_model(targets, scene, options: FitOptions = FitOptions(), *, models=M
     replaced by each candidate's) and rank them by BIC with a model-error floor of
     ``model_error`` times the target's peak (RMSE; 0 for plain BIC; see the module).
 
-    Every model is fitted with one spot first. Two-spot candidates (the second spot also
-    frees its ``diffuse``, its share of the light; it starts as a wider, dimmer spill of the
-    model's one-spot fit, :func:`spill_guess`) are fitted only where the best one-spot fit
-    is above the floor: otherwise none can score better. Work is shared: the targets are
+    Every model is fitted with one spot first. Two-spot candidates are fitted only where the
+    best one-spot fit is above the floor (otherwise none can score better), from the model's
+    one-spot fit plus a second spot that also frees its ``diffuse`` (its share of the light):
+    aimed at a region of light the best one-spot fit leaves unexplained off its axis
+    (:func:`separate_spot`; both spots then free ``direction`` too), or else a wider, dimmer
+    spill on the same axis (:func:`spill_guess`, hot spot plus spill). Work is shared: the targets are
     rasterized once and compiled programs are reused (both are cached by scene). Progress
     stages are labelled with the candidate.
     """
@@ -197,12 +264,20 @@ def select_model(targets, scene, options: FitOptions = FitOptions(), *, models=M
                      f"{100 * model_error:g}% of the peak), so no two-spot model can score "
                      "better")
     elif max_lights >= 2 and not interrupted:
-        free2 = [free, tuple(dict.fromkeys(free + ("diffuse",)))]
+        best = min(finite, key=lambda c: c.bic) if finite else candidates[0]
+        separate, why = separate_spot(best.result, floor)
+        notes.append(why)
+        if separate is None:  # hot spot plus spill: the second spot shares the first's axis
+            free2 = [free, tuple(dict.fromkeys(free + ("diffuse",)))]
+        else:  # two lights: each aims at its own region, the first's guessed aim is moot
+            free2 = [tuple(dict.fromkeys(free + ("direction",))),
+                     tuple(dict.fromkeys(free + ("diffuse", "direction")))]
         for model, single in singles.items():
             start = spots[0] if single.status.value in ("nonfinite", "diverged") else \
                 single.lights[0]
-            res = _candidate_fit(targets, scene, options, model, [start, spill_guess(start)],
-                                 free2, monitor)
+            second = spill_guess(start) if separate is None else separate
+            res = _candidate_fit(targets, scene, options, model, [start, second], free2,
+                                 monitor)
             candidates.append(scored(model, 2, res))
             if res.status.value == "interrupted":
                 break

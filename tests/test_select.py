@@ -35,7 +35,8 @@ def test_plain_bic_fits_every_two_spot_candidate():
     selection = dl.select_model(target, scene, free="theta,phi,falloff",
                                 models=("d3d9", "opengl"), model_error=0.0)
     assert len(selection.candidates) == 4 and selection.get("opengl", 2).result.model == "opengl"
-    assert selection.notes == () and selection.floor_rmse == 0.0
+    assert selection.floor_rmse == 0.0
+    assert not any("not fitted" in n for n in selection.notes)
 
 
 def test_a_spill_the_first_spot_cannot_explain_selects_two_spots():
@@ -51,7 +52,7 @@ def test_a_spill_the_first_spot_cannot_explain_selects_two_spots():
     assert (selection.candidates[0].model, selection.candidates[0].lights) == ("d3d9", 2)
     one = selection.get("d3d9", 1).result
     assert math.sqrt(one.rss / one.n_residuals) > selection.floor_rmse
-    assert selection.notes == ()
+    assert any("axis passes through it" in n for n in selection.notes)  # a spill, coaxial
 
 
 def test_floored_bic():
@@ -65,3 +66,36 @@ def test_model_error_must_be_a_non_negative_number():
     scene = _scene(TRUE, res=16, subdiv=4)
     with pytest.raises(ValueError, match="model_error"):
         dl.select_model(np.zeros((16, 16, 3)), scene, model_error=-1.0)
+
+
+def test_two_separate_spots_are_found_and_each_aimed_at_its_own():
+    """Two spots from one place aimed left and right: one spot leaves a region off its axis
+    unexplained, the second spot is aimed at it (directions free) and two spots win."""
+    def aimed(x):
+        d = np.array([x, 1.0, 0.0])
+        return dl.SpotLight(TRUE.position, tuple(d / np.linalg.norm(d)),
+                            theta=math.radians(16), phi=math.radians(30), falloff=1.0,
+                            attenuation=TRUE.attenuation)
+    left, right = aimed(-0.35), aimed(0.35)
+    scene = _scene(TRUE, res=48, subdiv=16)
+    target = np.asarray(dl.render(scene, [left, right]))
+    selection = dl.select_model(target, scene, free="theta,phi,falloff", models=("d3d9",))
+    best = selection.candidates[0]
+    assert (best.model, best.lights) == ("d3d9", 2)
+    assert any("a second spot is aimed at it" in n for n in selection.notes)
+    got = sorted(float(lt.direction[0]) for lt in best.result.lights)
+    want = [float(left.direction[0]), float(right.direction[0])]
+    np.testing.assert_allclose(got, want, atol=0.02)
+
+
+def test_a_spill_is_a_ring_on_the_axis_not_a_second_light():
+    from difflight._select import separate_spot
+
+    spill = dl.SpotLight(TRUE.position, TRUE.direction, theta=math.radians(40),
+                         phi=math.radians(100), falloff=1.0, attenuation=TRUE.attenuation,
+                         diffuse=(0.2, 0.2, 0.2))
+    scene = _scene(TRUE, res=32, subdiv=12)
+    target = np.asarray(dl.render(scene, [TRUE, spill]))
+    one = dl.fit(target, scene, free="theta,phi,falloff")
+    seed, why = separate_spot(one, dl.model_error_floor(one))
+    assert seed is None and "axis passes through it" in why, why
