@@ -4,6 +4,7 @@ from ._blending import blend as blend
 from ._cache import clear_caches as clear_caches
 from ._cache import enable_persistent_cache as enable_persistent_cache
 from ._camera import Camera as Camera
+from ._diagnostics import goodness as goodness
 from ._fit import fit as fit
 from ._fit import fit_batch as fit_batch
 from ._io import ImageError as ImageError
@@ -28,6 +29,7 @@ from ._meshes import quad as quad
 from ._monitor import Monitor as Monitor
 from ._monitor import PrintMonitor as PrintMonitor
 from ._monitor import SignalMonitor as SignalMonitor
+from ._noise import estimate_noise as estimate_noise
 from ._options import DEFAULT_FREE as DEFAULT_FREE
 from ._options import SOLVERS as SOLVERS
 from ._options import FitOptions as FitOptions
@@ -41,6 +43,7 @@ from ._renderer import render as render
 from ._renderer import with_sensor as with_sensor
 from ._result import FitResult as FitResult
 from ._result import FitStatus as FitStatus
+from ._result import Goodness as Goodness
 from ._result import Identifiability as Identifiability
 from ._result import ImageMetrics as ImageMetrics
 from ._scene import Scene as Scene

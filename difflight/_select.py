@@ -224,9 +224,9 @@ def select_model(targets, scene, options: FitOptions = FitOptions(), *, models=M
     one-spot fit plus a second spot that also frees its ``diffuse`` (its share of the light):
     aimed at a region of light the best one-spot fit leaves unexplained off its axis
     (:func:`separate_spot`; both spots then free ``direction`` too), or else a wider, dimmer
-    spill on the same axis (:func:`spill_guess`, hot spot plus spill). Work is shared: the targets are
-    rasterized once and compiled programs are reused (both are cached by scene). Progress
-    stages are labelled with the candidate.
+    spill on the same axis (:func:`spill_guess`, hot spot plus spill). Work is shared: the
+    targets are rasterized once and compiled programs are reused (both are cached by scene).
+    Progress stages are labelled with the candidate.
     """
     free = parse_free(free)
     monitor = Monitor() if monitor is None else monitor

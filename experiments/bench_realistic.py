@@ -186,6 +186,9 @@ def section_realistic(b: Bench, md: list[str]) -> dict:
     except ImportError:
         say(md, "", "(scipy not installed: no scipy comparison)")
     select = _select_vs_one(targets[0], md, quick)
+    if not quick:
+        select = [select, _select_vs_one(dict(name="two_spots_wall", dir="mitsuba",
+                                              guess=None), md, quick)]
     auto = [r for r in rows if r["init"] == "auto"]
     its = [r["iterations"] for r in auto]
     summary = {"median_iterations_auto": statistics.median(its), "max_iterations_auto": max(its),
@@ -224,6 +227,12 @@ def _select_vs_one(tg: dict, md: list[str], quick: bool) -> dict:
         f"{times['select_model', 0]:.2f} s, second {times['select_model', 1]:.2f} s; one fit: "
         f"first {times['one fit', 0]:.2f} s, second {times['one fit', 1]:.3f} s; ratio of the "
         f"second calls x{ratio:.1f} (target <= 6); chose {best.model} with "
-        f"{best.lights} light(s). Table: {out.table()}")
-    return {"times_s": {f"{a} {k}": v for (a, k), v in times.items()}, "ratio": ratio,
-            "chosen": [best.model, best.lights], "table": out.table()}
+        f"{best.lights} light(s); {len(out.candidates)} candidates fitted.", "", "```",
+        out.ranking(), "```", "",
+        "Fitted lights of the choice: " + "; ".join(
+            f"theta {math.degrees(float(lt.theta)):.2f}, phi {math.degrees(float(lt.phi)):.2f}"
+            f", direction ({', '.join(f'{float(x):.3f}' for x in lt.direction)})"
+            for lt in best.result.lights))
+    return {"target": tg["name"], "times_s": {f"{a} {k}": v for (a, k), v in times.items()},
+            "ratio": ratio, "chosen": [best.model, best.lights], "table": out.table(),
+            "notes": list(out.notes), "floor_rmse": out.floor_rmse}

@@ -35,11 +35,10 @@ from bench_realistic import DATA, _guess_light, realistic_targets
 from common import RESULTS, machine, write_text
 
 import difflight as dl
-from difflight._diagnostics import goodness
-from difflight._noise import estimate_noise
-from difflight._params import _C_TOP
+from difflight import estimate_noise, goodness
 
-THETA_FLOOR_DEG = math.degrees(2 * math.acos(_C_TOP))  # the theta transform's smallest value
+# the theta transform's smallest value: cos(theta/2) <= 1 - 1e-6 (difflight._params._C_TOP)
+THETA_FLOOR_DEG = math.degrees(2 * math.acos(1.0 - 1e-6))
 NOISE = 0.01  # Gaussian, in linear, times the target's peak
 PHI_OFF_DEG = 5.0
 POSITION_OFF = 0.05  # scene units (metres): 5 cm along the wall's horizontal axis
