@@ -131,7 +131,8 @@ def fit_options(args) -> FitOptions:
     return FitOptions(model="d3d9" if args.model == "all" else args.model,
                       solver=args.solver, shading=args.shading, mask=args.mask,
                       init=args.init, max_steps=args.max_steps, exposure=args.exposure,
-                      multistart=args.multistart, colourspace=args.colourspace)
+                      multistart=args.multistart, colourspace=args.colourspace,
+                      model_error=args.model_error, recheck=not args.no_recheck)
 
 
 def _fit_document(targets, scene, args, free, monitor) -> tuple[dict, object, str | None]:
@@ -267,6 +268,13 @@ def _add_fit_arguments(f: argparse.ArgumentParser) -> None:
     f.add_argument("--multistart", type=_int_in(1, 1000), default=d.multistart,
                    help="starts: the first guess plus N-1 perturbed ones; the lowest loss wins")
     f.add_argument("--exposure", action="store_true", help="also fit an exposure gain")
+    f.add_argument("--model-error", type=float, default=d.model_error, metavar="F",
+                   help="what a light model must explain, as an RMSE fraction of the "
+                        f"target's peak (default {d.model_error:g}): the floor of the check "
+                        "against the image and of --model all's BIC")
+    f.add_argument("--no-recheck", action="store_true",
+                   help="report the solve as it ends: no second solve of a fit "
+                        "inconsistent with the image, no local_minimum/model_mismatch")
     _sensor_arguments(f)
     f.add_argument("--out", help="result JSON")
     f.add_argument("--report", help="report figure (PNG)")

@@ -198,7 +198,7 @@ def _sum3(x: np.ndarray) -> np.ndarray:
     return rows[:, :-2] + rows[:, 1:-1] + rows[:, 2:]
 
 
-def goodness(fits, targets, rank: int, noise=None) -> Goodness:
+def goodness(fits, targets, rank: int, noise=None, model_error: float = 0.0) -> Goodness:
     """The fit's residuals ``fit - target`` against each target's noise ``sd`` (estimated
     from the target alone, :func:`~difflight._noise.estimate_noise`, unless ``noise`` gives
     one :class:`~difflight._noise.NoiseEstimate` per target): reduced chi-square (``rank``
@@ -211,10 +211,12 @@ def goodness(fits, targets, rank: int, noise=None) -> Goodness:
     correct fit of an 8-bit spot showed a coherent blob over most of its dark surround.
     A censored channel (at most black) among those used has the residual
     ``max(fit - black, 0)``: the least by which the fit is too bright there.
+    ``chi2_model`` divides by ``sd^2 + (model_error x peak)^2`` instead.
     """
     from scipy import ndimage
 
     chi2, n, pair_sum, first, second, blob, pixels = 0.0, 0, 0.0, 0.0, 0.0, 0, 0
+    chi2_model = 0.0
     per, sds, methods, floors = [], [], [], []
     for i, (fit, t) in enumerate(zip(fits, targets)):
         est = estimate_noise(t.image, t.mask, t.censored) if noise is None else noise[i]
@@ -225,6 +227,9 @@ def goodness(fits, targets, rank: int, noise=None) -> Goodness:
         r = np.where(cens, np.maximum(fit - np.float32(t.black), 0.0), fit - t.image)
         z = np.where(f, r / est.sd, np.float32(0))
         z2 = float(np.sum(np.square(z, dtype=np.float64)))
+        floor2 = np.float32((model_error * t.peak()) ** 2)
+        chi2_model += float(np.sum(np.square(np.where(f, r, np.float32(0)), dtype=np.float64)
+                                   / (np.square(est.sd, dtype=np.float64) + floor2)))
         k = int(f.sum())
         per.append(z2 / max(k - rank, 1))
         chi2, n = chi2 + z2, n + k
@@ -253,7 +258,8 @@ def goodness(fits, targets, rank: int, noise=None) -> Goodness:
     dof = max(n - rank, 1)
     norm = math.sqrt(first * second)
     autocorr = pair_sum / norm if norm > 0 else math.nan
-    return Goodness(chi2_red=chi2 / dof, dof=dof, autocorr=float(autocorr),
+    return Goodness(chi2_red=chi2 / dof, chi2_model=chi2_model / dof,
+                    model_error=float(model_error), dof=dof, autocorr=float(autocorr),
                     blob_fraction=blob / max(pixels, 1), noise_sd=tuple(sds),
                     noise_method=tuple(methods), floor_fraction=tuple(floors),
                     chi2_red_per_target=tuple(per) if len(per) > 1 else ())
@@ -383,7 +389,8 @@ def _diagnose(setup: Setup, solution: Solution, i: int, targets, solver: str,
         mean = {k: float(np.mean([getattr(p, k) for p in per]))
                 for k in ("rmse", "psnr", "ssim", "delta_e2000")}
         metrics = ImageMetrics(**mean, r2=r2, per_target=tuple(per) if len(per) > 1 else ())
-        fit_quality = goodness(images, targets, record.rank)
+        fit_quality = goodness(images, targets, record.rank,
+                               model_error=float(settings.get("model_error", 0.0)))
     message = status.message
     if record.at_bound:
         message += "; at a bound: " + "; ".join(record.at_bound)

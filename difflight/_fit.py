@@ -14,6 +14,8 @@ a loop over :func:`fit`.
 
 from __future__ import annotations
 
+import dataclasses
+import math
 import time
 from collections.abc import Sequence
 
@@ -24,11 +26,13 @@ from ._diagnostics import diagnose
 from ._monitor import Monitor
 from ._options import DEFAULT_FREE, FitOptions
 from ._problem import build_problem, stack
-from ._result import FitResult
+from ._result import FitResult, FitStatus
 from ._scene import Scene
 from ._solve import solve
 
-__all__ = ["fit", "fit_batch"]
+__all__ = ["fit", "fit_batch", "recheck"]
+
+RESTARTS = 4  # starts of a recheck: the image's first guess and three spread around it
 
 Free = str | Sequence[str] | Sequence[Sequence[str]]
 
@@ -63,10 +67,71 @@ def fit(targets, scene, options: FitOptions = FitOptions(), *, free: Free = DEFA
         A :class:`~difflight.FitResult`. A failed convergence never raises: look at
         ``status`` and ``message``. ``time_s`` splits the wall time into ``setup`` (reading,
         rasterizing, preconditioning), ``compile``, ``solve``, ``diagnostics`` and ``total``.
+        A converged fit inconsistent with the image is solved again (:func:`recheck`,
+        ``FitOptions.recheck``) and ends ``converged``, ``local_minimum`` or
+        ``model_mismatch``.
     """
-    t_start = time.perf_counter()
     options = _check_options(options, "fit")
     monitor = Monitor() if monitor is None else monitor
+    result = _fit_once(targets, scene, options, free, lights, monitor)
+    if options.recheck and _inconsistent(result):
+        result = recheck(result, targets, scene, options, free=free, lights=lights,
+                         monitor=monitor)
+    return result
+
+
+def _inconsistent(result: FitResult) -> bool:
+    """A converged fit that does not explain its image, or a poor one (R^2 < 0.5)."""
+    return result.goodness is not None and (
+        result.status is FitStatus.POOR_FIT
+        or (result.status is FitStatus.CONVERGED and not result.goodness.consistent))
+
+
+def recheck(first: FitResult, targets, scene, options: FitOptions, *, free: Free = DEFAULT_FREE,
+            lights: Sequence | None = None, monitor: Monitor | None = None) -> FitResult:
+    """A converged fit ``first`` that is inconsistent with its image (``Goodness.consistent``
+    False: far above the noise and the model-error floor, with structured residuals), or a
+    poor one (``poor_fit``), solved again from the image's first guess (``init="auto"``)
+    and spread starts (``multistart`` at least :data:`RESTARTS`); the lower of the two is
+    kept. If it is consistent it is
+    returned ``converged``, its message saying so; otherwise it ends ``local_minimum``
+    where the restarts found a point more than 1% lower (the loss has several minima) and
+    ``model_mismatch`` where they did not (the scene, light type or model does not match).
+    ``time_s`` and ``iterations`` count both solves."""
+    monitor = Monitor() if monitor is None else monitor
+    g = first.goodness
+    monitor.stage(f"inconsistent with the image (chi2/dof {g.chi2_model:.3g} with the "
+                  f"model-error floor, autocorrelation {g.autocorr:.2f}): solving again from "
+                  "the image's first guess and spread starts")
+    starts = max(options.multistart, RESTARTS)
+    again = _fit_once(targets, scene, options.replace(init="auto", multistart=starts),
+                      free, lights, monitor)
+    better = math.isfinite(again.rss) and again.rss < first.rss
+    best = again if better else first
+    time_s = {k: first.time_s.get(k, 0.0) + again.time_s.get(k, 0.0)
+              for k in set(first.time_s) | set(again.time_s)}
+    how = (f"first solve inconsistent with the image (chi2/dof {g.chi2_model:.3g} with the "
+           f"{100 * g.model_error:g}% model-error floor, autocorrelation {g.autocorr:.2f}); "
+           f"solved again from the image's first guess and {starts - 1} spread starts")
+    iterations = first.iterations + again.iterations
+    if best.status is FitStatus.CONVERGED and not _inconsistent(best):
+        return dataclasses.replace(best, message=f"{best.message}; {how}", time_s=time_s,
+                                   iterations=iterations)
+    if best is again and best.status not in (FitStatus.CONVERGED, FitStatus.POOR_FIT):
+        best = first  # the restart ended worse in kind (max_steps, nonfinite): keep the first
+    status = (FitStatus.LOCAL_MINIMUM if again.rss < first.rss * (1 - 0.01)
+              else FitStatus.MODEL_MISMATCH)
+    g = best.goodness
+    tail = best.message[len(best.status.message):]  # at-bound and undetermined notes
+    return dataclasses.replace(
+        best, status=status, time_s=time_s, iterations=iterations,
+        message=f"{status.message} (chi2/dof {g.chi2_model:.3g} with the model-error floor, "
+                f"residual autocorrelation {g.autocorr:.2f}){tail}; {how}")
+
+
+def _fit_once(targets, scene, options: FitOptions, free, lights, monitor) -> FitResult:
+    """One fit: build the problem, solve, diagnose (no recheck)."""
+    t_start = time.perf_counter()
     release_if_crowded()  # a long run over many problem structures: free old programs
     setup = build_problem(targets, scene, options, free=free, lights=lights)
     problem = setup.problem(setup.targets)
@@ -128,4 +193,8 @@ def fit_batch(targets: Sequence, scene: Scene, options: FitOptions = FitOptions(
     total = time.perf_counter() - t_start
     for res in results:
         res.time_s["total"] = total
+    if options.recheck:
+        results = [recheck(res, [t], scene, options, free=free, lights=lights,
+                           monitor=monitor) if _inconsistent(res) else res
+                   for res, t in zip(results, targets)]
     return results

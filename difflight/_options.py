@@ -77,6 +77,13 @@ class FitOptions(eqx.Module):
             :func:`~difflight.read_image`.
         vectorize: :func:`~difflight.fit_batch` only: ``True`` one vmapped solve, ``False``
             one fit after another, ``None`` vmapped on an accelerator and not on the CPU.
+        model_error: what a light model is asked to explain, as an RMSE in units of the
+            target's peak (0.01: 1%): the floor added to the noise when a fit is checked
+            against the image, and model selection's BIC floor.
+        recheck: a converged fit far above the image's noise and model-error floor, with
+            structured residuals, is solved again from the image's first guess and spread
+            starts, and ends ``local_minimum`` or ``model_mismatch`` if still inconsistent
+            (see :func:`difflight._fit.fit`); ``False`` reports the solve as it ends.
     """
 
     model: str = "d3d9"
@@ -96,6 +103,8 @@ class FitOptions(eqx.Module):
     levels: tuple[float, float] | None = None
     colourspace: str | None = None
     vectorize: bool | None = None
+    model_error: float = 0.01
+    recheck: bool = True
 
     def __check_init__(self):
         if self.model not in MODELS:
@@ -120,6 +129,9 @@ class FitOptions(eqx.Module):
         _integer("max_steps", self.max_steps, 1, 10**9)
         _integer("multistart", self.multistart, 1, 10**6)
         _integer("seed", self.seed, 0, 2**63 - 1)
+        _number("model_error", self.model_error, 0.0, 1.0)
+        if not isinstance(self.recheck, bool):
+            raise ValueError(f"FitOptions.recheck must be True or False, got {self.recheck!r}")
         _number("rtol", self.rtol, 0.0)
         _number("atol", self.atol, 0.0)
         if self.ftol is not None:

@@ -27,6 +27,8 @@ class FitStatus(enum.Enum):
     DIVERGED = "diverged"
     UNDETERMINED = "undetermined"
     POOR_FIT = "poor_fit"
+    LOCAL_MINIMUM = "local_minimum"
+    MODEL_MISMATCH = "model_mismatch"
     INTERRUPTED = "interrupted"
 
     @property
@@ -46,6 +48,18 @@ class FitStatus(enum.Enum):
             "poor_fit": "the solver converged but the fit explains less than half of the "
                         "target's variation (R^2 < 0.5): the scene, the light type or the "
                         "model does not match the image",
+            "local_minimum": "the fit does not explain the image (far above its noise and "
+                             "the model-error floor, with structured residuals); solving "
+                             "again from the image's first guess and spread starts found a "
+                             "lower but still inconsistent point, kept here: try "
+                             "--multistart 16 or a closer first guess in the scene file",
+            "model_mismatch": "the fit does not explain the image (far above its noise and "
+                              "the model-error floor, with structured residuals), and solving "
+                              "again from the image's first guess and spread starts ends no "
+                              "better: the scene (camera, geometry, the light's position or "
+                              "another held parameter), the light type or the lighting model "
+                              "does not match the image; free position and direction, try "
+                              "--model all (another model, a second light) or check the scene",
             "interrupted": "interrupted by the user; the result is the best point so far",
         }[self.value]
 
@@ -112,12 +126,19 @@ class ImageMetrics:
         return d
 
 
+# A fit is inconsistent with its image above both (Goodness.consistent). Measured on 8-bit
+# targets with 1% noise from Cycles and Mitsuba (experiments/results/goodness-check.md):
+# right fits reached chi2/dof 2.4 against the noise alone and autocorrelation 0.54.
+CHI2_MODEL_MAX = 3.0
+AUTOCORR_MAX = 0.6
+
+
 @dataclasses.dataclass(frozen=True)
 class Goodness:
     """How well the fit matches the target *to its noise*, the noise estimated from the
     target alone (:mod:`difflight._noise`), over the fitted channels that the target or the
     fit puts more than 3 noise sd above black (see :func:`difflight._diagnostics.goodness`);
-    the targets of a joint fit pooled. Reported only: no status depends on it.
+    the targets of a joint fit pooled.
 
     ``chi2_red`` ``sum(z^2) / dof`` of the standardised residuals ``z = (fit - target) /
     sd``, ``dof = n - rank`` (about 1 when the residuals are the noise; above it by the
@@ -130,7 +151,12 @@ class Goodness:
     of the pixels used; per target ``noise_sd`` (median over the channels used, linear
     radiance), ``noise_method`` and ``floor_fraction`` (the share of those channels whose
     noise is mostly the quantisation or float-rounding floor); ``chi2_red_per_target`` for
-    joint fits.
+    joint fits. ``chi2_model`` is the reduced chi-square against the noise plus the
+    model-error floor, ``sd^2 + (model_error x peak)^2`` (``Target.peak``): what a light
+    model is asked to explain. ``consistent`` is False where ``chi2_model > 3`` and
+    ``autocorr > 0.6`` (far above the noise and the floor, with structured residuals): the
+    fit does not explain the image (a local minimum, or the wrong scene or model), and
+    :func:`~difflight.fit` then solves again (``FitOptions.recheck``).
     """
 
     chi2_red: float
@@ -141,9 +167,17 @@ class Goodness:
     noise_method: tuple[str, ...]
     floor_fraction: tuple[float, ...]
     chi2_red_per_target: tuple[float, ...] = ()
+    chi2_model: float = math.nan
+    model_error: float = 0.0
+
+    @property
+    def consistent(self) -> bool:
+        return not (self.chi2_model > CHI2_MODEL_MAX and self.autocorr > AUTOCORR_MAX)
 
     def to_json(self) -> dict:
-        d = {"chi2_red": self.chi2_red, "dof": self.dof, "autocorr": self.autocorr,
+        d = {"chi2_red": self.chi2_red, "chi2_model": self.chi2_model,
+             "model_error": self.model_error, "consistent": self.consistent,
+             "dof": self.dof, "autocorr": self.autocorr,
              "blob_fraction": self.blob_fraction, "noise_sd": list(self.noise_sd),
              "noise_method": list(self.noise_method),
              "floor_fraction": list(self.floor_fraction)}
@@ -154,7 +188,9 @@ class Goodness:
     def line(self) -> str:
         """One line for :meth:`FitResult.summary`."""
         sd = ", ".join(f"{s:.3g}" for s in self.noise_sd)
-        return (f"  goodness: chi2/dof {self.chi2_red:.3g} against noise sd {sd} "
+        return (f"  goodness: chi2/dof {self.chi2_red:.3g} against noise sd {sd}, "
+                f"{self.chi2_model:.3g} with the {100 * self.model_error:g}% model-error "
+                f"floor{'' if self.consistent else ' (inconsistent)'} "
                 f"({'; '.join(dict.fromkeys(self.noise_method))}), residual autocorrelation "
                 f"{self.autocorr:.2f}, largest residual blob {100 * self.blob_fraction:.1f}% "
                 "of the fitted pixels")

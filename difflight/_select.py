@@ -24,7 +24,7 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
-from ._fit import fit
+from ._fit import _inconsistent, fit, recheck
 from ._lighting import MODELS
 from ._lights import SpotLight
 from ._monitor import Monitor
@@ -49,15 +49,12 @@ def spill_guess(light: SpotLight) -> SpotLight:
 def model_error_floor(result: FitResult, model_error: float = MODEL_ERROR) -> float:
     """The floor ``s_model^2`` of ``RSS / n`` for the targets of ``result``: the mean over
     them (by residual count) of ``(model_error x peak)^2``, with ``peak`` the 99.5th
-    percentile of a target's fitted pixels' brightest channel."""
+    percentile of a target's fitted pixels' brightest channel (``Target.peak``)."""
     total, count = 0.0, 0
     for t in result.targets:
-        values = np.asarray(t.image)[np.asarray(t.mask)]
-        if not values.size:
-            continue
-        peak = float(np.percentile(values.max(-1), 99.5))
-        total += values.size * (model_error * peak) ** 2
-        count += values.size
+        size = 3 * int(np.count_nonzero(t.mask))
+        total += size * (model_error * t.peak()) ** 2
+        count += size
     return total / count if count else 0.0
 
 
@@ -214,10 +211,12 @@ class _Labelled(Monitor):
 
 def select_model(targets, scene, options: FitOptions = FitOptions(), *, models=MODELS,
                  max_lights: int = 2, free=DEFAULT_FREE, monitor: Monitor | None = None,
-                 model_error: float = MODEL_ERROR) -> Selection:
+                 model_error: float | None = None) -> Selection:
     """Fit every (model, number of spots) candidate with ``options`` (its ``model`` is
     replaced by each candidate's) and rank them by BIC with a model-error floor of
-    ``model_error`` times the target's peak (RMSE; 0 for plain BIC; see the module).
+    ``model_error`` (default ``options.model_error``) times the target's peak (RMSE; 0 for
+    plain BIC; see the module). The candidates are not rechecked (``FitOptions.recheck``);
+    the winner is, if ``options.recheck``.
 
     Every model is fitted with one spot first. Two-spot candidates are fitted only where the
     best one-spot fit is above the floor (otherwise none can score better), from the model's
@@ -237,11 +236,15 @@ def select_model(targets, scene, options: FitOptions = FitOptions(), *, models=M
     for m in models:
         if m not in MODELS:
             raise ValueError(f"unknown model {m!r}; expected one of {', '.join(MODELS)}")
+    model_error = options.model_error if model_error is None else model_error
     if not (math.isfinite(model_error) and model_error >= 0):
         raise ValueError(f"model_error must be a number >= 0, got {model_error!r}")
+    check, options = options.recheck, options.replace(recheck=False)
+    starts: dict[tuple[str, int], tuple[list, list]] = {}  # (lights, free) of each candidate
     singles: dict[str, FitResult] = {}
     for model in models:
-        res = _candidate_fit(targets, scene, options, model, [spots[0]], [free], monitor)
+        starts[model, 1] = ([spots[0]], [free])
+        res = _candidate_fit(targets, scene, options, model, *starts[model, 1], monitor)
         singles[model] = res
         if res.status.value == "interrupted":
             break
@@ -276,12 +279,19 @@ def select_model(targets, scene, options: FitOptions = FitOptions(), *, models=M
             start = spots[0] if single.status.value in ("nonfinite", "diverged") else \
                 single.lights[0]
             second = spill_guess(start) if separate is None else separate
-            res = _candidate_fit(targets, scene, options, model, [start, second], free2,
-                                 monitor)
+            starts[model, 2] = ([start, second], free2)
+            res = _candidate_fit(targets, scene, options, model, *starts[model, 2], monitor)
             candidates.append(scored(model, 2, res))
             if res.status.value == "interrupted":
                 break
     candidates.sort(key=lambda c: (c.bic, c.n_params))
+    top = candidates[0]
+    if check and _inconsistent(top.result):
+        lights, free_top = starts[top.model, top.lights]
+        again = recheck(top.result, targets, scene, options.replace(model=top.model),
+                        free=free_top, lights=lights, monitor=_Labelled(monitor, "the choice"))
+        candidates[0] = scored(top.model, top.lights, again)
+        candidates.sort(key=lambda c: (c.bic, c.n_params))
     return Selection(tuple(candidates), floor_rmse=math.sqrt(floor), notes=tuple(notes))
 
 

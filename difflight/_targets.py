@@ -38,6 +38,13 @@ class Target:
     fragments: object = dataclasses.field(repr=False, default=None)  # the scene's Fragments
     info: object = dataclasses.field(repr=False, default=None)  # the file's ImageInfo
 
+    def peak(self) -> float:
+        """The target's peak brightness: the 99.5th percentile over the fitted pixels of
+        their brightest channel (0 where none is fitted). The scale of the model-error
+        floor (``FitOptions.model_error``)."""
+        values = np.asarray(self.image)[np.asarray(self.mask, bool)]
+        return float(np.percentile(values.max(-1), 99.5)) if values.size else 0.0
+
 
 def _clip_level(info) -> float | None:
     return getattr(info, "clip_level", None)

@@ -199,14 +199,15 @@ def photo_files(tmp_path_factory):
     return d
 
 
-def _fitted(target, d, *extra):
-    """(theta, phi, falloff, rmse) of a fit of ``target`` from the guess."""
+def _fitted(target, d, *extra, status="converged"):
+    """(theta, phi, falloff, rmse) of a fit of ``target`` from the guess, which must end
+    with ``status`` (exit code 0 for converged, else 1)."""
     out = d / (os.path.basename(target) + "".join(extra) + ".json")
     code = fit_light_params([str(target), "--scene", str(d / "guess.toml"), "--free",
                              "theta,phi,falloff", "--out", str(out), "--quiet", "--force",
                              *extra])
-    assert code == 0
     doc = json.loads(out.read_text())
+    assert (doc["status"], code) == (status, 0 if status == "converged" else 1)
     light = doc["lights"][0]
     return np.array([light["theta_deg"], light["phi_deg"], light["falloff"],
                      doc["metrics"]["rmse"]])
@@ -216,7 +217,8 @@ def test_cli_fit_photos_read_as_shown(photo_files, capsys):
     """Issue 15 end to end: a target turned by its EXIF orientation fits exactly as the
     upright one; a Display P3 one (profile embedded, or untagged with --colourspace) as the
     sRGB one within its 8-bit quantisation, while read as if sRGB its colours miss the
-    light's. A tagged image whose upright size is not the camera's says it was turned."""
+    light's and the fit ends model_mismatch (exit 1). A tagged image whose upright size is
+    not the camera's says it was turned."""
     d = photo_files
     upright = _fitted(d / "upright.png", d)
     assert abs(upright[0] - 25) < 0.3 and abs(upright[1] - 50) < 0.3
@@ -226,7 +228,8 @@ def test_cli_fit_photos_read_as_shown(photo_files, capsys):
     assert p3[3] < 2 * upright[3]  # quantised in P3, then converted
     np.testing.assert_array_equal(_fitted(d / "p3_untagged.png", d, "--colourspace",
                                           "display-p3"), p3)
-    as_srgb = _fitted(d / "p3.png", d, "--colourspace", "srgb")
+    # read as if sRGB its colours miss the light's: the fit says so (it used to exit 0)
+    as_srgb = _fitted(d / "p3.png", d, "--colourspace", "srgb", status="model_mismatch")
     assert as_srgb[3] > 3 * upright[3]  # the profile matters
     assert fit_light_params([str(d / "sideways.png"), "--scene", str(d / "guess.toml"),
                              "--quiet"]) == 2

@@ -67,7 +67,8 @@ def test_init_scene_fits_from_the_light_as_written():
     rough = _rough(TRUE)
     guess, how = _guess([target], scene, [rough], init="scene")
     assert guess is rough and how == "scene"
-    res = dl.fit(target, scene, dl.FitOptions(init="scene"), lights=[rough],
+    # recheck off: this rough start may end inconsistent and be solved again from the image
+    res = dl.fit(target, scene, dl.FitOptions(init="scene", recheck=False), lights=[rough],
                  free="theta,phi")
     assert res.settings["first_guess"] == "scene"
     assert res.initial_lights[0] is rough

@@ -166,7 +166,7 @@ def test_interrupted_batch_resumes_with_the_interrupted_entry(tmp_path):
     out.mkdir()
     env = dict(os.environ, PYTHONUNBUFFERED="1")  # the run's compile cache (conftest)
     cmd = [sys.executable, "-m", "difflight._cli", "fit", "--batch", str(lst), "--out-dir",
-           str(out), "--free", "theta,phi,falloff"]
+           str(out)]  # the default free set: the demo guess's attenuation is not the truth's
     proc = subprocess.Popen(cmd + ["--max-steps", "100000"], stderr=subprocess.PIPE,
                             stdout=subprocess.PIPE, text=True, env=env)
     deadline = time.time() + 240

@@ -71,8 +71,11 @@ def test_result_records_and_json(small):
     # model matches far better.
     assert isinstance(res.goodness, Goodness)
     g = doc["goodness"]
-    assert set(g) == {"chi2_red", "dof", "autocorr", "blob_fraction", "noise_sd",
-                      "noise_method", "floor_fraction"}
+    assert set(g) == {"chi2_red", "chi2_model", "model_error", "consistent", "dof",
+                      "autocorr", "blob_fraction", "noise_sd", "noise_method",
+                      "floor_fraction"}
+    assert g["consistent"] is True and g["model_error"] == 0.01
+    assert g["chi2_model"] <= g["chi2_red"]
     # the channels it uses: lit (above 3 noise sd) in the target or the fit
     assert 0 < g["dof"] < res.n_residuals - res.identifiability.rank
     assert g["noise_method"] == ["float32 linear, 3x3 high-pass, level"]
