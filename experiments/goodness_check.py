@@ -80,6 +80,7 @@ def _row(tg: dict, target: str, encoding: str, fit_kind: str, res: dl.FitResult)
                 floor=g.floor_fraction[0] if g else math.nan,
                 chi2=g.chi2_red if g else math.nan, autocorr=g.autocorr if g else math.nan,
                 blob=g.blob_fraction if g else math.nan, chi2_code=code.chi2_red,
+                chi2_model=g.chi2_model if g else math.nan,
                 goodness_s=cost, pixels=int(res.targets[0].mask.sum()))
 
 
@@ -136,7 +137,19 @@ def table(rows: list[dict]) -> list[str]:
 def separation(rows: list[dict]) -> list[str]:
     """Per encoding, the ranges of each number on right and wrong fits, and the misses and
     false alarms of a few candidate thresholds."""
-    out = []
+    out = ["", "### What the fits end with (the default check: a fit inconsistent with the "
+           "image is solved again and ends local_minimum or model_mismatch)", "",
+           "| encoding | right fits not ending `converged` (false alarms) | wrong fits ending "
+           "`converged` (misses) | wrong fits' chi2_model, min / median / max |",
+           "|---|---|---|---|"]
+    for enc in dict.fromkeys(r["encoding"] for r in rows):
+        ok = [r for r in rows if r["encoding"] == enc and r["right"]]
+        bad = [r for r in rows if r["encoding"] == enc and not r["right"]]
+        cm = np.array([r["chi2_model"] for r in bad], float)
+        out.append(f"| {enc} | {sum(r['status'] != 'converged' for r in ok)} of {len(ok)} | "
+                   f"{sum(r['status'] == 'converged' for r in bad)} of {len(bad)} | "
+                   + (f"{np.min(cm):.3g} / {np.median(cm):.3g} / {np.max(cm):.3g} |"
+                      if cm.size else "- |"))
     for enc in dict.fromkeys(r["encoding"] for r in rows):
         sub = [r for r in rows if r["encoding"] == enc and r["status"] == "converged"]
         ok = [r for r in sub if r["right"]]
