@@ -93,11 +93,11 @@ def recheck(first: FitResult, targets, scene, options: FitOptions, *, free: Free
     False: far above the noise and the model-error floor, with structured residuals), or a
     poor one (``poor_fit``), solved again from the image's first guess (``init="auto"``)
     and spread starts (``multistart`` at least :data:`RESTARTS`); the lower of the two is
-    kept. If it is consistent it is
-    returned ``converged``, its message saying so; otherwise it ends ``local_minimum``
-    where the restarts found a point more than 1% lower (the loss has several minima) and
-    ``model_mismatch`` where they did not (the scene, light type or model does not match).
-    ``time_s`` and ``iterations`` count both solves."""
+    kept. If it is consistent it is returned ``converged``, its message saying so; otherwise
+    it ends ``local_minimum`` where the restarts found a point more than 1% lower (the loss
+    has several minima) and ``model_mismatch`` where they did not (the scene, light type or
+    model does not match). Stopped by the monitor during the second solve, the lower of the
+    two ends ``interrupted``. ``time_s`` and ``iterations`` count both solves."""
     monitor = Monitor() if monitor is None else monitor
     g = first.goodness
     monitor.stage(f"inconsistent with the image (chi2/dof {g.chi2_model:.3g} with the "
@@ -114,6 +114,10 @@ def recheck(first: FitResult, targets, scene, options: FitOptions, *, free: Free
            f"{100 * g.model_error:g}% model-error floor, autocorrelation {g.autocorr:.2f}); "
            f"solved again from the image's first guess and {starts - 1} spread starts")
     iterations = first.iterations + again.iterations
+    if again.status is FitStatus.INTERRUPTED:
+        return dataclasses.replace(best, status=FitStatus.INTERRUPTED, time_s=time_s,
+                                   iterations=iterations,
+                                   message=f"{FitStatus.INTERRUPTED.message}; {how}")
     if best.status is FitStatus.CONVERGED and not _inconsistent(best):
         return dataclasses.replace(best, message=f"{best.message}; {how}", time_s=time_s,
                                    iterations=iterations)

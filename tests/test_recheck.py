@@ -85,3 +85,24 @@ def test_options_check_recheck_and_model_error():
         dl.FitOptions(recheck="yes")
     with pytest.raises(ValueError, match="model_error"):
         dl.FitOptions(model_error=-0.1)
+
+
+class _StopAtSecondSolve(dl.Monitor):
+    """Asks to stop once the recheck's second solve has begun."""
+
+    def __init__(self):
+        self.second = False
+
+    def stage(self, name):
+        self.second = self.second or name.startswith("inconsistent with the image")
+
+    def should_stop(self):
+        return self.second
+
+
+def test_stopped_during_the_second_solve_ends_interrupted(photo):
+    scene, target = photo
+    off = _spot(position=(0.05, -1.2, 0.0))
+    r = dl.fit(target, scene, OPTIONS, lights=[off], monitor=_StopAtSecondSolve())
+    assert r.status is dl.FitStatus.INTERRUPTED
+    assert "solved again" in r.message
