@@ -196,6 +196,17 @@ class Goodness:
                 "of the fitted pixels")
 
 
+def _file_json(info) -> dict | None:
+    """How a target file was read (``None`` for an array target): format, bit depth,
+    transfer curve, the EXIF orientation applied and the colour space converted from."""
+    if info is None:
+        return None
+    return {"format": info.format, "bit_depth": info.bit_depth, "encoding": info.encoding,
+            "orientation": int(getattr(info, "orientation", 1)),
+            "colourspace": getattr(info, "colourspace", "sRGB"),
+            "colour_source": getattr(info, "colour_source", "default")}
+
+
 def light_json(light) -> dict:
     """A light as JSON values in the user's units (angles in degrees)."""
     d: dict = {"type": {"SpotLight": "spot", "PointLight": "point",
@@ -297,6 +308,7 @@ class FitResult:
             "targets": [t.source for t in self.targets],
             "fitted_pixels": [int(t.mask.sum()) for t in self.targets],
             "clipped_pixels": [t.clipped for t in self.targets],
+            "target_files": [_file_json(getattr(t, "info", None)) for t in self.targets],
         }
         if not timings:
             del doc["time_s"]

@@ -223,7 +223,11 @@ def test_cli_fit_photos_read_as_shown(photo_files, capsys):
     upright = _fitted(d / "upright.png", d)
     assert abs(upright[0] - 25) < 0.3 and abs(upright[1] - 50) < 0.3
     np.testing.assert_array_equal(_fitted(d / "rot6.png", d), upright)
+    files = json.loads((d / "rot6.png.json").read_text())["target_files"]
+    assert files[0]["orientation"] == 6 and files[0]["colourspace"] == "sRGB"
     p3 = _fitted(d / "p3.png", d)
+    assert json.loads((d / "p3.png.json").read_text())["target_files"][0]["colourspace"] \
+        == "Display P3"
     np.testing.assert_allclose(p3[:3], upright[:3], atol=0.05)
     assert p3[3] < 2 * upright[3]  # quantised in P3, then converted
     np.testing.assert_array_equal(_fitted(d / "p3_untagged.png", d, "--colourspace",

@@ -71,6 +71,7 @@ def test_result_records_and_json(small):
     # model matches far better.
     assert isinstance(res.goodness, Goodness)
     g = doc["goodness"]
+    assert doc["target_files"] == [None]  # an array target: no file
     assert set(g) == {"chi2_red", "chi2_model", "model_error", "consistent", "dof",
                       "autocorr", "blob_fraction", "noise_sd", "noise_method",
                       "floor_fraction"}
