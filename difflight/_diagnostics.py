@@ -1,5 +1,5 @@
 """Diagnose (the pipeline's third stage, see :mod:`difflight._fit`): what a fit can claim
-at its solution: uncertainties, identifiability, image metrics and BIC, assembled into a
+at its solution: uncertainties, identifiability, image metrics and goodness, assembled into a
 :class:`~difflight.FitResult` by :func:`diagnose`.
 
 * Uncertainty: Gauss-Newton covariance ``s^2 (J^T J)^+`` with the noise variance
@@ -13,11 +13,12 @@ at its solution: uncertainties, identifiability, image metrics and BIC, assemble
   sentence naming the reason where it is a known degeneracy (lighting reference section 4).
 * Metrics: RMSE and PSNR in linear radiance over the fitted pixels, SSIM (scikit-image) on the
   whole sRGB-encoded images, mean CIEDE2000 (scikit-image) over the fitted pixels.
-* BIC: ``n ln(RSS / n) + k ln(n)`` with ``k`` the number of identifiable parameters.
+* The rank ``k`` (identifiable parameters) is what model selection's BIC counts
+  (:func:`difflight._select.floored_bic`).
 * Goodness (:func:`goodness`): the residuals against the noise of each target estimated
   from the target alone (:mod:`difflight._noise`): reduced chi-square, their lag-1 spatial
-  autocorrelation, and the largest coherent blob of them. Reported only: they change no
-  status.
+  autocorrelation, and the largest coherent blob of them. Diagnose sets no status from
+  them: :func:`difflight._fit.recheck` solves an inconsistent fit again.
 """
 
 from __future__ import annotations
@@ -35,7 +36,7 @@ from ._problem import Setup, _Problem, noise_rows
 from ._result import FitResult, FitStatus, Goodness, Identifiability, ImageMetrics
 from ._solve import Solution
 
-__all__ = ["bic", "diagnose", "goodness", "identifiability", "image_metrics"]
+__all__ = ["diagnose", "goodness", "identifiability", "image_metrics"]
 
 _RANK_RTOL = 1e-4
 _MIN_R2 = 0.5  # a converged fit explaining less of the target's variance is "poor_fit"
@@ -263,11 +264,6 @@ def goodness(fits, targets, rank: int, noise=None, model_error: float = 0.0) -> 
                     blob_fraction=blob / max(pixels, 1), noise_sd=tuple(sds),
                     noise_method=tuple(methods), floor_fraction=tuple(floors),
                     chi2_red_per_target=tuple(per) if len(per) > 1 else ())
-
-
-def bic(rss: float, n: int, k: int) -> float:
-    """Bayesian information criterion for Gaussian residuals."""
-    return float(n * math.log(max(rss, 1e-300) / n) + k * math.log(n))
 
 
 def _at_bounds(lights, free_per) -> list[str]:

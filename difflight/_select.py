@@ -35,7 +35,7 @@ from ._result import FitResult
 __all__ = ["Candidate", "Selection", "floored_bic", "model_error_floor", "select_model",
            "separate_spot", "spill_guess"]
 
-MODEL_ERROR = 0.01  # default floor: 1% of the target's peak brightness (RMSE)
+MODEL_ERROR = FitOptions().model_error  # default floor: 1% of the target's peak (RMSE)
 
 
 def spill_guess(light: SpotLight) -> SpotLight:
