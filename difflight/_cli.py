@@ -132,7 +132,8 @@ def fit_options(args) -> FitOptions:
                       solver=args.solver, shading=args.shading, mask=args.mask,
                       init=args.init, max_steps=args.max_steps, exposure=args.exposure,
                       multistart=args.multistart, colourspace=args.colourspace,
-                      model_error=args.model_error, recheck=not args.no_recheck)
+                      model_error=args.model_error, recheck=not args.no_recheck,
+                      covariance=args.covariance)
 
 
 def _fit_document(targets, scene, args, free, monitor) -> tuple[dict, object, str | None]:
@@ -190,7 +191,8 @@ def _fit(args) -> int:
     if args.report:
         from ._report import save_report
 
-        save_report(result, args.report, overwrite=args.force)
+        save_report(result, args.report, overwrite=args.force,
+                    selection=doc if "models" in doc else None)
     if ranking is not None:
         print(ranking, file=sys.stderr if args.quiet else sys.stdout)
     print(result.summary(), file=sys.stderr if args.quiet else sys.stdout)
@@ -275,6 +277,10 @@ def _add_fit_arguments(f: argparse.ArgumentParser) -> None:
     f.add_argument("--no-recheck", action="store_true",
                    help="report the solve as it ends: no second solve of a fit "
                         "inconsistent with the image, no local_minimum/model_mismatch")
+    f.add_argument("--covariance", choices=("robust", "gauss-newton"), default=d.covariance,
+                   help="standard deviations: robust (default; image-tile sandwich, for "
+                        "correlated residuals and model mismatch) or gauss-newton "
+                        "(independent pixel noise)")
     _sensor_arguments(f)
     f.add_argument("--out", help="result JSON")
     f.add_argument("--report", help="report figure (PNG)")

@@ -2,8 +2,10 @@
 at its solution: uncertainties, identifiability, image metrics and goodness, assembled into a
 :class:`~difflight.FitResult` by :func:`diagnose`.
 
-* Uncertainty: Gauss-Newton covariance ``s^2 (J^T J)^+`` with the noise variance
-  ``s^2 = RSS / (n - rank)`` estimated from the residuals. ``J`` is taken with respect to the
+* Uncertainty: the Gauss-Newton covariance ``s^2 (J^T J)^+`` with the noise variance
+  ``s^2 = RSS / (n - rank)`` estimated from the residuals, and by default the tile sandwich
+  robust to correlated residuals and model mismatch (:mod:`difflight._covariance`; each sd
+  the larger of the two). ``J`` is taken with respect to the
   natural parameters themselves (not the fit's bounded transforms, whose derivative vanishes
   on a bound), restricted to the complement of the known gauge directions (the length of a
   direction; intensity against attenuation; exposure against either): the minimum-norm gauge.
@@ -30,6 +32,7 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
+from . import _covariance
 from ._lights import SpotLight
 from ._noise import estimate_noise
 from ._problem import Setup, _Problem, noise_rows
@@ -72,7 +75,8 @@ def _explain(names: list[str], model: str, zero: bool) -> str:
 
 def identifiability(J: np.ndarray, gauge: np.ndarray, residual: np.ndarray,
                     names: list[str], model: str, rtol: float,
-                    noise_mask: np.ndarray | None = None) -> dict:
+                    noise_mask: np.ndarray | None = None, tiles=None,
+                    method: str = _covariance.ROBUST) -> dict:
     """Rank, condition number, covariance and undetermined parameters, in natural units.
 
     ``J`` (n, q) residual Jacobian with respect to the natural parameters (degrees for
@@ -80,7 +84,9 @@ def identifiability(J: np.ndarray, gauge: np.ndarray, residual: np.ndarray,
     (fixed by the fit's gauge, so not reported as undetermined); ``residual`` (n,);
     ``noise_mask`` (n,) the residuals to estimate the noise from (default: all). Residuals
     where image or model sit at the black level are censored (noise clipped at 0 has a third
-    of the variance), so pooling them would understate the noise.
+    of the variance), so pooling them would understate the noise. ``tiles``: the image
+    tiles of the rows (:func:`difflight._covariance.tile_candidates`) for the robust
+    covariance; without them, or with ``method="gauss-newton"``, the Gauss-Newton one.
     """
     # Everything below works on the q x q Gram matrix in float64 (J is tall: n ~ 10^5 rows,
     # q ~ 5 columns; 2.4 ms against 11 ms for the SVD of J at 256^2). Its eigenvalues
@@ -121,9 +127,12 @@ def identifiability(J: np.ndarray, gauge: np.ndarray, residual: np.ndarray,
     else:
         sigma2 = rss / max(n - rank, 1)
     Vk = Vt[keep].T
-    cov_b = (Vk / s[keep] ** 2) @ Vk.T * sigma2 / np.outer(cb, cb)
-    cov = np.zeros((q, q))
-    cov[np.ix_(live, live)] = B @ cov_b @ B.T
+    bread = np.zeros((q, q))  # (J^T J)^+ on the identifiable directions beyond the gauges
+    bread[np.ix_(live, live)] = B @ ((Vk / s[keep] ** 2) @ Vk.T / np.outer(cb, cb)) @ B.T
+    cov_gn = bread * sigma2
+    cov, covariance = _covariance.estimate(np.asarray(J), np.asarray(residual), bread,
+                                           cov_gn, rank, tiles or (),
+                                           method if tiles is not None else "gauss-newton")
     # Null directions beyond the gauge: combinations the data cannot separate.
     # A null direction can be followed without bound, so every parameter it moves by a
     # visible amount is undetermined: judge "visible" by the image effect of the move
@@ -144,7 +153,9 @@ def identifiability(J: np.ndarray, gauge: np.ndarray, residual: np.ndarray,
     return {"rank": rank, "n_free": q - g.shape[1], "condition_number": cond,
             "singular_values": s.tolist(), "unidentified": messages,
             "undetermined": sorted(undetermined), "std": std, "cov": cov,
-            "correlation": corr, "noise_sigma": math.sqrt(sigma2), "rss": rss, "n": n}
+            "correlation": corr, "noise_sigma": math.sqrt(sigma2), "rss": rss, "n": n,
+            "std_gauss_newton": np.sqrt(np.maximum(np.diag(cov_gn), 0.0)),
+            "covariance": covariance}
 
 
 @functools.cache
@@ -345,8 +356,13 @@ def _diagnose(setup: Setup, solution: Solution, i: int, targets, solver: str,
         plain = (np.arange(keep.size) < n_plain)[keep]
         fit_rows = np.concatenate([fit_all, np.zeros(keep.size - n_plain)])[keep]
         noise_mask = plain & noise_rows(r[plain], fit_rows)
+        tiles = _covariance.tile_candidates(
+            [np.shape(m) for m in problem.masks], keep, 2 if problem.tobit else 1,
+            settings.get("covariance_tile"))
         ident = identifiability(J, layout.gauge_vectors(np.asarray(nat, np.float64)), r,
-                                nat_names, setup.model, _RANK_RTOL, noise_mask=noise_mask)
+                                nat_names, setup.model, _RANK_RTOL, noise_mask=noise_mask,
+                                tiles=tiles,
+                                method=settings.get("covariance", _covariance.ROBUST))
         at_bound = _at_bounds(lights, setup.free)
         record = Identifiability(
             rank=ident["rank"], n_free=ident["n_free"],
@@ -356,7 +372,9 @@ def _diagnose(setup: Setup, solution: Solution, i: int, targets, solver: str,
             undetermined=tuple(nat_names[j] for j in ident["undetermined"]),
             gauges=tuple(layout.gauges), at_bound=tuple(at_bound),
             noise_sigma=ident["noise_sigma"], names=tuple(nat_names),
-            correlation=np.asarray(ident["correlation"]))
+            correlation=np.asarray(ident["correlation"]), covariance=ident["covariance"],
+            std_gauss_newton=tuple(None if j in ident["undetermined"] else float(x)
+                                   for j, x in enumerate(ident["std_gauss_newton"])))
         rss, stds, undetermined = ident["rss"], ident["std"], set(ident["undetermined"])
     else:
         record = _nonfinite_identifiability(nat_names, layout.gauges)

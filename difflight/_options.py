@@ -84,6 +84,13 @@ class FitOptions(eqx.Module):
             structured residuals, is solved again from the image's first guess and spread
             starts, and ends ``local_minimum`` or ``model_mismatch`` if still inconsistent
             (see :func:`difflight._fit.fit`); ``False`` reports the solve as it ends.
+        covariance: how the reported standard deviations are estimated: ``"robust"``
+            (default) the tile sandwich, robust to spatially correlated residuals and model
+            mismatch, each sd at least the Gauss-Newton one; ``"gauss-newton"`` the classic
+            ``s^2 (J^T J)^+``, right only for independent pixel noise (see
+            :mod:`difflight._covariance`).
+        covariance_tile: the sandwich's tile side in pixels; ``None``: 1/16 of the image's
+            side, at least 8, smaller on small images.
     """
 
     model: str = "d3d9"
@@ -105,6 +112,8 @@ class FitOptions(eqx.Module):
     vectorize: bool | None = None
     model_error: float = 0.01
     recheck: bool = True
+    covariance: str = "robust"
+    covariance_tile: int | None = None
 
     def __check_init__(self):
         if self.model not in MODELS:
@@ -132,6 +141,11 @@ class FitOptions(eqx.Module):
         _number("model_error", self.model_error, 0.0, 1.0)
         if not isinstance(self.recheck, bool):
             raise ValueError(f"FitOptions.recheck must be True or False, got {self.recheck!r}")
+        if self.covariance not in ("robust", "gauss-newton"):
+            raise ValueError(f"unknown covariance {self.covariance!r}; expected 'robust' or "
+                             "'gauss-newton'")
+        if self.covariance_tile is not None:
+            _integer("covariance_tile", self.covariance_tile, 1, 10**6)
         _number("rtol", self.rtol, 0.0)
         _number("atol", self.atol, 0.0)
         if self.ftol is not None:

@@ -74,7 +74,11 @@ class Identifiability:
     parameter names it involves; ``gauges`` the fixed gauge choices; ``at_bound`` free
     parameters that ended at the edge of their range; ``noise_sigma`` the noise level
     estimated from the residuals; ``names`` and ``correlation`` the parameters' correlation
-    matrix (NaN rows for undetermined ones).
+    matrix (NaN rows for undetermined ones); ``covariance`` how the reported standard
+    deviations were estimated (``method``: ``"tile sandwich"`` with its ``tile_px`` and
+    ``tiles``, or ``"gauss-newton"``, with ``why`` when the sandwich had too few tiles; see
+    :mod:`difflight._covariance`); ``std_gauss_newton`` the Gauss-Newton sd of each name
+    (``None`` where undetermined), for comparison.
     """
 
     rank: int
@@ -88,6 +92,8 @@ class Identifiability:
     noise_sigma: float
     names: tuple[str, ...]
     correlation: np.ndarray = dataclasses.field(repr=False)
+    covariance: dict = dataclasses.field(default_factory=lambda: {"method": "gauss-newton"})
+    std_gauss_newton: tuple = ()
 
     def to_json(self) -> dict:
         return {"rank": self.rank, "n_free": self.n_free,
@@ -95,7 +101,18 @@ class Identifiability:
                 "unidentified": list(self.unidentified),
                 "singular_values": list(self.singular_values),
                 "noise_sigma": self.noise_sigma, "undetermined": list(self.undetermined),
-                "gauges": list(self.gauges), "at_bound": list(self.at_bound)}
+                "gauges": list(self.gauges), "at_bound": list(self.at_bound),
+                "covariance": dict(self.covariance),
+                "std_gauss_newton": dict(zip(self.names, self.std_gauss_newton))}
+
+    def covariance_line(self) -> str:
+        """How the reported standard deviations were estimated, in a few words."""
+        c = self.covariance
+        if c.get("method") == "tile sandwich":
+            return (f"1 sd, tile sandwich over {c['tiles']} image tiles of {c['tile_px']} px "
+                    "(robust to correlated residuals; at least the Gauss-Newton sd)")
+        return "1 sd, Gauss-Newton (independent pixel noise)" + (
+            f": {c['why']}" if c.get("why") else "")
 
     def correlation_json(self) -> dict:
         return {"names": list(self.names),
@@ -357,6 +374,8 @@ class FitResult:
             if "attenuation" in lt:
                 parts.append("attenuation " + ", ".join(f"{a:.4g}" for a in lt["attenuation"]))
             lines.append(f"  light {i} ({lt['type']}): " + "; ".join(parts))
+        if self.std and any(v is not None for sd in self.std for v in sd.values()):
+            lines.append("  +- " + self.identifiability.covariance_line())
         m = self.metrics
         if m is not None:
             lines.append(f"  RMSE {_fmt(m.rmse)}, PSNR {m.psnr:.1f} dB, SSIM {m.ssim:.4f}, "

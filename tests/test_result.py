@@ -65,6 +65,19 @@ def test_result_records_and_json(small):
     assert doc["scene"] is None  # built in Python, not read from a file
     assert "time_s" in doc and "time_s" not in res.to_json(timings=False)
     assert doc["correlation"]["names"] == list(res.identifiability.names)
+    # the reported sd: the tile sandwich (40^2: 8 px tiles), never below Gauss-Newton's
+    cov = doc["identifiability"]["covariance"]
+    assert cov["method"] == "tile sandwich" and cov["tile_px"] == 8 and cov["tiles"] >= 20
+    gn = doc["identifiability"]["std_gauss_newton"]
+    assert set(gn) == {"light0.theta_deg", "light0.phi_deg"}
+    assert doc["std"][0]["theta_deg"] >= gn["light0.theta_deg"] > 0
+    assert "tile sandwich over" in res.summary()
+    plain = dl.fit(target, scene, dl.FitOptions(covariance="gauss-newton"), lights=[GUESS],
+                   free="theta,phi")
+    assert plain.identifiability.covariance == {"method": "gauss-newton"}
+    assert plain.std[0]["theta_deg"] == pytest.approx(
+        plain.identifiability.std_gauss_newton[plain.identifiability.names.index(
+            "light0.theta_deg")])
     # goodness: the residuals against the target's own noise. The target is a noise-free
     # float render; its high-pass sees the Gouraud shading's kinks at the mesh's edges
     # (every few pixels at 40^2), a "noise" far below a photo's, which the fit of the same

@@ -1,0 +1,129 @@
+"""Uncertainty (part of the diagnose stage, :mod:`difflight._diagnostics`): a covariance of
+the fitted parameters that holds when the residuals are not independent pixel noise.
+
+The Gauss-Newton covariance ``s^2 (J^T J)^+`` counts every pixel as independent evidence.
+A photo's residuals are not: JPEG blocks, demosaicing, denoising and above all the parts of
+the image the light model does not explain are coherent over many pixels, and on such
+targets the truth lay 9-29 reported sd from the fit (issue 15). The robust covariance here
+is the cluster-robust sandwich over square image tiles:
+
+    A = J^T J,    g_t = sum over the rows of tile t of J_row r_row,
+    C = T / (T - k) A^+ (sum_t g_t g_t^T) A^+
+
+(``T`` tiles that hold fitted pixels, ``k`` identifiable directions; Liang and Zeger 1986,
+Cameron and Miller 2015). Residuals correlated within a tile, or of varying size, or
+systematic (model mismatch) enter through the scatter of the tiles' scores, which the
+Gauss-Newton formula replaces by ``s^2 A``. A tile is ``tile_px`` pixels square: by default
+one sixteenth of the image's side (16 pixels at 256^2) and at least 8 (a JPEG block),
+halved (to no less than 4) while fewer than 10 k tiles hold fitted pixels; with fewer still,
+the Gauss-Newton covariance is reported and the result says so. The reported sd of each
+parameter is the larger of the two (the sandwich with few tiles is itself noisy, and can
+fall below the noise floor that the pixels certainly have); correlations are the
+sandwich's.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+__all__ = ["GAUSS_NEWTON", "ROBUST", "auto_tile", "combine", "sandwich", "tile_ids"]
+
+ROBUST = "robust"
+GAUSS_NEWTON = "gauss-newton"
+METHODS = (ROBUST, GAUSS_NEWTON)
+_MIN_TILE = 8  # pixels: a JPEG block
+_TILES_PER_SIDE = 16
+_TILES_PER_DIRECTION = 10  # the sandwich needs many more tiles than identifiable directions
+
+
+def auto_tile(shape: tuple[int, int]) -> int:
+    """The default tile side for an (H, W) image: side / 16, at least 8 pixels."""
+    return max(_MIN_TILE, round(math.sqrt(shape[0] * shape[1]) / _TILES_PER_SIDE))
+
+
+def tile_ids(shapes, tile: int, blocks: int) -> np.ndarray:
+    """The tile of every residual row before masking: ``blocks`` copies (plain rows, then
+    censored rows, as :meth:`difflight._problem._Problem.residuals` orders them) of each
+    target's (H, W, 3) rows in order; tiles are numbered apart across targets."""
+    out, offset = [], 0
+    per_target = []
+    for h, w in shapes:
+        ty, tx = -(-h // tile), -(-w // tile)
+        ids = ((np.arange(h)[:, None] // tile) * tx + np.arange(w)[None, :] // tile)
+        per_target.append(np.repeat(ids.reshape(-1), 3) + offset)
+        offset += ty * tx
+    for _ in range(blocks):
+        out.extend(per_target)
+    return np.concatenate(out)
+
+
+def sandwich(J: np.ndarray, residual: np.ndarray, tiles: np.ndarray,
+             pinv: np.ndarray, rank: int) -> tuple[np.ndarray, int]:
+    """The tile sandwich ``T / (T - k) P (sum_t g_t g_t^T) P`` with ``P = pinv`` (q, q), the
+    bread ``(J^T J)^+``, in the coordinates of ``J`` (n, q); ``tiles`` (n,) each row's tile.
+    Returns the covariance and the number of tiles ``T`` that hold rows."""
+    _, index = np.unique(tiles, return_inverse=True)
+    count = int(index.max()) + 1 if index.size else 0
+    rJ = np.asarray(J, np.float64) * np.asarray(residual, np.float64)[:, None]
+    scores = np.stack([np.bincount(index, weights=rJ[:, j], minlength=count)
+                       for j in range(rJ.shape[1])], axis=1) if rJ.shape[1] else \
+        np.zeros((count, 0))
+    meat = scores.T @ scores * (count / max(count - rank, 1))
+    return pinv @ meat @ pinv, count
+
+
+def enough_tiles(count: int, rank: int) -> bool:
+    """Whether ``count`` tiles can carry a sandwich for ``rank`` directions."""
+    return count >= _TILES_PER_DIRECTION * max(rank, 1)
+
+
+def combine(cov_gn: np.ndarray, cov_sandwich: np.ndarray) -> np.ndarray:
+    """The reported covariance: the sandwich's correlations, each sd the larger of the two
+    estimates'."""
+    sd_gn = np.sqrt(np.maximum(np.diag(cov_gn), 0.0))
+    sd_s = np.sqrt(np.maximum(np.diag(cov_sandwich), 0.0))
+    sd = np.maximum(sd_gn, sd_s)
+    scale = np.where(sd_s > 0, sd / np.where(sd_s > 0, sd_s, 1.0), 0.0)
+    out = cov_sandwich * np.outer(scale, scale)
+    # a direction the sandwich gives no spread (no tile moves it): the Gauss-Newton variance
+    lone = sd_s <= 0
+    out[lone, :] = 0.0
+    out[:, lone] = 0.0
+    out[lone, lone] = sd_gn[lone] ** 2
+    return out
+
+
+def tile_candidates(shapes, keep: np.ndarray, blocks: int, tile: int | None):
+    """``(tile_px, row tiles)`` to try in order: ``tile`` alone when given, else the default
+    side halved down to 4 pixels."""
+    shapes = [tuple(s[:2]) for s in shapes]
+    if tile is not None:
+        sides = [int(tile)]
+    else:
+        sides = [auto_tile(shapes[0])]
+        while sides[-1] // 2 >= 4:
+            sides.append(sides[-1] // 2)
+    return [(s, tile_ids(shapes, s, blocks)[keep]) for s in sides]
+
+
+def estimate(J: np.ndarray, residual: np.ndarray, bread: np.ndarray, cov_gn: np.ndarray,
+             rank: int, candidates, method: str = ROBUST) -> tuple[np.ndarray, dict]:
+    """The reported covariance and a description of it (``method``, and for the sandwich
+    ``tile_px`` and ``tiles``). ``bread`` is ``(J^T J)^+`` restricted to the identifiable
+    directions, ``cov_gn`` the Gauss-Newton covariance, ``candidates`` as
+    :func:`tile_candidates` gives them."""
+    if method == GAUSS_NEWTON:
+        return cov_gn, {"method": GAUSS_NEWTON}
+    count = 0
+    for side, tiles in candidates:
+        _, index = np.unique(tiles, return_inverse=True)
+        count = int(index.max()) + 1 if index.size else 0
+        if enough_tiles(count, rank):
+            cov_s, count = sandwich(J, residual, tiles, bread, rank)
+            return combine(cov_gn, cov_s), {"method": "tile sandwich", "tile_px": side,
+                                             "tiles": count}
+    return cov_gn, {"method": GAUSS_NEWTON,
+                    "why": f"only {count} image tiles hold fitted pixels; the tile sandwich "
+                           f"needs {_TILES_PER_DIRECTION} per identifiable direction"}

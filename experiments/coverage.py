@@ -1,0 +1,251 @@
+"""Coverage of the reported uncertainties (issue 15): how often does the truth lie within 1
+and 2 reported standard deviations of the fit, on targets difflight did not render?
+
+Targets (each independent of difflight's renderer):
+
+* ``numpy``: issue 11's oblique wall (``experiments/exact_photo.py``): a float64 numpy
+  evaluation of the D3D9 formula at the wall points of 4 x 4 sub-pixel rays per pixel.
+  Truth: theta 30, phi 50, falloff 1.5, attenuation (0.3, 0.4, 0.5), light colour known;
+  fitted per pixel (``shading="pixel"``) with theta, phi, falloff and attenuation free from
+  the rough guess theta 20, phi 60, falloff 1, attenuation (1, 0, 0).
+* ``mitsuba``: Mitsuba 3's spot on the oblique wall (``data/mitsuba/spot_oblique``), and
+  ``cycles``: Blender Cycles' (``data/blender/cycles_oblique``), fitted with the default
+  options from the rough guess of ``experiments/bench_realistic.py``. Their truth is the
+  D3D9 cone closest to the render (``image_space_equivalent``, numpy least squares over the
+  pixels): theta and phi only, since the renderers' falloff and attenuation have no D3D9
+  counterpart.
+
+Encodings of each target: linear EXR (float32) plus Gaussian noise; 8-bit sRGB PNG; JPEG at
+quality 95 and 80 (PIL, 4:2:0). Noise: Gaussian, sd 1% of the target's peak, added in linear
+before encoding, a new draw for every fit (``--draws``, 50 by default). Each fit is
+``dl.fit(path, scene, ...)`` on the written file, so the file's reading is part of it.
+
+Per parameter and encoding: the share of fits whose truth lies within 1 and 2 reported sd,
+for the reported (robust, ``FitOptions.covariance="robust"``) and the Gauss-Newton sd
+(``identifiability.std_gauss_newton``) of the same fits; a Gaussian estimate would give 68%
+and 95%. Silent: fits that ended ``converged`` (exit 0) with phi more than 1 degree or theta
+more than 2 degrees off, or a parameter more than 4 reported sd off.
+
+    python experiments/coverage.py [--quick] [--draws 50] [--targets numpy,mitsuba,cycles]
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import json
+import os
+import sys
+import tempfile
+import time
+
+import numpy as np
+from bench_realistic import DATA, _guess_light, realistic_targets
+from common import RESULTS, machine, md_table, write_text
+from exact_photo import GUESSES, TRUTH, exact_image, scene_text
+
+import difflight as dl
+
+NOISE = 0.01
+ENCODINGS = ("exr", "png", "jpeg95", "jpeg80")
+SOURCES = {"mitsuba": "spot_oblique", "cycles": "cycles_oblique"}
+
+
+def encode(clean: np.ndarray, encoding: str, path_stem: str, rng) -> str:
+    """Write ``clean`` (linear) plus 1% noise as ``encoding``; returns the path."""
+    noisy = clean + rng.normal(0.0, NOISE * float(clean.max()), clean.shape)
+    if encoding == "exr":
+        path = path_stem + ".exr"
+        dl.write_image(path, np.maximum(noisy, 0.0).astype(np.float32))
+        return path
+    if encoding == "png":
+        path = path_stem + ".png"
+        dl.write_image(path, np.clip(noisy, 0.0, 1.0).astype(np.float32), bit_depth=8)
+        return path
+    from PIL import Image
+
+    quality = int(encoding.removeprefix("jpeg"))
+    codes = np.round(dl.linear_to_srgb(np.clip(noisy, 0.0, 1.0)) * 255.0).astype(np.uint8)
+    buf = io.BytesIO()
+    Image.fromarray(codes).save(buf, format="JPEG", quality=quality)
+    path = path_stem + ".jpg"
+    with open(path, "wb") as f:
+        f.write(buf.getvalue())
+    return path
+
+
+def targets(names: list[str], quick: bool, tmp: str) -> list[dict]:
+    """name, clean linear image, scene, first guess, fit options, truth {param: value}."""
+    out = []
+    real = {t["name"]: t for t in realistic_targets(False)}
+    for key, name in SOURCES.items():
+        if key not in names:
+            continue
+        tg = real[name]
+        scene = dl.load_scene(os.path.join(DATA, tg["dir"], name + ".toml"))
+        clean = dl.read_image(os.path.join(DATA, tg["dir"], name + ".exr"))
+        out.append(dict(name=key, clean=clean, scene=scene,
+                        lights=[_guess_light(scene, tg["guess"])], options=dl.FitOptions(),
+                        truth={"theta_deg": tg["best"]["theta_deg"],
+                               "phi_deg": tg["best"]["phi_deg"]}))
+    if "numpy" in names:
+        res, subdiv = (64, 16) if quick else (192, 32)
+        path = os.path.join(tmp, "numpy.toml")
+        with open(path, "w") as f:
+            f.write(scene_text(res, subdiv, GUESSES["rough"]))
+        scene = dl.load_scene(path)
+        truth = {"theta_deg": TRUTH["theta"], "phi_deg": TRUTH["phi"],
+                 "falloff": TRUTH["falloff"]}
+        truth.update({f"attenuation[{k}]": a for k, a in enumerate(TRUTH["attenuation"])})
+        out.append(dict(name="numpy", clean=exact_image(scene.camera, 4), scene=scene,
+                        lights=None, options=dl.FitOptions(shading="pixel"), truth=truth))
+    return out
+
+
+def fitted(res: dl.FitResult, truth: dict) -> dict:
+    """{param: (value, reported sd, Gauss-Newton sd)} of light 0 for the truth's params."""
+    lt = res.light_dicts()[0]
+    sd = res.std[0] if res.std else {}
+    ident = res.identifiability
+    gn = dict(zip(ident.names, ident.std_gauss_newton))
+    out = {}
+    for key in truth:
+        base, _, idx = key.partition("[")
+        if idx:
+            k = int(idx[:-1])
+            value, s = lt[base][k], (sd.get(base) or [None] * 3)[k]
+        else:
+            value, s = lt[key], sd.get(key)
+        out[key] = (float(value), s, gn.get(f"light0.{key}"))
+    return out
+
+
+def one(tg: dict, encoding: str, draw: int, tmp: str, rng) -> dict:
+    path = encode(tg["clean"], encoding, os.path.join(tmp, f"{tg['name']}-{draw}"), rng)
+    t0 = time.perf_counter()
+    res = dl.fit(path, tg["scene"], tg["options"], lights=tg["lights"])
+    wall = time.perf_counter() - t0
+    vals = fitted(res, tg["truth"])
+    err = {k: v[0] - tg["truth"][k] for k, v in vals.items()}
+    z = {k: (None if v[1] in (None, 0) else err[k] / v[1]) for k, v in vals.items()}
+    z_gn = {k: (None if v[2] in (None, 0) else err[k] / v[2]) for k, v in vals.items()}
+    wrong = (abs(err["phi_deg"]) > 1.0 or abs(err["theta_deg"]) > 2.0
+             or any(x is not None and abs(x) > 4.0 for x in z.values()))
+    g = res.goodness
+    return dict(target=tg["name"], encoding=encoding, draw=draw, status=res.status.value,
+                err=err, z=z, z_gn=z_gn, sd={k: v[1] for k, v in vals.items()},
+                sd_gn={k: v[2] for k, v in vals.items()},
+                covariance=res.identifiability.covariance, wall_s=wall,
+                silent=res.status.value == "converged" and wrong, wrong=wrong,
+                chi2_model=None if g is None else g.chi2_model,
+                autocorr=None if g is None else g.autocorr)
+
+
+def _share(zs: list, k: float) -> str:
+    zs = [z for z in zs if z is not None]
+    if not zs:
+        return "-"
+    return f"{100.0 * np.mean(np.abs(zs) <= k):.0f}%"
+
+
+def tables(rows: list[dict]) -> list[str]:
+    md = []
+    head = ["target", "encoding", "fits", "converged", "flagged", "silent", "parameter",
+            "within 1 sd", "within 2 sd", "GN within 1 sd", "GN within 2 sd",
+            "median |err|", "median sd", "median GN sd", "undetermined"]
+    body = []
+    for name in dict.fromkeys(r["target"] for r in rows):
+        for enc in dict.fromkeys(r["encoding"] for r in rows if r["target"] == name):
+            group = [r for r in rows if r["target"] == name and r["encoding"] == enc]
+            conv = sum(r["status"] == "converged" for r in group)
+            silent = sum(r["silent"] for r in group)
+            for i, p in enumerate(group[0]["err"]):
+                sds = [r["sd"][p] for r in group if r["sd"][p] is not None]
+                gns = [r["sd_gn"][p] for r in group if r["sd_gn"][p] is not None]
+                body.append([
+                    name if i == 0 else "", enc if i == 0 else "", len(group) if i == 0 else "",
+                    conv if i == 0 else "", len(group) - conv if i == 0 else "",
+                    silent if i == 0 else "", p,
+                    _share([r["z"][p] for r in group], 1), _share([r["z"][p] for r in group], 2),
+                    _share([r["z_gn"][p] for r in group], 1),
+                    _share([r["z_gn"][p] for r in group], 2),
+                    f"{np.median([abs(r['err'][p]) for r in group]):.3g}",
+                    f"{np.median(sds):.3g}" if sds else "-",
+                    f"{np.median(gns):.3g}" if gns else "-",
+                    sum(r["sd"][p] is None for r in group)])
+    md += md_table(head, body)
+    return md
+
+
+def summary(rows: list[dict]) -> list[str]:
+    """Pooled coverage over every (fit, parameter) of the noisy encodings."""
+    out = []
+    for label, key in (("reported (robust)", "z"), ("Gauss-Newton", "z_gn")):
+        zs = [r[key][p] for r in rows for p in r[key]]
+        out.append(f"- {label} sd: truth within 1 sd in {_share(zs, 1)} and within 2 sd in "
+                   f"{_share(zs, 2)} of {len(zs)} (fit, parameter) pairs "
+                   f"({sum(z is None for z in zs)} undetermined, counted as not covered).")
+    silent = [r for r in rows if r["silent"]]
+    out.append(f"- Silent failures (exit 0, wrong): {len(silent)} of {len(rows)} fits"
+               + ("" if not silent else ": " + "; ".join(
+                   f"{r['target']} {r['encoding']} draw {r['draw']}" for r in silent[:10])))
+    return out
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--quick", action="store_true", help="small images, 2 draws")
+    p.add_argument("--draws", type=int, default=50)
+    p.add_argument("--targets", default="numpy,mitsuba,cycles")
+    p.add_argument("--encodings", default=",".join(ENCODINGS))
+    p.add_argument("--out-dir", default=RESULTS)
+    p.add_argument("--from-rows", metavar="JSONL",
+                   help="make the tables from the rows a run wrote (coverage-rows.jsonl, or "
+                        "its .part while it runs) instead of fitting")
+    args = p.parse_args(argv)
+    names = args.targets.split(",")
+    encodings = args.encodings.split(",")
+    draws = 2 if args.quick else args.draws
+    rng = np.random.default_rng(15)
+    rows: list[dict] = []
+    t0 = time.perf_counter()
+    os.makedirs(args.out_dir, exist_ok=True)
+    log = os.path.join(args.out_dir, "coverage-rows.jsonl")
+    if args.from_rows:
+        with open(args.from_rows) as f:
+            rows = [json.loads(line) for line in f if line.strip()]
+    else:
+        dl.enable_persistent_cache()
+        with tempfile.TemporaryDirectory() as tmp, open(log + ".part", "w") as rows_file:
+            for tg in targets(names, args.quick, tmp):
+                for enc in encodings:
+                    for k in range(draws):
+                        rows.append(one(tg, enc, k, tmp, rng))
+                        rows_file.write(json.dumps(rows[-1]) + "\n")
+                        rows_file.flush()
+                    print(f"{tg['name']} {enc}: {len(rows)} fits, "
+                          f"{time.perf_counter() - t0:.0f} s", file=sys.stderr)
+        os.replace(log + ".part", log)
+    wall = time.perf_counter() - t0 if not args.from_rows else sum(r["wall_s"] for r in rows)
+    cmd = "python experiments/coverage.py" + (" --quick" if args.quick else "") + (
+        f" --draws {args.draws}" if args.draws != 50 and not args.quick else "") + (
+        f" --targets {args.targets}" if args.targets != "numpy,mitsuba,cycles" else "")
+    tiles = sorted({(r["covariance"].get("method"), r["covariance"].get("tile_px"))
+                    for r in rows}, key=str)
+    md = ["# Coverage of the reported uncertainties", "",
+          f"Machine: {machine()}. Command: `{cmd}`; {wall:.0f} s, {len(rows)} fits "
+          f"(median {np.median([r['wall_s'] for r in rows]):.2f} s each).", "",
+          __doc__.split("\n\n", 1)[1].rsplit("\n\n", 1)[0], "",
+          "Covariances used: " + ", ".join(f"{m} ({t} px tiles)" if t else str(m)
+                                           for m, t in tiles) + ".", "",
+          "## Pooled", ""] + summary(rows) + ["", "## Per target, encoding and parameter",
+                                              "", "'flagged': fits that did not end "
+                                              "`converged` (exit 1).", ""] + tables(rows)
+    text = "\n".join(md) + "\n"
+    print(text)
+    write_text(args.out_dir, "coverage.md", text)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
