@@ -28,6 +28,7 @@ from ._options import DEFAULT_FREE, FitOptions
 from ._problem import build_problem, stack
 from ._result import FitResult, FitStatus
 from ._scene import Scene
+from ._sharding import Shards
 from ._solve import solve
 
 __all__ = ["fit", "fit_batch", "recheck"]
@@ -152,53 +153,101 @@ def _fit_once(targets, scene, options: FitOptions, free, lights, monitor) -> Fit
 
 def fit_batch(targets: Sequence, scene: Scene, options: FitOptions = FitOptions(), *,
               free: Free = DEFAULT_FREE, lights: Sequence | None = None,
-              monitor: Monitor | None = None) -> list[FitResult]:
-    """Fit many images of one scene, each on its own, from the same first guess.
+              monitor: Monitor | None = None, errors: str = "raise") -> list:
+    """Fit many images of one scene, each on its own.
 
-    Each target (a path or an (H, W, 3) array, all of the camera's size) gets exactly the fit
-    ``fit(target, scene, options, ...)`` would give (the same residuals, preconditioning
-    and stopping rules). Returns one :class:`~difflight.FitResult` per target, in order.
+    Each target (a path or an (H, W, 3) array, all of the camera's size) gets the fit
+    ``fit(target, scene, options, ...)`` would give: its own first guess (``init="auto"``
+    reads each image), the same residuals, preconditioning and stopping rules. Returns one
+    :class:`~difflight.FitResult` per target, in order.
 
-    ``options.vectorize``: ``True`` runs one vmapped solve (their ``time_s`` then share the
-    batch's compile and solve times); ``False`` fits the images one after another (sharing
-    the fragments and the compiled solve); ``None`` (default) vectorizes on an accelerator
-    and not on the CPU. Measured (``experiments/results/bench*.md``): on an H200 the vmapped
-    solve gave 1.85x the images per second at batch 8 and 2.0x at 32 (256^2); on a 2-core
-    CPU, which one fit already keeps busy, it gave 0.23-0.85x (every member waits for the
-    slowest, and XLA's batched gathers are slower there).
+    ``options.vectorize``: ``True`` runs one vmapped solve (the results' ``time_s`` then
+    share the batch's compile and solve times); ``False`` fits the images one after another
+    (sharing the fragments and the compiled solve); ``None`` (default) vectorizes where there
+    is an accelerator or more than one local device, and with ``multistart`` 1. Vectorized on
+    more than one local device (``jax.local_devices()``: GPUs, or CPU devices forced with
+    ``XLA_FLAGS=--xla_force_host_platform_device_count=N``), the batch is sharded over them
+    (a 1-D :class:`jax.sharding.Mesh` over a ``batch`` axis): it is padded to a multiple of
+    the device count by repeating its last image, and the padding is dropped from the
+    results. Measured (``experiments/results/bench*.md``): on an H200 the vmapped solve gave
+    1.85x the images per second at batch 8 and 2.0x at 32 (256^2); on a 2-core CPU, which
+    one fit already keeps busy, it gave 0.23-0.85x (every member waits for the slowest, and
+    XLA's batched gathers are slower there), and forced host devices share the same cores.
+
+    ``errors="return"``: a target that is bad input (unreadable, wrong size, lit nowhere)
+    gets the exception in its place instead of raising, so the others are still fitted; and
+    once ``monitor`` asks to stop, the targets not yet started get ``None`` (``--batch``
+    uses this).
     """
     t_start = time.perf_counter()
     options = _check_options(options, "fit_batch")
+    if errors not in ("raise", "return"):
+        raise ValueError(f"fit_batch: errors must be 'raise' or 'return', got {errors!r}")
     targets = list(targets)
     if not targets:
         raise ValueError("fit_batch: no targets")
     if not isinstance(scene, Scene):
         raise ValueError("fit_batch: the images of a batch share one scene")
+    monitor = Monitor() if monitor is None else monitor
     vectorize = options.vectorize
     if vectorize is None:
-        vectorize = jax.default_backend() != "cpu"
+        vectorize = options.multistart == 1 and (
+            jax.default_backend() != "cpu" or jax.local_device_count() > 1)
+    keep = errors == "return"
     if not vectorize:
-        return [fit(t, scene, options, free=free, lights=lights, monitor=monitor)
-                for t in targets]
-    monitor = Monitor() if monitor is None else monitor
+        return _fit_each(targets, scene, options, free, lights, monitor, keep)
     release_if_crowded()
-    setup = build_problem(targets, scene, options, free=free, lights=lights)
-    batch = stack([setup.problem([t]) for t in setup.targets])
+    setups: list = []
+    for t in targets:  # each its own first guess, as fit() would make it
+        try:
+            setups.append(build_problem([t], scene, options, free=free, lights=lights))
+        except (ValueError, OSError) as e:
+            if not keep:
+                raise
+            setups.append(e)
+    good = [i for i, s in enumerate(setups) if not isinstance(s, Exception)]
+    if not good:
+        return setups
+    problems = [setups[i].problem(setups[i].targets) for i in good]
+    shards = Shards(jax.local_devices()) if jax.local_device_count() > 1 else None
+    if shards:
+        problems = shards.pad(problems)  # the padding's results are never read
+    batch = stack(problems)
     t_setup = time.perf_counter() - t_start
-    solution = solve(batch, options, monitor, censored=setup.censored, batched=True)
-    settings = setup.settings(options)
-    results = []
-    for i, t in enumerate(setup.targets):
+    censored = any(setups[i].censored for i in good)
+    solution = solve(batch, options, monitor, censored=censored, batched=True, shards=shards)
+    results: list = list(setups)
+    for k, i in enumerate(good):
         t0 = time.perf_counter()
-        res = diagnose(setup, solution, i, [t], solver=options.solver, settings=settings)
+        setup = setups[i]
+        res = diagnose(setup, solution, k, setup.targets, solver=options.solver,
+                       settings=setup.settings(options))
         res.time_s = {"setup": t_setup, "compile": solution.compile_s,
                       "solve": solution.solve_s, "diagnostics": time.perf_counter() - t0}
-        results.append(res)
+        results[i] = res
     total = time.perf_counter() - t_start
-    for res in results:
-        res.time_s["total"] = total
+    for i in good:
+        results[i].time_s["total"] = total
     if options.recheck:
-        results = [recheck(res, [t], scene, options, free=free, lights=lights,
-                           monitor=monitor) if _inconsistent(res) else res
-                   for res, t in zip(results, targets)]
+        results = [recheck(r, [t], scene, options, free=free, lights=lights, monitor=monitor)
+                   if isinstance(r, FitResult) and _inconsistent(r) else r
+                   for r, t in zip(results, targets)]
     return results
+
+
+def _fit_each(targets, scene, options, free, lights, monitor, keep: bool) -> list:
+    """fit_batch one target after another; with ``keep`` (``errors="return"``) bad input
+    gives its exception and the targets after a stop request ``None``."""
+    if not keep:
+        return [fit(t, scene, options, free=free, lights=lights, monitor=monitor)
+                for t in targets]
+    out: list = []
+    for t in targets:
+        if out and monitor.should_stop():
+            out.append(None)
+            continue
+        try:
+            out.append(fit(t, scene, options, free=free, lights=lights, monitor=monitor))
+        except (ValueError, OSError) as e:
+            out.append(e)
+    return out

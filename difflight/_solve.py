@@ -140,7 +140,7 @@ def _restart_all(problem: _Problem, z, batched: bool) -> _Problem:
 
 
 def solve(problem: _Problem, options: FitOptions, monitor: Monitor, *, censored: bool,
-          batched: bool = False) -> Solution:
+          batched: bool = False, shards=None) -> Solution:
     """Solve ``problem`` (a stacked batch when ``batched``) in up to three stages:
 
     1. with the attenuation's shape held (only its level, the brightness, moves with the
@@ -155,16 +155,20 @@ def solve(problem: _Problem, options: FitOptions, monitor: Monitor, *, censored:
        noise clipped at 0 biases the cone edges outward).
 
     The loss histories are joined; a stage that starts at its optimum ends after one
-    evaluation (:class:`~difflight._solve_loop.StopRule`)."""
+    evaluation (:class:`~difflight._solve_loop.StopRule`). ``shards`` (a batch only, a
+    :class:`~difflight._sharding.Shards`) puts each stage's stacked problem on its devices
+    and compiles the loop for them (:func:`~difflight.fit_batch` on several devices)."""
     if batched and options.multistart > 1:
         raise ValueError("multistart is not available in a vectorized batch; use "
                          "FitOptions(vectorize=False)")
     held = problem.layout.shape_coordinates()
     cfg = config(problem.u0, options)
-    z0 = jnp.zeros_like(problem.u0)
-    first = holding(problem, held) if held else problem
+    place = shards.put if shards else (lambda p: p)
+    compile_ = shards.compile if shards else (lambda p, z, c: compile_solve(p, z, c, batched))
+    first = place(holding(problem, held) if held else problem)
+    z0 = jnp.zeros_like(first.u0)
     t0 = time.perf_counter()
-    compiled = compile_solve(first, z0, cfg, batched)
+    compiled = compile_(first, z0, cfg)
     t_compile = time.perf_counter() - t0
     t0 = time.perf_counter()
     best, stopped = None, False
@@ -187,7 +191,7 @@ def solve(problem: _Problem, options: FitOptions, monitor: Monitor, *, censored:
     current = first
     if held and not stopped and np.all(np.isfinite(z)):
         monitor.stage("every parameter free")
-        current = _restart_all(first, z, batched)
+        current = place(_restart_all(first, z, batched))
         (z2, steps2, done2, hist2), stopped = _run(compiled, current, z0, cfg, monitor,
                                                    batched)
         for i in range(n):
@@ -200,9 +204,9 @@ def solve(problem: _Problem, options: FitOptions, monitor: Monitor, *, censored:
         monitor.stage("censored stage (channels at the black level)")
         censored_members = [with_censoring(m, m.to_u(jnp.asarray(z[i], m.u0.dtype)))
                             for i, m in enumerate(members)]
-        problem2 = stack(censored_members) if batched else censored_members[0]
+        problem2 = place(stack(censored_members)) if batched else censored_members[0]
         t1 = time.perf_counter()
-        compiled2 = compile_solve(problem2, z0, cfg, batched)
+        compiled2 = compile_(problem2, z0, cfg)
         t_compile += time.perf_counter() - t1
         (z2, steps2, done2, hist2), stopped = _run(compiled2, problem2, z0, cfg, monitor,
                                                    batched)
