@@ -102,14 +102,18 @@ def targets(names: list[str], quick: bool, tmp: str) -> list[dict]:
     return out
 
 
-def fitted(res: dl.FitResult, truth: dict) -> dict:
-    """{param: (value, reported sd, Gauss-Newton sd)} of light 0 for the truth's params."""
+PARAMS = ("theta_deg", "phi_deg", "falloff", "attenuation[0]", "attenuation[1]",
+          "attenuation[2]")
+
+
+def fitted(res: dl.FitResult) -> dict:
+    """{param: (value, reported sd, Gauss-Newton sd)} of light 0."""
     lt = res.light_dicts()[0]
     sd = res.std[0] if res.std else {}
     ident = res.identifiability
     gn = dict(zip(ident.names, ident.std_gauss_newton))
     out = {}
-    for key in truth:
+    for key in PARAMS:
         base, _, idx = key.partition("[")
         if idx:
             k = int(idx[:-1])
@@ -120,25 +124,44 @@ def fitted(res: dl.FitResult, truth: dict) -> dict:
     return out
 
 
+def pseudo_truth(tg: dict, tmp: str) -> dict:
+    """The fit of the noise-free render (linear EXR) with the same options and first guess:
+    the parameters the model converges to as the noise vanishes (the pseudo-true values of
+    a misspecified model)."""
+    path = os.path.join(tmp, f"{tg['name']}-clean.exr")
+    dl.write_image(path, tg["clean"].astype(np.float32))
+    res = dl.fit(path, tg["scene"], tg["options"], lights=tg["lights"])
+    return {k: v[0] for k, v in fitted(res).items()}
+
+
+def _z(err: float, sd) -> float | None:
+    return None if sd in (None, 0) else err / sd
+
+
 def one(tg: dict, encoding: str, draw: int, tmp: str, rng) -> dict:
     path = encode(tg["clean"], encoding, os.path.join(tmp, f"{tg['name']}-{draw}"), rng)
     t0 = time.perf_counter()
     res = dl.fit(path, tg["scene"], tg["options"], lights=tg["lights"])
     wall = time.perf_counter() - t0
-    vals = fitted(res, tg["truth"])
-    err = {k: v[0] - tg["truth"][k] for k, v in vals.items()}
-    z = {k: (None if v[1] in (None, 0) else err[k] / v[1]) for k, v in vals.items()}
-    z_gn = {k: (None if v[2] in (None, 0) else err[k] / v[2]) for k, v in vals.items()}
-    wrong = (abs(err["phi_deg"]) > 1.0 or abs(err["theta_deg"]) > 2.0
-             or any(x is not None and abs(x) > 4.0 for x in z.values()))
+    vals = fitted(res)
+    row = dict(target=tg["name"], encoding=encoding, draw=draw, status=res.status.value,
+               value={k: v[0] for k, v in vals.items()}, sd={k: v[1] for k, v in vals.items()},
+               sd_gn={k: v[2] for k, v in vals.items()},
+               covariance=res.identifiability.covariance, wall_s=wall)
+    for label, ref in (("truth", tg["truth"]), ("pseudo", tg["pseudo"])):
+        err = {k: vals[k][0] - x for k, x in ref.items()}
+        row[label] = {"err": err, "z": {k: _z(e, vals[k][1]) for k, e in err.items()},
+                      "z_gn": {k: _z(e, vals[k][2]) for k, e in err.items()}}
+    t, ps = row["truth"], row["pseudo"]
+    wrong = (abs(t["err"]["phi_deg"]) > 1.0 or abs(t["err"]["theta_deg"]) > 2.0
+             or any(x is not None and abs(x) > 4.0 for x in t["z"].values())
+             or any(x is not None and abs(x) > 4.0 for k, x in ps["z"].items()
+                    if k not in t["z"]))
     g = res.goodness
-    return dict(target=tg["name"], encoding=encoding, draw=draw, status=res.status.value,
-                err=err, z=z, z_gn=z_gn, sd={k: v[1] for k, v in vals.items()},
-                sd_gn={k: v[2] for k, v in vals.items()},
-                covariance=res.identifiability.covariance, wall_s=wall,
-                silent=res.status.value == "converged" and wrong, wrong=wrong,
-                chi2_model=None if g is None else g.chi2_model,
-                autocorr=None if g is None else g.autocorr)
+    row.update(silent=res.status.value == "converged" and wrong, wrong=wrong,
+               chi2_model=None if g is None else g.chi2_model,
+               autocorr=None if g is None else g.autocorr)
+    return row
 
 
 def _share(zs: list, k: float) -> str:
@@ -148,8 +171,7 @@ def _share(zs: list, k: float) -> str:
     return f"{100.0 * np.mean(np.abs(zs) <= k):.0f}%"
 
 
-def tables(rows: list[dict]) -> list[str]:
-    md = []
+def tables(rows: list[dict], ref: str) -> list[str]:
     head = ["target", "encoding", "fits", "converged", "flagged", "silent", "parameter",
             "within 1 sd", "within 2 sd", "GN within 1 sd", "GN within 2 sd",
             "median |err|", "median sd", "median GN sd", "undetermined"]
@@ -159,37 +181,40 @@ def tables(rows: list[dict]) -> list[str]:
             group = [r for r in rows if r["target"] == name and r["encoding"] == enc]
             conv = sum(r["status"] == "converged" for r in group)
             silent = sum(r["silent"] for r in group)
-            for i, p in enumerate(group[0]["err"]):
+            for i, p in enumerate(group[0][ref]["err"]):
+                z = [r[ref]["z"][p] for r in group]
+                z_gn = [r[ref]["z_gn"][p] for r in group]
                 sds = [r["sd"][p] for r in group if r["sd"][p] is not None]
                 gns = [r["sd_gn"][p] for r in group if r["sd_gn"][p] is not None]
+                first = i == 0
                 body.append([
-                    name if i == 0 else "", enc if i == 0 else "", len(group) if i == 0 else "",
-                    conv if i == 0 else "", len(group) - conv if i == 0 else "",
-                    silent if i == 0 else "", p,
-                    _share([r["z"][p] for r in group], 1), _share([r["z"][p] for r in group], 2),
-                    _share([r["z_gn"][p] for r in group], 1),
-                    _share([r["z_gn"][p] for r in group], 2),
-                    f"{np.median([abs(r['err'][p]) for r in group]):.3g}",
+                    name if first else "", enc if first else "", len(group) if first else "",
+                    conv if first else "", len(group) - conv if first else "",
+                    silent if first else "", p, _share(z, 1), _share(z, 2), _share(z_gn, 1),
+                    _share(z_gn, 2),
+                    f"{np.median([abs(r[ref]['err'][p]) for r in group]):.3g}",
                     f"{np.median(sds):.3g}" if sds else "-",
                     f"{np.median(gns):.3g}" if gns else "-",
                     sum(r["sd"][p] is None for r in group)])
-    md += md_table(head, body)
-    return md
+    return md_table(head, body)
 
 
-def summary(rows: list[dict]) -> list[str]:
-    """Pooled coverage over every (fit, parameter) of the noisy encodings."""
+def summary(rows: list[dict], ref: str) -> list[str]:
+    """Pooled coverage over every (fit, parameter)."""
     out = []
     for label, key in (("reported (robust)", "z"), ("Gauss-Newton", "z_gn")):
-        zs = [r[key][p] for r in rows for p in r[key]]
-        out.append(f"- {label} sd: truth within 1 sd in {_share(zs, 1)} and within 2 sd in "
+        zs = [r[ref][key][p] for r in rows for p in r[ref][key]]
+        out.append(f"- {label} sd: within 1 sd in {_share(zs, 1)} and within 2 sd in "
                    f"{_share(zs, 2)} of {len(zs)} (fit, parameter) pairs "
-                   f"({sum(z is None for z in zs)} undetermined, counted as not covered).")
-    silent = [r for r in rows if r["silent"]]
-    out.append(f"- Silent failures (exit 0, wrong): {len(silent)} of {len(rows)} fits"
-               + ("" if not silent else ": " + "; ".join(
-                   f"{r['target']} {r['encoding']} draw {r['draw']}" for r in silent[:10])))
+                   f"({sum(z is None for z in zs)} undetermined, counted apart).")
     return out
+
+
+def silent_line(rows: list[dict]) -> str:
+    silent = [r for r in rows if r["silent"]]
+    return (f"Silent failures (exit 0, wrong): {len(silent)} of {len(rows)} fits"
+            + ("." if not silent else ": " + "; ".join(
+                f"{r['target']} {r['encoding']} draw {r['draw']}" for r in silent[:12]) + "."))
 
 
 def main(argv=None) -> int:
@@ -218,6 +243,7 @@ def main(argv=None) -> int:
         dl.enable_persistent_cache()
         with tempfile.TemporaryDirectory() as tmp, open(log + ".part", "w") as rows_file:
             for tg in targets(names, args.quick, tmp):
+                tg["pseudo"] = pseudo_truth(tg, tmp)
                 for enc in encodings:
                     for k in range(draws):
                         rows.append(one(tg, enc, k, tmp, rng))
@@ -238,9 +264,16 @@ def main(argv=None) -> int:
           __doc__.split("\n\n", 1)[1].rsplit("\n\n", 1)[0], "",
           "Covariances used: " + ", ".join(f"{m} ({t} px tiles)" if t else str(m)
                                            for m, t in tiles) + ".", "",
-          "## Pooled", ""] + summary(rows) + ["", "## Per target, encoding and parameter",
-                                              "", "'flagged': fits that did not end "
-                                              "`converged` (exit 1).", ""] + tables(rows)
+          silent_line(rows), "",
+          "## Against the truth", "",
+          "The numpy target's six parameters; the renderers' D3D9-equivalent theta and phi.",
+          ""] + summary(rows, "truth") + [""] + tables(rows, "truth") + [
+          "", "## Against the pseudo-truth (the fit of the noise-free render)", "",
+          "What the sandwich is built to cover: the scatter of the fit about the value the "
+          "same model and options reach on the noise-free target.", ""] + summary(
+              rows, "pseudo") + [""] + tables(rows, "pseudo") + [
+          "", "'flagged': fits that did not end `converged` (exit 1). 'undetermined': fits "
+          "that reported no sd for the parameter."]
     text = "\n".join(md) + "\n"
     print(text)
     write_text(args.out_dir, "coverage.md", text)
