@@ -23,8 +23,8 @@ at Theta = 1 deg is added to test whether d3d9 reaches the paper's zero-inner-co
 
 Writes ``experiments/results/realism.md`` and ``realism-profiles.png``. Usage::
 
-    python experiments/realism.py            # full (~23 min on 2 shared CPU cores; targets
-                                             # left when --budget-min 21 has passed are skipped)
+    python experiments/realism.py            # full (10-25 min on 2 shared CPU cores; targets
+                                             # left when --budget-min 45 has passed are skipped)
     python experiments/realism.py --from-json  # rewrite realism.md from realism.json only
     python experiments/realism.py --quick    # one beam, clean + JPEG, 32x32 (test suite)
 """
@@ -44,6 +44,9 @@ import jax
 import numpy as np
 from common import DATA, RESULTS, spot, with_lights
 from common import wall_scene as _wall_scene
+from make_blender_targets import cast_pixels, d3d9_ramp
+from make_mitsuba_targets import TARGETS as MITSUBA_TARGETS
+from make_mitsuba_targets import WALL as WALL_QUAD
 
 import difflight as dl
 
@@ -149,6 +152,40 @@ def geometry_check(res: int) -> dict:
             "resolution": res, "subdivisions": 8}
 
 
+def best_d3d9(quads, position, direction, profile, res: int) -> dict:
+    """The D3D9 spot (phi, theta, falloff; full angles in degrees) whose image is closest in
+    least squares over the pixels to a beam ``profile(cos off-axis)`` lit on ``quads``
+    (direct light, Lambertian, inverse square, the camera of ``data/demo_scene.toml``):
+    numpy ray casting (``make_blender_targets.cast_pixels``) and scipy, independent of
+    difflight, from four starts, with wide bounds (falloff up to 500, phi up to 180) so that
+    a peaked beam's optimum (theta ~ 0, phi 180, the falloff shaping the lobe) is not cut.
+    It is the truth a one-spot ``d3d9`` fit of the target is judged against."""
+    from scipy.optimize import least_squares
+
+    _, rho, geo, d = cast_pixels(quads, position, direction, res)
+    geo = geo / d**2
+    target = geo * profile(rho)
+    best = None
+    for x0 in ([50.0, 40.0, 1.0], [170.0, 1.0, 20.0], [90.0, 1.0, 5.0], [60.0, 20.0, 1.0]):
+        sol = least_squares(lambda x: geo * d3d9_ramp(rho, *x) - target, x0,
+                            bounds=([1.0, 0.01, 0.05], [180.0, 179.9, 500.0]),
+                            x_scale=[1.0, 1.0, 0.1], diff_step=1e-5)
+        if best is None or sol.cost < best.cost:
+            best = sol
+    phi, theta, falloff = (float(x) for x in best.x)
+    return {"phi_deg": phi, "theta_deg": theta, "falloff": falloff,
+            "rms_over_max": math.sqrt(2 * best.cost / rho.size) / float(target.max())}
+
+
+def _angle_profile(beam):
+    return lambda rho: beam(np.degrees(np.arccos(np.clip(rho, -1.0, 1.0))))
+
+
+def _mitsuba_profile(cutoff_deg: float, beam_deg: float):
+    c, b = math.radians(cutoff_deg), math.radians(beam_deg)
+    return lambda rho: np.clip((c - np.arccos(np.clip(rho, -1.0, 1.0))) / (c - b), 0.0, 1.0)
+
+
 def photo(image: np.ndarray, rng: np.random.Generator, path: str) -> np.ndarray:
     """Exposure to a peak of PHOTO_PEAK, + Gaussian noise (NOISE x peak), written as 8-bit sRGB
     (PNG or JPEG q95 by the extension) and read back as linear."""
@@ -169,12 +206,14 @@ def make_targets(quick: bool, tmp: str) -> list[dict]:
     for name in beams:
         clean = render_beam(BEAMS[name][0], res, res)
         clean *= 0.5 / float(clean.max())   # clean target peak 0.5 (no clamp reached)
+        best = best_d3d9((WALL_QUAD,), LIGHT_POS, LIGHT_DIR, _angle_profile(BEAMS[name][0]),
+                         res)
         out.append(dict(name=name, variant="clean", image=clean, path=None, scene=scene,
-                        guess=guess_spot(), desc=BEAMS[name][1]))
+                        guess=guess_spot(), desc=BEAMS[name][1], best=best))
         for v in variants:
             path = os.path.join(tmp, f"{name}.{ 'png' if v == 'png8' else 'jpg'}")
             out.append(dict(name=name, variant=v, image=photo(clean, rng, path), path=path,
-                            scene=scene, guess=guess_spot(), desc=BEAMS[name][1]))
+                            scene=scene, guess=guess_spot(), desc=BEAMS[name][1], best=best))
     if not quick:
         for name in ("spot_wall", "spot_wall_floor"):
             sc = dl.load_scene(os.path.join(MITSUBA, f"{name}.toml"))
@@ -185,12 +224,16 @@ def make_targets(quick: bool, tmp: str) -> list[dict]:
             desc = (f"Mitsuba 3, linear-in-angle spot {meta['light']['beam_width_deg']}.."
                     f"{meta['light']['cutoff_angle_deg']} deg"
                     + (", floor bounce" if "floor" in name else ""))
+            mt = MITSUBA_TARGETS[name]
+            best = best_d3d9(mt.quads, mt.light.position, mt.light.direction,
+                             _mitsuba_profile(mt.light.cutoff_angle, mt.light.beam_width),
+                             clean.shape[0])
             out.append(dict(name=name, variant="clean", image=clean, path=None, scene=sc,
-                            guess=g, desc=desc))
+                            guess=g, desc=desc, best=best))
             for v in variants:
                 path = os.path.join(tmp, f"{name}.{'png' if v == 'png8' else 'jpg'}")
                 out.append(dict(name=name, variant=v, image=photo(clean, rng, path),
-                                path=path, scene=sc, guess=g, desc=desc))
+                                path=path, scene=sc, guess=g, desc=desc, best=best))
     out.sort(key=lambda t: t["variant"] != "clean")  # clean first: time cuts hit photos
     for t in out:  # same first guess for all models: brightness matched to the target peak
         probe = np.asarray(dl.render(t["scene"], [t["guess"]], model="d3d9", shading="pixel",
@@ -217,7 +260,45 @@ def table_row(t: dict, model: str, n_lights: int, res: dl.FitResult, k: int,
             "theta2_deg": res.row(1)["theta_deg"] if n_lights == 2 else None,
             "phi2_deg": res.row(1)["phi_deg"] if n_lights == 2 else None,
             "undetermined": list(res.identifiability.undetermined),
-            "seconds": res.time_s["total"], "image": np.asarray(res.images[0])}
+            "seconds": res.time_s["total"], "image": np.asarray(res.images[0]),
+            **judge(t, model, n_lights, res)}
+
+
+def judge(t: dict, model: str, n_lights: int, res: dl.FitResult) -> dict:
+    """Goodness, the cone against the target's best D3D9 light (``t["best"]``; one-spot
+    ``d3d9`` fits only: other models' angles mean other things), and whether the fit is a
+    silent failure: ``converged`` (exit 0) and either its cone is wrong (Phi more than 1
+    degree or Theta more than 2 degrees off the best D3D9 light, or theta, phi or falloff
+    more than 4 reported sd off it) or its own goodness check says inconsistent."""
+    g, row, best = res.goodness, res.row(0), t.get("best")
+    out = {"chi2_red": None if g is None else g.chi2_red,
+           "chi2_model": None if g is None else g.chi2_model,
+           "autocorr": None if g is None else g.autocorr,
+           "consistent": None if g is None else bool(g.consistent),
+           "best_theta_deg": None, "best_phi_deg": None, "best_falloff": None,
+           "err_theta_deg": None, "err_phi_deg": None, "max_err_sd": None, "cone_wrong": None}
+    if best is not None and model == "d3d9" and n_lights == 1:
+        out.update(best_theta_deg=best["theta_deg"], best_phi_deg=best["phi_deg"],
+                   best_falloff=best["falloff"])
+        et = row["theta_deg"] - best["theta_deg"]
+        ep = row["phi_deg"] - best["phi_deg"]
+        zs = []
+        for key in ("theta_deg", "phi_deg", "falloff"):
+            sd = row.get(f"std_{key}")
+            if sd is not None and sd > 0 and math.isfinite(sd):
+                zs.append(abs(row[key] - best[key]) / sd)
+        z = max(zs) if zs else None
+        out.update(err_theta_deg=et, err_phi_deg=ep, max_err_sd=z,
+                   cone_wrong=bool(abs(ep) > 1.0 or abs(et) > 2.0 or (z is not None and z > 4)))
+    reasons = []
+    if res.status.value == "converged":
+        if out["cone_wrong"]:
+            reasons.append("cone" if abs(out["err_phi_deg"]) > 1.0
+                           or abs(out["err_theta_deg"]) > 2.0 else "sd")
+        if out["consistent"] is False:
+            reasons.append("goodness")
+    out["silent"] = "+".join(reasons)
+    return out
 
 
 def options(max_steps: int) -> dl.FitOptions:
@@ -235,6 +316,7 @@ def fit_models(t: dict, max_lights: int, max_steps: int = 300) -> list[dict]:
                           options(max_steps), models=dl.MODELS, max_lights=max_lights,
                           free=FREE)
     rows = []
+    top = sel.candidates[0]
     for model in dl.MODELS:
         for n in range(1, max_lights + 1):
             try:
@@ -242,6 +324,7 @@ def fit_models(t: dict, max_lights: int, max_steps: int = 300) -> list[dict]:
             except KeyError:  # a two-spot candidate below the model-error floor: not fitted
                 continue
             rows.append(table_row(t, model, n, c.result, c.n_params, c.bic))
+            rows[-1]["winner"] = (model, n) == (top.model, top.lights)
     return rows
 
 
@@ -250,7 +333,7 @@ def fit_one(t: dict, model: str, guess, max_steps: int = 300) -> dict:
     res = dl.fit(target_of(t), t["scene"], options(max_steps).replace(model=model), free=FREE,
                  lights=[guess])
     c = dl.Candidate.of(model, 1, res, dl.model_error_floor(res))
-    return table_row(t, model, 1, res, c.n_params, c.bic)
+    return {**table_row(t, model, 1, res, c.n_params, c.bic), "winner": False}
 
 
 def label(r: dict) -> str:
@@ -299,7 +382,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="one beam, clean + JPEG, 32x32")
     ap.add_argument("--out-dir", default=RESULTS)
-    ap.add_argument("--budget-min", type=float, default=21.0,
+    ap.add_argument("--budget-min", type=float, default=45.0,
                     help="skip the remaining targets once this much wall time has passed")
     ap.add_argument("--from-json", action="store_true",
                     help="only rewrite realism.md from the realism.json of an earlier run")
@@ -349,7 +432,7 @@ def main(argv=None) -> int:
     with open(os.path.join(args.out_dir, "realism.json"), "w") as f:
         json.dump({"geometry_check": geo, "rows": summary, "wall_s": wall,
                    "skipped": skipped, "quick": args.quick, "resolution": res,
-                   "targets": [{k: t[k] for k in ("name", "variant", "desc")}
+                   "targets": [{k: t.get(k) for k in ("name", "variant", "desc", "best")}
                                for t in targets]}, f, indent=1)
     print(text)
     return 0
@@ -437,6 +520,47 @@ def findings(targets, rows) -> list[str]:
     return L
 
 
+def goodness_cell(r: dict) -> str:
+    if r.get("chi2_model") is None:
+        return "n/a"
+    return (f"{fmt(r['chi2_model'], '.3g')} / {fmt(r['autocorr'], '.2f')}"
+            + ("" if r.get("consistent") is not False else " !"))
+
+
+def error_cell(r: dict) -> str:
+    if r.get("err_theta_deg") is None:
+        return ""
+    return (f"{r['err_theta_deg']:+.2f}, {r['err_phi_deg']:+.2f}; "
+            f"{fmt(r['max_err_sd'], '.1f') if r.get('max_err_sd') is not None else 'n/a'}")
+
+
+def silent_summary(targets, rows) -> list[str]:
+    """The silent failures, the returned winners' first, then the other candidates'."""
+    L = ["## Silent failures (generated from the table)", ""]
+    refs = [t for t in targets if t.get("best")]
+    if refs:
+        L += ["Best D3D9 light per beam (truth for the one-spot `d3d9` fits; numpy ray casting "
+              "and scipy least squares over the clean profile, direct light only, attenuation "
+              "(0, 0, 1)): " + "; ".join(
+                  f"`{t['name']}` theta {t['best']['theta_deg']:.2f} / phi "
+                  f"{t['best']['phi_deg']:.2f} / falloff {t['best']['falloff']:.3g} (RMS "
+                  f"{100 * t['best']['rms_over_max']:.2g}% of the peak)"
+                  for t in refs if t["variant"] == "clean") + ".", ""]
+    groups = (("winners `dl.select_model` returned", lambda r: r.get("winner")),
+              ("other candidates (not rechecked by design)",
+               lambda r: not r.get("winner") and not r.get("tag")),
+              ("`d3d9 (theta0=1)` fits (`dl.fit`, rechecked)", lambda r: r.get("tag")))
+    for title, keep in groups:
+        rs = [r for r in rows if keep(r) and "silent" in r]
+        bad = [r for r in rs if r["silent"]]
+        L.append(f"- {title}: {len(bad)} of {len(rs)} silent"
+                 + (": " + "; ".join(f"`{r['target']}/{r['variant']}` {label(r)} "
+                                     f"({r['silent']}; {goodness_cell(r)}"
+                                     + (f"; err {error_cell(r)}" if error_cell(r) else "")
+                                     + ")" for r in bad) if bad else "."))
+    return L + [""]
+
+
 def report(quick, targets, rows, geo, wall, skipped, res) -> str:
     cmd = "python experiments/realism.py" + (" --quick" if quick else "")
     machine = (f"{platform.machine()}, {os.cpu_count()} cores, {platform.system()}, jax "
@@ -473,9 +597,10 @@ def report(quick, targets, rows, geo, wall, skipped, res) -> str:
          "Beams: " + "; ".join(f"`{k}`: {v}" for k, v in seen.items()) + ".", ""]
     # Summary: paper vs d3d9 per target.
     L += ["## Summary: preferred model and paper vs d3d9 (one light)", "",
-          "| target | variant | preferred (lowest BIC) | best 1-light | BIC paper - d3d9 | "
-          "RMSE paper / d3d9 | d3d9 theta (deg) | d3d9(theta0=1) theta, BIC - paper |",
-          "|---|---|---|---|---|---|---|---|"]
+          "| target | variant | preferred (lowest BIC) | its status | silent | best 1-light | "
+          "BIC paper - d3d9 | RMSE paper / d3d9 | d3d9 theta (deg) | best D3D9 theta / phi | "
+          "d3d9(theta0=1) theta, BIC - paper |",
+          "|---|---|---|---|---|---|---|---|---|---|---|"]
     for t in targets:
         rs = [r for r in rows if r["target"] == t["name"] and r["variant"] == t["variant"]]
         best = min((r for r in rs if not r.get("tag")), key=lambda r: (r["bic"], r["k"]))
@@ -486,13 +611,18 @@ def report(quick, targets, rows, geo, wall, skipped, res) -> str:
         d0 = next((r for r in rs if r.get("tag")), None)
         d0s = "n/a" if d0 is None else (f"{d0['theta_deg']:.2f}, "
                                         f"{fmt(d0['bic'] - p['bic'], '+.1f')}")
-        L.append(f"| {t['name']} | {t['variant']} | {label(best)} | {label(best1)} | "
+        win = next((r for r in rs if r.get("winner")), best)
+        ref = t.get("best")
+        refs = "n/a" if not ref else f"{ref['theta_deg']:.2f} / {ref['phi_deg']:.2f}"
+        L.append(f"| {t['name']} | {t['variant']} | {label(win)} | {win['status']} | "
+                 f"{win.get('silent') or 'no'} | {label(best1)} | "
                  f"{fmt(p['bic'] - d['bic'], '+.1f')} | {fmt(p['rmse'] / d['rmse'], '.3f')} | "
-                 f"{d['theta_deg']:.2f} | {d0s} |")
+                 f"{d['theta_deg']:.2f} | {refs} | {d0s} |")
     L += ["", "## All fits", "",
           "| target | variant | model | status | it | RMSE | SSIM | mean dE2000 | k | BIC | "
-          "dBIC | theta | phi | falloff | s |", "|---|---|---|---|---|---|---|---|---|---|---|"
-          "---|---|---|---|"]
+          "dBIC | theta | phi | falloff | returned | chi2_model / autocorr | theta, phi err "
+          "(deg; sd) | silent | s |", "|---|---|---|---|---|---|---|---|---|---|---|---|---|"
+          "---|---|---|---|---|---|"]
     for t in targets:
         rs = [r for r in rows if r["target"] == t["name"] and r["variant"] == t["variant"]]
         b0 = min(r["bic"] for r in rs if not r.get("tag"))
@@ -504,10 +634,20 @@ def report(quick, targets, rows, geo, wall, skipped, res) -> str:
                      f"{r['iterations']} | {r['rmse']:.3g} | {r['ssim']:.4f} | "
                      f"{r['de2000']:.3f} | {r['k']} | {fmt(r['bic'], '.1f')} | "
                      f"{fmt(r['bic'] - b0, '+.1f')} | {th} | {ph} | {r['falloff']:.3g} | "
-                     f"{r['seconds']:.0f} |")
+                     f"{'yes' if r.get('winner') else ''} | {goodness_cell(r)} | "
+                     f"{error_cell(r)} | {r.get('silent') or 'no'} | {r['seconds']:.0f} |")
     L += ["", "theta / phi: fitted full cone angles in degrees (first / second spot); dBIC: "
-          "BIC minus the target's lowest. Profiles: `realism-profiles.png` (row through the "
-          "spot centre, clean targets; solid one light, dotted two).", ""]
+          "BIC minus the target's lowest; returned: the candidate `dl.select_model` returned "
+          "(the only one it rechecks: the other candidates are reported as their solve ended). "
+          "chi2_model / autocorr: the goodness check (`!` = inconsistent: chi2_model > 3 and "
+          "autocorr > 0.6). theta, phi err: a one-spot `d3d9` fit minus the target's best D3D9 "
+          "light (see below), and the largest |error| / reported sd over theta, phi and "
+          "falloff. silent: the fit ended `converged` (exit 0) and `cone` (Phi > 1 or Theta "
+          "> 2 degrees off the best D3D9 light), `sd` (within those but a parameter more than "
+          "4 reported sd off it) or `goodness` (its own check says inconsistent). Profiles: "
+          "`realism-profiles.png` (row through the spot centre, clean targets; solid one "
+          "light, dotted two).", ""]
+    L += silent_summary(targets, rows)
     L += findings(targets, rows)
     return "\n".join(L) + "\n"
 
