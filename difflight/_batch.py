@@ -21,6 +21,7 @@ import contextlib
 import hashlib
 import json
 import os
+import time
 from collections.abc import Callable
 
 from ._io import check_output_path, json_bytes, write_bytes_atomically
@@ -107,10 +108,17 @@ def _alive(pid: int) -> bool:
     return True
 
 
-def run_batch(list_path: str, out_dir: str, fit_one: Callable[[str, str], dict], *,
+FitGroup = Callable[[str, list[str]], list]
+
+
+def run_batch(list_path: str, out_dir: str, fit_group: FitGroup, *, chunk: int = 8,
               redo: bool = False, say: Callable[[str], None] = lambda m: None) -> dict:
-    """Fit every entry of ``list_path``; ``fit_one(target, scene)`` returns the JSON result
-    or raises ``ValueError``/``OSError`` for bad input. Returns the summary (also written)."""
+    """Fit every entry of ``list_path``. Entries that share a scene file (the same resolved
+    path) are fitted together, ``chunk`` at a time, in the order of the list:
+    ``fit_group(scene, targets)`` returns per target its JSON result, the exception that
+    made it bad input, or ``None`` when it was not started (a stop request). Only one
+    chunk's targets are read at a time. Returns the summary (also written)."""
+    t_run = time.perf_counter()  # the summary's wall_s starts here
     if not os.path.isdir(out_dir):
         parent = os.path.dirname(os.path.abspath(out_dir))
         if os.path.exists(out_dir) or not os.path.isdir(parent):
@@ -120,59 +128,195 @@ def run_batch(list_path: str, out_dir: str, fit_one: Callable[[str, str], dict],
         os.mkdir(out_dir)
     check_output_path(os.path.join(out_dir, "batch.json"), overwrite=True)
     entries = read_batch_list(list_path)
-    summary = {"list": os.path.abspath(list_path), "entries": []}
-    for k, e in enumerate(entries, 1):
-        out = os.path.join(out_dir, e["name"] + ".json")
-        err = os.path.join(out_dir, e["name"] + ".error.json")
+    run = _Run(entries, out_dir, chunk, redo, say, list_path, t_run)
+    groups: dict[str, list[int]] = {}
+    names, again = set(), []
+    for k, e in enumerate(entries):
+        if e.get("name") in names:
+            again.append(k)  # the same pair twice: looked at again once the first is done
+        elif run.first_look(k):
+            names.add(e["name"])
+            groups.setdefault(os.path.realpath(e["scene"]), []).append(k)
+    try:
+        for ks in groups.values():
+            for i in range(0, len(ks), chunk):
+                if run.fit_chunk(ks[i:i + chunk], fit_group):
+                    raise _Stopped
+        for k in again:
+            if run.first_look(k) and run.fit_chunk([k], fit_group):
+                raise _Stopped
+    except _Stopped:
+        say(f"batch interrupted after {len(run.rows)} of {len(entries)} entries; run again "
+            "to resume")
+        run.summary["interrupted"] = True
+    return run.write(final=True)
+
+
+class _Stopped(Exception):
+    pass
+
+
+class _Run:
+    """The state of one ``run_batch``: a row per entry done, the throughput so far, and the
+    summary (rewritten after a chunk, at most every few seconds, and at the end)."""
+
+    def __init__(self, entries, out_dir, chunk, redo, say, list_path, t0):
+        import jax
+
+        self.entries, self.out_dir, self.redo, self.say = entries, out_dir, redo, say
+        self.rows: dict[int, dict] = {}
+        self.fitted, self.fit_s, self.t0 = 0, 0.0, t0
+        self.last_write, self.write_s = 0.0, 0.0
+        self.summary = {"list": os.path.abspath(list_path),
+                        "devices": [str(d) for d in jax.local_devices()],
+                        "batch_size": chunk, "entries": []}
+
+    def path(self, k: int, kind: str = "") -> str:
+        return os.path.join(self.out_dir, self.entries[k]["name"] + kind + ".json")
+
+    def _row(self, k: int, **fields) -> dict:
+        e = self.entries[k]
         row = {"line": e["line"], "name": e["name"], "target": e.get("target"),
-               "scene": e.get("scene")}
-        done = None
-        if not redo and (os.path.exists(out) or os.path.exists(err)):
-            done = _read_done(out if os.path.exists(out) else err, say)
-            if done is not None and done.get("status") == "interrupted":
-                say(f"[{k}/{len(entries)}] {e['name']}: interrupted before; fitting it again")
-                done = None
+               "scene": e.get("scene")} | fields
+        self.rows[k] = row
+        return row
+
+    def _done(self, k: int) -> dict | None:
+        """The entry's finished result (not ``interrupted``), or ``None`` to fit it."""
+        out, err = self.path(k), self.path(k, ".error")
+        if self.redo or not (os.path.exists(out) or os.path.exists(err)):
+            return None
+        done = _read_done(out if os.path.exists(out) else err, self.say)
+        if done is not None and done.get("status") == "interrupted":
+            self.say(f"{self.entries[k]['name']}: interrupted before; fitting it again")
+            return None
+        return done
+
+    def first_look(self, k: int) -> bool:
+        """Record an entry already done or a bad line; True for one to fit."""
+        e, n = self.entries[k], len(self.entries)
+        done = self._done(k)
         if done is not None:
-            row.update(status=done.get("status", "error"), skipped=True,
-                       message=done.get("message", done.get("error")))
-            say(f"[{k}/{len(entries)}] {e['name']}: already done ({row['status']})")
-        elif "error" in e:
-            _write_json(err, {"status": "error", "error": e["error"], "line": e["line"]})
-            row.update(status="error", message=e["error"])
-            say(f"[{k}/{len(entries)}] {e['error']}")
-        elif (holder := _lock(lock := os.path.join(out_dir, e["name"] + ".lock"))) is not None:
-            row.update(status="elsewhere", message=f"being fitted by process {holder}")
-        else:
-            try:
+            row = self._row(k, status=done.get("status", "error"), skipped=True,
+                            message=done.get("message", done.get("error")))
+            self.say(f"[{len(self.rows)}/{n}] {e['name']}: already done ({row['status']})")
+            return False
+        if "error" in e:
+            _write_json(self.path(k, ".error"), {"status": "error", "error": e["error"],
+                                                 "line": e["line"]})
+            self._row(k, status="error", message=e["error"])
+            self.say(f"[{len(self.rows)}/{n}] {e['error']}")
+            return False
+        return True
+
+    def fit_chunk(self, ks: list[int], fit_group: FitGroup) -> bool:
+        """Lock, fit and record the entries ``ks`` (one scene); True if it was stopped."""
+        n = len(self.entries)
+        mine, locks = [], []
+        try:
+            for k in ks:
+                lock = self.path(k)[:-len(".json")] + ".lock"
+                holder = _lock(lock)
+                if holder is not None:
+                    self._row(k, status="elsewhere", message=f"being fitted by process {holder}")
+                    self.say(f"[{len(self.rows)}/{n}] {self.entries[k]['name']}: elsewhere "
+                             f"(being fitted by process {holder})")
+                    continue
+                locks.append(lock)
                 # Another process may have finished it between the first look and the lock.
-                doc = _read_done(out, say) if not redo and os.path.exists(out) else None
-                if not doc or doc.get("status") == "interrupted":
-                    doc = fit_one(e["target"], e["scene"])
-                _write_json(out, doc)
-                row.update(status=doc["status"], message=doc["message"])
-            except KeyboardInterrupt:
-                raise
-            except Exception as ex:  # keep going: record the failure and move on
-                msg = str(ex).strip().splitlines()[0] if str(ex).strip() else type(ex).__name__
-                _write_json(err, {"status": "error", "error": msg, "target": e["target"],
-                                  "scene": e["scene"], "type": type(ex).__name__})
-                row.update(status="error", message=msg)
-            finally:
+                done = self._done(k) if os.path.exists(self.path(k)) else None
+                if done is not None:
+                    self._row(k, status=done.get("status", "error"), skipped=True,
+                              message=done.get("message"))
+                    continue
+                mine.append(k)
+            if not mine:
+                return False
+            t0 = time.perf_counter()
+            docs = _fit_isolated(fit_group, self.entries[mine[0]]["scene"],
+                                 [self.entries[k]["target"] for k in mine])
+            dt = time.perf_counter() - t0
+            stopped = False
+            for k, doc in zip(mine, docs):
+                if doc is None:
+                    stopped = True  # not started: absent from the summary, fitted next run
+                    continue
+                e = self.entries[k]
+                if isinstance(doc, BaseException):
+                    msg = _one_line(doc)
+                    _write_json(self.path(k, ".error"), {
+                        "status": "error", "error": msg, "target": e["target"],
+                        "scene": e["scene"], "type": type(doc).__name__})
+                    row = self._row(k, status="error", message=msg)
+                else:
+                    _write_json(self.path(k), doc)
+                    row = self._row(k, status=doc["status"], message=doc["message"])
+                    self.fitted += 1
+                    stopped |= doc["status"] == "interrupted"
+                self.say(f"[{len(self.rows)}/{n}] {e['name']}: {row['status']}"
+                         + (f" ({row['message']})" if row["status"] == "error" else ""))
+            self.fit_s += dt
+            self._progress(len(mine), dt)
+            self.write()
+            return stopped
+        finally:
+            for lock in locks:
                 with contextlib.suppress(FileNotFoundError):
                     os.remove(lock)
-            say(f"[{k}/{len(entries)}] {e['name']}: {row['status']}"
-                + (f" ({row['message']})" if row["status"] in ("error", "elsewhere") else ""))
-        summary["entries"].append(row)
-        _write_json(os.path.join(out_dir, "batch.json"), summary)
-        if row["status"] == "interrupted":  # written as interrupted; a rerun fits it again
-            say(f"batch interrupted after {k} of {len(entries)} entries; run again to resume")
-            summary["interrupted"] = True
-            break
-    counts: dict[str, int] = {}
-    for row in summary["entries"]:
-        counts[row["status"]] = counts.get(row["status"], 0) + 1
-    summary["counts"] = counts
-    _write_json(os.path.join(out_dir, "batch.json"), summary)
-    return summary
+
+    def _progress(self, size: int, dt: float) -> None:
+        n, done = len(self.entries), len(self.rows)
+        rate = self.fitted / self.fit_s if self.fit_s > 0 else 0.0
+        eta = f", ETA {_duration((n - done) / rate)}" if rate > 0 and done < n else ""
+        self.say(f"[{done}/{n}] {size} fitted in {dt:.1f} s; {rate:.3g} fits/s{eta}")
+
+    def write(self, final: bool = False) -> dict:
+        """Write the summary: at the end, or when the last write is more than 5 s and ten
+        times its own duration ago (a list of 100,000 entries makes a large file)."""
+        now = time.perf_counter()
+        if not final and now - self.last_write < max(5.0, 10 * self.write_s):
+            return self.summary
+        s = self.summary
+        s["entries"] = [self.rows[k] for k in sorted(self.rows)]
+        counts: dict[str, int] = {}
+        for row in s["entries"]:
+            counts[row["status"]] = counts.get(row["status"], 0) + 1
+        s["counts"] = counts
+        s["fitted"] = self.fitted
+        s["fit_s"] = self.fit_s
+        s["fits_per_s"] = self.fitted / self.fit_s if self.fit_s > 0 else None
+        s["wall_s"] = now - self.t0
+        _write_json(os.path.join(self.out_dir, "batch.json"), s)
+        self.last_write = time.perf_counter()
+        self.write_s = self.last_write - now
+        return s
 
 
+def _fit_isolated(fit_group: FitGroup, scene: str, targets: list[str]) -> list:
+    """``fit_group`` on a chunk; if the chunk fails as a whole, each target alone, so one
+    target's unexpected error does not sink the others."""
+    try:
+        docs = fit_group(scene, targets)
+    except KeyboardInterrupt:
+        raise
+    except Exception as ex:  # keep going: record the failure and move on
+        if len(targets) == 1:
+            return [ex]
+        docs = [_fit_isolated(fit_group, scene, [t])[0] for t in targets]
+    if len(docs) != len(targets):
+        raise RuntimeError(f"fit_group returned {len(docs)} results for {len(targets)} targets")
+    return docs
+
+
+def _one_line(ex: BaseException) -> str:
+    return str(ex).strip().splitlines()[0] if str(ex).strip() else type(ex).__name__
+
+
+def _duration(seconds: float) -> str:
+    """``42 s``, ``3 min 20 s``, ``2 h 05 min``."""
+    s = int(round(seconds))
+    if s < 60:
+        return f"{s} s"
+    if s < 3600:
+        return f"{s // 60} min {s % 60:02d} s"
+    return f"{s // 3600} h {s % 3600 // 60:02d} min"

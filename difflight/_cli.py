@@ -202,6 +202,8 @@ def _fit(args) -> int:
 
 
 def _fit_batch(args, free, monitor) -> int:
+    import jax
+
     from ._batch import run_batch
     from ._cache import enable_persistent_cache
 
@@ -211,13 +213,23 @@ def _fit_batch(args, free, monitor) -> int:
     if not args.out_dir:
         raise ValueError("--batch needs --out-dir DIR")
     enable_persistent_cache()
+    size = args.batch_size or 8 * jax.local_device_count()
 
-    def fit_one(target, scene_path):
-        doc, _, _ = _fit_document([target], _scene_of(scene_path, args), args, free,
-                                  monitor)
-        return doc
+    def fit_group(scene_path, targets):
+        from ._fit import fit_batch
+        from ._result import FitResult
 
-    summary = run_batch(args.batch, args.out_dir, fit_one, redo=args.force,
+        scene = _scene_of(scene_path, args)
+        if args.model == "all" or len(targets) == 1:
+            return [_fit_one(t, scene, args, free, monitor) for t in targets]
+        monitor.note(f"fitting {len(targets)} targets of {scene_path} with model "
+                     f"{args.model}, solver {args.solver}, free {','.join(free)}")
+        results = fit_batch(targets, scene, fit_options(args), free=free, monitor=monitor,
+                            errors="return")
+        return [r.to_json(timings=not args.no_timings) if isinstance(r, FitResult) else r
+                for r in results]
+
+    summary = run_batch(args.batch, args.out_dir, fit_group, chunk=size, redo=args.force,
                         say=monitor.note)
     counts = summary["counts"]
     print("batch: " + ", ".join(f"{v} {k}" for k, v in sorted(counts.items())),
@@ -225,6 +237,17 @@ def _fit_batch(args, free, monitor) -> int:
     if summary.get("interrupted"):
         return _exit_for_signal(monitor)
     return EXIT_OK if set(counts) <= {"converged", "elsewhere"} else EXIT_NOT_CONVERGED
+
+
+def _fit_one(target, scene, args, free, monitor):
+    """One entry of a batch fitted alone (``--model all``): its JSON, the exception of bad
+    input, or ``None`` once a stop was asked for."""
+    if monitor.should_stop():
+        return None
+    try:
+        return _fit_document([target], scene, args, free, monitor)[0]
+    except (ValueError, OSError) as e:
+        return e
 
 
 def _exit_for_signal(monitor) -> int:
@@ -291,6 +314,9 @@ def _add_fit_arguments(f: argparse.ArgumentParser) -> None:
     f.add_argument("--batch", metavar="LIST",
                    help="fit every 'TARGET SCENE' line of LIST (resumable; needs --out-dir)")
     f.add_argument("--out-dir", help="folder for --batch results (made if its parent exists)")
+    f.add_argument("--batch-size", type=_int_in(1, 100_000), default=None, metavar="N",
+                   help="--batch: entries of one scene file fitted together, sharded over "
+                   "the local devices (default: 8 per device)")
     f.add_argument("--quiet", action="store_true", help="no progress on stderr")
     f.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     f.set_defaults(run=_fit)

@@ -29,7 +29,11 @@ Sections (``--sections``, a comma list; default all):
   jitted fwd+bwd functions at n = 64, RSS around one fit per resolution (``fit_memory``) and
   the process's peak RSS after each section.
 * ``batch``: ``dl.fit_batch`` (vmapped solves) at batch sizes 1, 8, 32 vs ``dl.fit`` one image
-  after another: images per second and speed-up (skipped if ``dl.fit_batch`` is missing).
+  after another: images per second and speed-up (skipped if ``dl.fit_batch`` is missing);
+  ``difflight fit --batch`` over 64 and 1,024 PNG photos at 256^2 from a rough first guess
+  (fits per second from ``batch.json``; 1,024 only within ``stream_budget_s``), and
+  ``dl.fit_batch`` in child processes with 1, 2 and 4 forced host devices (sharded).
+  Run the new tables alone with ``--sections batch --batch-res none --tag batch-cpu``.
 * ``peers``: the tests' naive dense soft rasterizer (all faces at all pixels) where pixels x
   faces <= 1.5e8 and res <= 256, and Mitsuba 3 through ``experiments/peer_mitsuba.py`` (if
   importable and ``available()``), compared with difflight's 256^2 fit.
@@ -81,12 +85,15 @@ def config(quick: bool, repeats: int | None) -> dict:
         return dict(res=(32, 48), subdiv=(4, 8), cases=((32, 4), (32, 8), (48, 4)),
                     repeats=repeats or 2, mid_n=4, ref_res=48,
                     batch_sizes=(1, 4), batch_res=(32, 48), seq_max=2, first_fit_res=48,
+                    stream_res=32, stream_subdiv=8, stream_sizes=(4,), stream_budget_s=60,
+                    scale_batch=4, scale_devices=(1, 2),
                     first_fit_subdiv=8, bw_mb=16, matmul=256)
     res, subdiv = (128, 256, 512), (16, 64, 128, 256)
     return dict(res=res, subdiv=subdiv, cases=tuple((r, n) for r in res for n in subdiv),
                 repeats=repeats or 10,
                 mid_n=64, ref_res=256, batch_sizes=(1, 8, 32), batch_res=(128, 256), seq_max=8,
-                first_fit_res=256, first_fit_subdiv=64, bw_mb=256, matmul=2048)
+                stream_res=256, stream_subdiv=64, stream_sizes=(64, 1024), stream_budget_s=600,
+                scale_batch=16, scale_devices=(1, 2, 4), first_fit_res=256, first_fit_subdiv=64, bw_mb=256, matmul=2048)
 
 
 def targets_md(b: Bench, results: dict, quick: bool) -> list[str]:
@@ -153,7 +160,8 @@ def main(argv=None) -> int:
                     help="comma list of RESxN cases replacing the full grid, e.g. "
                          "128x64,256x64,512x64,512x16,512x256 (keep one resolution with "
                          "several N and one N with several resolutions for the slopes)")
-    ap.add_argument("--batch-res", default=None, help="comma list of batch resolutions")
+    ap.add_argument("--batch-res", default=None,
+                    help="comma list of batch resolutions, or none (skip the vmapped table)")
     args = ap.parse_args(argv)
     sections = [s.strip() for s in args.sections.split(",") if s.strip()]
     bad = [s for s in sections if s not in SECTIONS]
@@ -175,8 +183,9 @@ def main(argv=None) -> int:
         cfg["cases"] = cases
         cfg["res"] = tuple(sorted({r for r, _ in cases}))
         cfg["subdiv"] = tuple(sorted({n for _, n in cases}))
-    if args.batch_res:
-        cfg["batch_res"] = tuple(int(v) for v in args.batch_res.split(","))
+    if args.batch_res:  # "none": only the streaming and device-scaling tables
+        cfg["batch_res"] = () if args.batch_res == "none" else tuple(
+            int(v) for v in args.batch_res.split(","))
     b = Bench(cfg)
     mach = machine_info()
     cmd = "python experiments/bench.py " + " ".join(argv if argv is not None else sys.argv[1:])

@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import json
 import os
+import subprocess
+import sys
 import tempfile
 import time
 
@@ -27,7 +29,7 @@ from bench_core import (
     run_child,
     say,
 )
-from common import cli, demo_scenes, with_params
+from common import cli, demo_scenes, photo, with_params
 
 import difflight as dl
 
@@ -123,6 +125,13 @@ def section_batch(b: Bench, md: list[str]) -> dict:
     if not hasattr(dl, "fit_batch"):
         say(md, "", "## Batched fits", "", "not available: `difflight.fit_batch` is missing.")
         return {"status": "not available"}
+    out = {"rows": []}
+    if b.cfg["batch_res"]:
+        out = _vmapped(b, md)
+    return out | section_batch_stream(b, md)
+
+
+def _vmapped(b: Bench, md: list[str]) -> dict:
     n = b.cfg["mid_n"]
     sizes = b.cfg["batch_sizes"]
     t = Table(md, f"Batched fits (`dl.fit_batch`, n = {n})",
@@ -178,6 +187,146 @@ def section_batch(b: Bench, md: list[str]) -> dict:
                    f"{seq_rate:.2f}", f"x{row['speedup']:.2f}", f"{row['converged']}/{size}",
                    f"{row['max_theta_err_deg']:.2g}", f"{row['max_phi_err_deg']:.2g}"])
     return out
+
+
+# The realistic first guess of the README's "How well it works": the rough guess a user writes.
+ROUGH = dict(theta=20.0, phi=75.0)
+SCALE_CHILD = """
+import json, sys, time
+import difflight as dl
+import jax
+dl.enable_persistent_cache(sys.argv[1])
+targets, scene = sys.argv[3:], dl.load_scene(sys.argv[2])
+out = {"devices": [str(d) for d in jax.local_devices()], "runs": {}}
+for label, vec in (("sharded", True), ("sequential", False)):
+    if vec is False and jax.local_device_count() > 1:
+        continue
+    walls = []
+    for _ in range(2):  # the first compiles (or loads from the persistent cache)
+        t0 = time.perf_counter()
+        res = dl.fit_batch(targets, scene, dl.FitOptions(vectorize=vec))
+        walls.append(time.perf_counter() - t0)
+    out["runs"][label] = {"first_s": walls[0], "second_s": walls[1],
+                          "converged": sum(r.converged for r in res),
+                          "iterations": [r.iterations for r in res]}
+print(json.dumps(out))
+"""
+
+
+def _photo_targets(folder: str, res: int, subdiv: int, n: int) -> tuple[list[str], str]:
+    """``n`` 8-bit PNG photos (1% noise) of the demo scene at ``res``^2 with the spot's cone
+    spread over theta 20..30 and phi 45..55, and the rough first guess; their paths."""
+    true_path, guess_path = demo_scenes(folder, res, subdiv=subdiv, **ROUGH)
+    with open(guess_path) as f:
+        text = f.read().replace("attenuation = [0.2, 0.0, 1.0]", "attenuation = [1.0, 0.0, 0.0]")
+    with open(guess_path, "w") as f:
+        f.write(text)
+    scene = dl.load_scene(true_path)
+    true = scene.lights[0]
+    render = jax.jit(lambda th, ph: dl.render(scene, with_params(true, (
+        true.position, true.direction, th, ph, true.falloff, true.attenuation))))
+    rng = np.random.default_rng(16)
+    paths = []
+    for k in range(n):
+        th, ph = 20.0 + 10.0 * rng.random(), 45.0 + 10.0 * rng.random()
+        path = os.path.join(folder, f"t{k:05d}.png")
+        dl.write_image(path, photo(np.asarray(render(np.radians(th), np.radians(ph))), rng))
+        paths.append(path)
+    return paths, guess_path
+
+
+def _stream(b: Bench, md: list[str], folder: str, paths: list[str], guess: str) -> list:
+    """``difflight fit --batch`` over the first N photos (a fresh process, warm cache)."""
+    res = b.cfg["stream_res"]
+    t = Table(md, f"Streaming batches (`difflight fit --batch`, {res}x{res}, one device)",
+              ["entries", "process wall s", "fits/s (batch.json)", "fit s", "converged",
+               "median iterations", "batch size", "devices"],
+              f"8-bit PNG photos (1% noise) of the demo scene, theta 20..30, phi 45..55; the "
+              f"rough first guess theta {ROUGH['theta']:g}, phi {ROUGH['phi']:g}, falloff 1, "
+              "attenuation (1, 0, 0) in one scene file; default options (init auto, free "
+              "theta,phi,falloff,attenuation, recheck on). A warm-up batch of 2 fills the "
+              "persistent cache first. fits/s = fitted entries / seconds inside the fit calls "
+              "(batch.json `fits_per_s`); process wall includes start-up and reading.")
+    env = dict(os.environ, DIFFLIGHT_CACHE_DIR=os.path.join(folder, "cache"))
+    rows = []
+    sizes = list(b.cfg["stream_sizes"])
+    for run, n in enumerate([2] + sizes):
+        lst = os.path.join(folder, f"list{n}.txt")
+        with open(lst, "w") as f:
+            f.write("".join(f"{p} {guess}\n" for p in paths[:n]))
+        out = os.path.join(folder, f"out{n}")
+        r = run_child(cli("fit", "--batch", lst, "--out-dir", out, "--quiet"), env=env)
+        if r["rc"] not in (0, 1):
+            raise RuntimeError(f"difflight fit --batch failed: {r['stderr_tail']}")
+        with open(os.path.join(out, "batch.json")) as f:
+            summary = json.load(f)
+        iters = []
+        for e in summary["entries"]:
+            with open(os.path.join(out, e["name"] + ".json")) as f:
+                iters.append(json.load(f)["iterations"])
+        row = {"entries": n, "process_wall_s": r["wall_s"], "peak_rss_mb": r["peak_rss_mb"],
+               "fits_per_s": summary["fits_per_s"], "fit_s": summary["fit_s"],
+               "counts": summary["counts"], "median_iterations": float(np.median(iters)),
+               "batch_size": summary["batch_size"], "devices": summary["devices"]}
+        if run == 0:
+            continue  # the warm-up
+        rows.append(row)
+        t.row([n, f"{r['wall_s']:.1f}", f"{row['fits_per_s']:.2f}", f"{row['fit_s']:.1f}",
+               f"{summary['counts'].get('converged', 0)}/{n}", f"{row['median_iterations']:g}",
+               row["batch_size"], len(row["devices"])])
+        if n != sizes[-1]:
+            budget = b.cfg["stream_budget_s"]
+            nxt = sizes[sizes.index(n) + 1]
+            if nxt / row["fits_per_s"] > budget:
+                say(md, f"(skipped {nxt} entries: {nxt / row['fits_per_s']:.0f} s predicted, "
+                    f"over this run's {budget:g} s budget)")
+                rows.append({"entries": nxt, "skipped": "over budget"})
+                break
+    return rows
+
+
+def _scaling(b: Bench, md: list[str], folder: str, paths: list[str], guess: str) -> list:
+    """``dl.fit_batch`` in child processes with 1, 2 and 4 forced host CPU devices."""
+    n = b.cfg["scale_batch"]
+    t = Table(md, f"Forced host devices (`dl.fit_batch`, {n} photos, "
+              f"{b.cfg['stream_res']}x{b.cfg['stream_res']})",
+              ["devices", "mode", "1st call s", "2nd call s", "fits/s (2nd)", "converged",
+               "max iterations"],
+              "Each row a fresh process with `XLA_FLAGS=--xla_force_host_platform_device_count="
+              "D` (JAX_PLATFORMS=cpu) running `dl.fit_batch(photos, rough_guess_scene, "
+              "dl.FitOptions(vectorize=...))` twice (1st: compile or cache load); 'sharded' is "
+              "the vmapped solve split over the D devices (one device: plain vmap), "
+              "'sequential' one fit after another. The forced devices share this machine's "
+              f"{os.cpu_count()} cores.")
+    rows = []
+    cache = os.path.join(folder, "cache")
+    for d in b.cfg["scale_devices"]:
+        env = dict(os.environ, JAX_PLATFORMS="cpu",
+                   XLA_FLAGS=f"--xla_force_host_platform_device_count={d}")
+        p = subprocess.run([sys.executable, "-c", SCALE_CHILD, cache, guess, *paths[:n]],
+                           capture_output=True, text=True, env=env)
+        if p.returncode:
+            raise RuntimeError(f"scaling child ({d} devices) failed: {p.stderr[-2000:]}")
+        doc = json.loads(p.stdout.strip().splitlines()[-1])
+        for mode, r in doc["runs"].items():
+            rows.append({"devices": len(doc["devices"]), "mode": mode, **r,
+                         "fits_per_s": n / r["second_s"]})
+            t.row([len(doc["devices"]), mode, f"{r['first_s']:.1f}", f"{r['second_s']:.1f}",
+                   f"{n / r['second_s']:.2f}", f"{r['converged']}/{n}",
+                   max(r["iterations"])])
+    return rows
+
+
+def section_batch_stream(b: Bench, md: list[str]) -> dict:
+    """Streaming ``--batch`` runs and forced-host-device scaling (part of section batch)."""
+    res, n = b.cfg["stream_res"], max(b.cfg["stream_sizes"] + (b.cfg["scale_batch"],))
+    with tempfile.TemporaryDirectory() as folder:
+        t0 = time.perf_counter()
+        paths, guess = _photo_targets(folder, res, b.cfg["stream_subdiv"], n)
+        say(md, "", f"({n} photos rendered and written in {time.perf_counter() - t0:.1f} s)")
+        scaling = _scaling(b, md, folder, paths, guess)
+        stream = _stream(b, md, folder, paths, guess)
+    return {"stream": stream, "scaling": scaling}
 
 
 def section_longrun(b: Bench, md: list[str]) -> dict:
