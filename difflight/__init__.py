@@ -4,9 +4,9 @@ from ._blending import blend as blend
 from ._cache import clear_caches as clear_caches
 from ._cache import enable_persistent_cache as enable_persistent_cache
 from ._camera import Camera as Camera
-from ._diagnostics import goodness as goodness
 from ._fit import fit as fit
 from ._fit import fit_batch as fit_batch
+from ._goodness import goodness as goodness
 from ._io import ImageError as ImageError
 from ._io import linear_to_srgb as linear_to_srgb
 from ._io import read_image as read_image

@@ -17,10 +17,13 @@ at its solution: uncertainties, identifiability, image metrics and goodness, ass
   whole sRGB-encoded images, mean CIEDE2000 (scikit-image) over the fitted pixels.
 * The rank ``k`` (identifiable parameters) is what model selection's BIC counts
   (:func:`difflight._select.floored_bic`).
-* Goodness (:func:`goodness`): the residuals against the noise of each target estimated
-  from the target alone (:mod:`difflight._noise`): reduced chi-square, their lag-1 spatial
-  autocorrelation, and the largest coherent blob of them. Diagnose sets no status from
-  them: :func:`difflight._fit.recheck` solves an inconsistent fit again.
+* Goodness (:func:`difflight._goodness.goodness`): the residuals against the noise of each
+  target estimated from the target alone (:mod:`difflight._noise`): reduced chi-square,
+  their lag-1 spatial autocorrelation, and the largest coherent blob of them. Diagnose sets
+  no status from them: :func:`difflight._fit.recheck` solves an inconsistent fit again.
+* Loose parameters (:func:`_loose`): a cone angle with an sd beyond a quarter of its range,
+  a falloff with an sd beyond its value, the pair that an extreme falloff ties, and theta
+  when both phi and falloff are so, are reported undetermined, with a sentence each.
 """
 
 from __future__ import annotations
@@ -33,10 +36,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _covariance
+from ._goodness import goodness
 from ._lights import SpotLight
-from ._noise import estimate_noise
 from ._problem import Setup, _Problem, noise_rows
-from ._result import FitResult, FitStatus, Goodness, Identifiability, ImageMetrics
+from ._result import FitResult, FitStatus, Identifiability, ImageMetrics
 from ._solve import Solution
 
 __all__ = ["diagnose", "goodness", "identifiability", "image_metrics"]
@@ -44,7 +47,6 @@ __all__ = ["diagnose", "goodness", "identifiability", "image_metrics"]
 _RANK_RTOL = 1e-4
 _MIN_R2 = 0.5  # a converged fit explaining less of the target's variance is "poor_fit"
 
-_BLOB_SDS = 2.0  # a blob: the 3x3-summed standardised residual beyond this many sd
 _INVOLVED = 0.01  # relative image effect above which a null direction involves a parameter
 _GRAM_RTOL = 1e-6  # below this singular-value ratio the Gram matrix is too coarse: SVD of J
 
@@ -203,80 +205,6 @@ def image_metrics(fit: np.ndarray, target: np.ndarray, mask: np.ndarray) -> Imag
                         delta_e2000=float(np.mean(de)) if np.size(de) else math.nan)
 
 
-def _sum3(x: np.ndarray) -> np.ndarray:
-    """3x3 sums of (H, W) ``x``, zero outside."""
-    p = np.pad(x, 1)
-    rows = p[:-2] + p[1:-1] + p[2:]
-    return rows[:, :-2] + rows[:, 1:-1] + rows[:, 2:]
-
-
-def goodness(fits, targets, rank: int, noise=None, model_error: float = 0.0) -> Goodness:
-    """The fit's residuals ``fit - target`` against each target's noise ``sd`` (estimated
-    from the target alone, :func:`~difflight._noise.estimate_noise`, unless ``noise`` gives
-    one :class:`~difflight._noise.NoiseEstimate` per target): reduced chi-square (``rank``
-    parameters), the lag-1 autocorrelation of the standardised residuals and their largest
-    blob, pooled over the targets (see :class:`~difflight.Goodness`).
-
-    The channels used are those of the mask that the target (3x3 mean) or the fit puts more
-    than 3 sd above the black level. Where both are darker, the noise is clipped at black,
-    the channels left are the ones the noise lifted, and their residuals are one-sided: a
-    correct fit of an 8-bit spot showed a coherent blob over most of its dark surround.
-    A censored channel (at most black) among those used has the residual
-    ``max(fit - black, 0)``: the least by which the fit is too bright there.
-    ``chi2_model`` divides by ``sd^2 + (model_error x peak)^2`` instead.
-    """
-    from scipy import ndimage
-
-    chi2, n, pair_sum, first, second, blob, pixels = 0.0, 0, 0.0, 0.0, 0.0, 0, 0
-    chi2_model = 0.0
-    per, sds, methods, floors = [], [], [], []
-    for i, (fit, t) in enumerate(zip(fits, targets)):
-        est = estimate_noise(t.image, t.mask, t.censored) if noise is None else noise[i]
-        fit = np.asarray(fit, np.float32)
-        cens = np.asarray(t.censored, bool)
-        lift = np.float32(t.black) + np.float32(3.0) * est.sd
-        f = t.mask[..., None] & ((est.level >= lift) | (fit >= lift))  # (H, W, 3)
-        r = np.where(cens, np.maximum(fit - np.float32(t.black), 0.0), fit - t.image)
-        z = np.where(f, r / est.sd, np.float32(0))
-        z2 = float(np.sum(np.square(z, dtype=np.float64)))
-        floor2 = np.float32((model_error * t.peak()) ** 2)
-        chi2_model += float(np.sum(np.square(np.where(f, r, np.float32(0)), dtype=np.float64)
-                                   / (np.square(est.sd, dtype=np.float64) + floor2)))
-        k = int(f.sum())
-        per.append(z2 / max(k - rank, 1))
-        chi2, n = chi2 + z2, n + k
-        # lag 1: z is 0 off the channels used, so only pairs of them add to the sums
-        for a, b, fa, fb in ((z[:, :-1], z[:, 1:], f[:, :-1], f[:, 1:]),
-                             (z[:-1], z[1:], f[:-1], f[1:])):
-            pair_sum += float(np.sum(a * b, dtype=np.float64))
-            first += float(np.sum(np.square(a, dtype=np.float64), where=fb))
-            second += float(np.sum(np.square(b, dtype=np.float64), where=fa))
-        # blobs: the residual summed over channels and 3x3, in sd of that sum under noise
-        # (sums over the channel axis as slices: numpy's reductions over a short last axis
-        # are slow)
-        zs = z[..., 0] + z[..., 1] + z[..., 2]
-        fs = f[..., 0].astype(np.float32) + f[..., 1] + f[..., 2]
-        px = fs > 0
-        score = np.where(px, _sum3(zs) / np.sqrt(np.maximum(_sum3(fs), 1.0)), 0.0)
-        for side in (score > _BLOB_SDS, score < -_BLOB_SDS):
-            labels, found = ndimage.label(side)
-            if found:
-                blob = max(blob, int(np.bincount(labels.reshape(-1))[1:].max()))
-        pixels += int(px.sum())
-        used = est.sd[f]
-        sds.append(float(np.median(used[:: max(1, used.size // 20000)])) if k else math.nan)
-        methods.append(est.method)
-        floors.append(float(est.floor[f].mean()) if k else math.nan)
-    dof = max(n - rank, 1)
-    norm = math.sqrt(first * second)
-    autocorr = pair_sum / norm if norm > 0 else math.nan
-    return Goodness(chi2_red=chi2 / dof, chi2_model=chi2_model / dof,
-                    model_error=float(model_error), dof=dof, autocorr=float(autocorr),
-                    blob_fraction=blob / max(pixels, 1), noise_sd=tuple(sds),
-                    noise_method=tuple(methods), floor_fraction=tuple(floors),
-                    chi2_red_per_target=tuple(per) if len(per) > 1 else ())
-
-
 def _at_bounds(lights, free_per) -> list[str]:
     """Free parameters that ended on (or numerically at) the edge of their range: a
     stationary point there is often the data asking for a different model."""
@@ -293,6 +221,55 @@ def _at_bounds(lights, free_per) -> list[str]:
             out.append(f"light{i}: theta = phi (a hard-edged cone)")
         if "falloff" in names and not (0.01 < float(lt.falloff) < 50.0):
             out.append(f"light{i}.falloff = {float(lt.falloff):.3g} (extreme)")
+    return out
+
+
+_LOOSE_DEG = 45.0  # a cone angle whose sd exceeds a quarter of its range is undetermined
+
+
+def _loose(lights, free_per, names: list[str], std, undetermined: set[int]) -> list[str]:
+    """Parameters the image fixes only in name: adds their indices to ``undetermined`` and
+    returns a sentence each. With an extreme falloff the penumbra fixes one combination of
+    the cone (as F grows, ``((rho - cp) / (ct - cp))^F -> exp(-F (ct - rho) / (ct - cp))``:
+    only ``F / (ct - cp)``; as F -> 0 the spot is flat out to phi and theta drops out); a
+    cone angle whose reported sd spans more than a quarter of its range is not determined
+    whatever the rank says."""
+    out, paired = [], set()
+    index = {n: j for j, n in enumerate(names)}
+    for i, (lt, free) in enumerate(zip(lights, free_per)):
+        if not isinstance(lt, SpotLight) or "falloff" not in free:
+            continue
+        f, pair = float(lt.falloff), None
+        if f > 50.0 and "phi" in free:
+            pair, why = "phi_deg", (f"with falloff {f:.3g} the penumbra fixes only falloff / "
+                                    "(cos(theta/2) - cos(phi/2)), not phi and falloff apart")
+        elif f < 0.01 and "theta" in free:
+            pair, why = "theta_deg", f"with falloff {f:.2g} the spot is flat out to phi"
+        if pair is not None:
+            js = [index[f"light{i}.{k}"] for k in (pair, "falloff") if f"light{i}.{k}" in index]
+            if js and not set(js) <= undetermined:
+                paired.update(set(js) - undetermined)
+                undetermined.update(js)
+                out.append(f"light{i}.{pair}, light{i}.falloff: {why}")
+    for j, n in enumerate(names):
+        if j in undetermined:
+            continue
+        if n.endswith(("theta_deg", "phi_deg")) and float(std[j]) > _LOOSE_DEG:
+            undetermined.add(j)
+            out.append(f"{n}: its sd ({float(std[j]):.3g} deg) spans more than a quarter of "
+                       "its range: the image barely constrains it")
+        light = lights[int(n[5:].split(".")[0])] if n.startswith("light") else None
+        if n.endswith(".falloff") and float(std[j]) > float(light.falloff):
+            undetermined.add(j)
+            out.append(f"{n}: its sd ({float(std[j]):.3g}) exceeds its value "
+                       f"({float(light.falloff):.3g}): not even its scale is determined")
+    for i in range(len(lights)):  # theta, read against a penumbra the image does not fix
+        js = {k: index.get(f"light{i}.{k}") for k in ("theta_deg", "phi_deg", "falloff")}
+        if None not in js.values() and js["theta_deg"] not in undetermined \
+                and {js["phi_deg"], js["falloff"]} <= undetermined - paired:
+            undetermined.add(js["theta_deg"])
+            out.append(f"light{i}.theta_deg: placed against a penumbra (phi, falloff) that the "
+                       "image does not determine, so not determined either")
     return out
 
 
@@ -364,6 +341,10 @@ def _diagnose(setup: Setup, solution: Solution, i: int, targets, solver: str,
                                 tiles=tiles,
                                 method=settings.get("covariance", _covariance.ROBUST))
         at_bound = _at_bounds(lights, setup.free)
+        undetermined = set(ident["undetermined"])
+        ident["unidentified"] += _loose(lights, setup.free, nat_names, ident["std"],
+                                        undetermined)
+        ident["undetermined"] = sorted(undetermined)
         record = Identifiability(
             rank=ident["rank"], n_free=ident["n_free"],
             condition_number=ident["condition_number"],

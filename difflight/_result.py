@@ -154,7 +154,7 @@ AUTOCORR_MAX = 0.6
 class Goodness:
     """How well the fit matches the target *to its noise*, the noise estimated from the
     target alone (:mod:`difflight._noise`), over the fitted channels that the target or the
-    fit puts more than 3 noise sd above black (see :func:`difflight._diagnostics.goodness`);
+    fit puts more than 3 noise sd above black (see :func:`difflight._goodness.goodness`);
     the targets of a joint fit pooled.
 
     ``chi2_red`` ``sum(z^2) / dof`` of the standardised residuals ``z = (fit - target) /

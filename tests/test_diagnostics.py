@@ -139,3 +139,35 @@ def test_goodness_tells_a_wrong_fit_from_a_right_one(photo_fits):
     assert g.noise_sd[0] == pytest.approx(0.01 * float(right.targets[0].image.max()), rel=0.2)
     w = wrong.goodness
     assert w.chi2_red > 2 and w.autocorr > 0.5 and w.blob_fraction > 0.1, w
+
+
+def _spot(theta=25.0, phi=50.0, falloff=1.0):
+    return dl.SpotLight((0.0, -1.0, 0.0), (0.0, 1.0, 0.0), theta=math.radians(theta),
+                        phi=math.radians(phi), falloff=falloff)
+
+
+def test_loose_parameters_are_reported_undetermined():
+    """The rules of _diagnostics._loose, each alone: a cone angle with an sd beyond 45
+    degrees; a falloff with an sd beyond its value, and then theta too (its penumbra is not
+    fixed); an extreme falloff ties phi to it (only F / (ct - cp) shows) but leaves theta; a
+    near-zero falloff drops theta. Well-determined values are left alone."""
+    from difflight._diagnostics import _loose
+
+    names = ["light0.theta_deg", "light0.phi_deg", "light0.falloff"]
+    free = [("theta", "phi", "falloff")]
+
+    def run(light, std):
+        und: set[int] = set()
+        msgs = _loose([light], free, names, np.asarray(std, float), und)
+        return sorted(names[j].split(".")[1] for j in und), msgs
+
+    assert run(_spot(), [0.3, 0.5, 0.05]) == ([], [])
+    got, msgs = run(_spot(), [0.3, 310.0, 0.05])
+    assert got == ["phi_deg"] and "quarter of its range" in msgs[0]
+    got, msgs = run(_spot(phi=179.99, falloff=41.0), [0.7, 310.0, 243.0])
+    assert got == ["falloff", "phi_deg", "theta_deg"] and "not even its scale" in msgs[1]
+    assert "penumbra" in msgs[2]
+    got, msgs = run(_spot(phi=72.0, falloff=74.5), [0.05, 0.9, 20.0])
+    assert got == ["falloff", "phi_deg"] and "falloff / (cos(theta/2) - cos(phi/2))" in msgs[0]
+    got, _ = run(_spot(falloff=0.005), [3.0, 0.5, 0.001])
+    assert got == ["falloff", "theta_deg"]
