@@ -558,6 +558,15 @@ def silent_summary(targets, rows) -> list[str]:
                                      f"({r['silent']}; {goodness_cell(r)}"
                                      + (f"; err {error_cell(r)}" if error_cell(r) else "")
                                      + ")" for r in bad) if bad else "."))
+    one_lobe = [r for r in rows if r.get("winner") and r["target"] != "hotspot+spill"]
+    two = [r for r in one_lobe if r["lights"] == 2 and r["status"] == "converged"]
+    L.append(f"- by E4's spot-count rule (the winner `converged` with two spots for a one-lobe "
+             f"beam of one light; `hotspot+spill` left out, its two lobes being what `x2` "
+             f"models): {len(two)} of {len(one_lobe)}"
+             + (": " + "; ".join(f"`{r['target']}/{r['variant']}` {label(r)} (second spot "
+                                 f"theta {fmt(r['theta2_deg'], '.1f')} / phi "
+                                 f"{fmt(r['phi2_deg'], '.1f')})" for r in two) if two else "")
+             + ".")
     return L + [""]
 
 
@@ -583,8 +592,10 @@ def report(quick, targets, rows, geo, wall, skipped, res) -> str:
          f"{', one light only' if quick else ''}, one first guess per target for every model "
          "(theta 20, phi 60 full "
          "angles, falloff 1, attenuation (0.5, 0.1, 0.5), brightness matched to the peak); "
-         "`x2` = hot spot + spill (`dl.select_model`'s second spot: the first's place and "
-         "axis, a wider cone, dimmer; all its parameters free too). BIC = n ln(RSS/n) + "
+         "`x2` = two spots by `dl.select_model`'s defaults (fitted only where the best "
+         "one-spot fit is above the model-error floor, 1% of the peak; the second spot aimed "
+         "at unexplained light off the first's axis, else a wider, dimmer spill on it; "
+         "diffuse free too); the winner is rechecked. BIC = n ln(max(RSS/n, floor^2)) + "
          "k ln(n), k = identifiable parameters "
          "(Jacobian rank; the gauges intensity x attenuation and, in `paper`, Theta x "
          "intensity cost nothing). `d3d9 (theta0=1)`: d3d9 started from Theta = 1 deg.", "",
