@@ -558,6 +558,18 @@ def silent_summary(targets, rows) -> list[str]:
                                      f"({r['silent']}; {goodness_cell(r)}"
                                      + (f"; err {error_cell(r)}" if error_cell(r) else "")
                                      + ")" for r in bad) if bad else "."))
+    ref = {t["name"]: t["best"] for t in targets if t.get("best")}
+    glt = [r for r in rows if r.get("winner") and r["model"] == "gltf" and r["lights"] == 1
+           and r["target"] in ref]
+    wide = [r for r in glt if r["status"] == "converged" and (
+        abs(r["phi_deg"] - ref[r["target"]]["phi_deg"]) > 1.0
+        or abs(r["theta_deg"] - ref[r["target"]]["theta_deg"]) > 2.0)]
+    L.append(f"- the cone rule applied to one-spot `gltf` winners too (D3D9's cone with the "
+             f"falloff fixed at 2): {len(wide)} of {len(glt)} off"
+             + (": " + "; ".join(f"`{r['target']}/{r['variant']}` theta "
+                                 f"{r['theta_deg'] - ref[r['target']]['theta_deg']:+.2f}, phi "
+                                 f"{r['phi_deg'] - ref[r['target']]['phi_deg']:+.2f}"
+                                 for r in wide) if wide else "") + ".")
     one_lobe = [r for r in rows if r.get("winner") and r["target"] != "hotspot+spill"]
     two = [r for r in one_lobe if r["lights"] == 2 and r["status"] == "converged"]
     L.append(f"- by E4's spot-count rule (the winner `converged` with two spots for a one-lobe "
