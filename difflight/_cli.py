@@ -240,8 +240,8 @@ def _fit_batch(args, free, monitor) -> int:
 
 
 def _fit_one(target, scene, args, free, monitor):
-    """One entry of a batch fitted alone (``--model all``): its JSON, the exception of bad
-    input, or ``None`` once a stop was asked for."""
+    """One entry of a batch fitted alone (a chunk of one, or ``--model all``): its JSON, the
+    exception of bad input, or ``None`` once a stop was asked for."""
     if monitor.should_stop():
         return None
     try:

@@ -33,7 +33,8 @@ Sections (``--sections``, a comma list; default all):
   ``difflight fit --batch`` over 64 and 1,024 PNG photos at 256^2 from a rough first guess
   (fits per second from ``batch.json``; 1,024 only within ``stream_budget_s``), and
   ``dl.fit_batch`` in child processes with 1, 2 and 4 forced host devices (sharded).
-  Run the new tables alone with ``--sections batch --batch-res none --tag batch-cpu``.
+  Run the new tables alone with ``--sections batch --batch-res none --tag batch-cpu``;
+  ``--batch-stream 1024 --batch-devices none`` runs one list length with no time budget.
 * ``peers``: the tests' naive dense soft rasterizer (all faces at all pixels) where pixels x
   faces <= 1.5e8 and res <= 256, and Mitsuba 3 through ``experiments/peer_mitsuba.py`` (if
   importable and ``available()``), compared with difflight's 256^2 fit.
@@ -93,7 +94,8 @@ def config(quick: bool, repeats: int | None) -> dict:
                 repeats=repeats or 10,
                 mid_n=64, ref_res=256, batch_sizes=(1, 8, 32), batch_res=(128, 256), seq_max=8,
                 stream_res=256, stream_subdiv=64, stream_sizes=(64, 1024), stream_budget_s=600,
-                scale_batch=16, scale_devices=(1, 2, 4), first_fit_res=256, first_fit_subdiv=64, bw_mb=256, matmul=2048)
+                scale_batch=16, scale_devices=(1, 2, 4), first_fit_res=256, first_fit_subdiv=64,
+                bw_mb=256, matmul=2048)
 
 
 def targets_md(b: Bench, results: dict, quick: bool) -> list[str]:
@@ -162,6 +164,10 @@ def main(argv=None) -> int:
                          "several N and one N with several resolutions for the slopes)")
     ap.add_argument("--batch-res", default=None,
                     help="comma list of batch resolutions, or none (skip the vmapped table)")
+    ap.add_argument("--batch-stream", default=None,
+                    help="comma list of --batch list lengths (no time budget when given)")
+    ap.add_argument("--batch-devices", default=None,
+                    help="comma list of forced host device counts, or none (skip the table)")
     args = ap.parse_args(argv)
     sections = [s.strip() for s in args.sections.split(",") if s.strip()]
     bad = [s for s in sections if s not in SECTIONS]
@@ -183,6 +189,12 @@ def main(argv=None) -> int:
         cfg["cases"] = cases
         cfg["res"] = tuple(sorted({r for r, _ in cases}))
         cfg["subdiv"] = tuple(sorted({n for _, n in cases}))
+    if args.batch_stream:
+        cfg["stream_sizes"] = tuple(int(v) for v in args.batch_stream.split(","))
+        cfg["stream_budget_s"] = float("inf")
+    if args.batch_devices:
+        cfg["scale_devices"] = () if args.batch_devices == "none" else tuple(
+            int(v) for v in args.batch_devices.split(","))
     if args.batch_res:  # "none": only the streaming and device-scaling tables
         cfg["batch_res"] = () if args.batch_res == "none" else tuple(
             int(v) for v in args.batch_res.split(","))

@@ -223,8 +223,9 @@ def _photo_targets(folder: str, res: int, subdiv: int, n: int) -> tuple[list[str
         f.write(text)
     scene = dl.load_scene(true_path)
     true = scene.lights[0]
+    vm = dl.vertex_map(dl.rasterize_scene(scene), scene.mesh.faces)  # rasterized once
     render = jax.jit(lambda th, ph: dl.render(scene, with_params(true, (
-        true.position, true.direction, th, ph, true.falloff, true.attenuation))))
+        true.position, true.direction, th, ph, true.falloff, true.attenuation)), fragments=vm))
     rng = np.random.default_rng(16)
     paths = []
     for k in range(n):
@@ -320,11 +321,13 @@ def _scaling(b: Bench, md: list[str], folder: str, paths: list[str], guess: str)
 def section_batch_stream(b: Bench, md: list[str]) -> dict:
     """Streaming ``--batch`` runs and forced-host-device scaling (part of section batch)."""
     res, n = b.cfg["stream_res"], max(b.cfg["stream_sizes"] + (b.cfg["scale_batch"],))
+    if not b.cfg["scale_devices"]:
+        n = max(b.cfg["stream_sizes"])
     with tempfile.TemporaryDirectory() as folder:
         t0 = time.perf_counter()
         paths, guess = _photo_targets(folder, res, b.cfg["stream_subdiv"], n)
         say(md, "", f"({n} photos rendered and written in {time.perf_counter() - t0:.1f} s)")
-        scaling = _scaling(b, md, folder, paths, guess)
+        scaling = _scaling(b, md, folder, paths, guess) if b.cfg["scale_devices"] else []
         stream = _stream(b, md, folder, paths, guess)
     return {"stream": stream, "scaling": scaling}
 
