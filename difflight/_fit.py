@@ -172,7 +172,9 @@ def fit_batch(targets: Sequence, scene: Scene, options: FitOptions = FitOptions(
     results. Measured (``experiments/results/bench*.md``): on an H200 the vmapped solve gave
     1.85x the images per second at batch 8 and 2.0x at 32 (256^2); on a 2-core CPU, which
     one fit already keeps busy, it gave 0.23-0.85x (every member waits for the slowest, and
-    XLA's batched gathers are slower there), and forced host devices share the same cores.
+    XLA's batched gathers are slower there). Forced host devices share the same cores: 16
+    photos at 256^2 from a rough guess ran at 0.19 fits/s vmapped on one device, 0.30 sharded
+    over four and 1.09 one after another (``bench-batch-cpu.md``).
 
     ``errors="return"``: a target that is bad input (unreadable, wrong size, lit nowhere)
     gets the exception in its place instead of raising, so the others are still fitted; and
