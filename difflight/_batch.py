@@ -236,7 +236,7 @@ class _Run:
             docs = _fit_isolated(fit_group, self.entries[mine[0]]["scene"],
                                  [self.entries[k]["target"] for k in mine])
             dt = time.perf_counter() - t0
-            stopped = False
+            stopped, before = False, self.fitted
             for k, doc in zip(mine, docs):
                 if doc is None:
                     stopped = True  # not started: absent from the summary, fitted next run
@@ -256,7 +256,7 @@ class _Run:
                 self.say(f"[{len(self.rows)}/{n}] {e['name']}: {row['status']}"
                          + (f" ({row['message']})" if row["status"] == "error" else ""))
             self.fit_s += dt
-            self._progress(len(mine), dt)
+            self._progress(self.fitted - before, dt)
             self.write()
             return stopped
         finally:
@@ -264,11 +264,11 @@ class _Run:
                 with contextlib.suppress(FileNotFoundError):
                     os.remove(lock)
 
-    def _progress(self, size: int, dt: float) -> None:
+    def _progress(self, fitted: int, dt: float) -> None:
         n, done = len(self.entries), len(self.rows)
         rate = self.fitted / self.fit_s if self.fit_s > 0 else 0.0
         eta = f", ETA {_duration((n - done) / rate)}" if rate > 0 and done < n else ""
-        self.say(f"[{done}/{n}] {size} fitted in {dt:.1f} s; {rate:.3g} fits/s{eta}")
+        self.say(f"[{done}/{n}] {fitted} fitted in {dt:.1f} s; {rate:.3g} fits/s{eta}")
 
     def write(self, final: bool = False) -> dict:
         """Write the summary: at the end, or when the last write is more than 5 s and ten
