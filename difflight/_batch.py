@@ -5,9 +5,15 @@ comment; relative paths are relative to the list file's folder). Each pair gets 
 ``OUT_DIR/NAME.json`` (the fit, whatever its status) or ``OUT_DIR/NAME.error.json`` (bad
 input, with the one-line message), where NAME is the target's file stem, a dash and 8 hex
 digits of a hash of the two paths (``demo_target-1a2b3c4d``), so a re-run finds what a
-killed run finished and skips it. ``batch.json`` in
-the output folder lists every entry with its status and is rewritten after each one. Every
-file is written to a temporary name and renamed: a kill leaves no half-written output.
+killed run finished and skips it. ``batch.json`` in the output folder lists every entry with
+its status, the devices and the throughput; it is rewritten after a chunk (at most every few
+seconds) and at the end. Every file is written to a temporary name and renamed: a kill leaves
+no half-written output.
+
+Entries whose scene files resolve to the same path are fitted together, a chunk at a time
+(``fit_group``, the CLI's: :func:`~difflight.fit_batch`, sharded over the local devices
+when there are several); only one chunk's targets are read at a time, and a bad target in
+a chunk gets its own error file.
 
 Several processes may share one output folder (on one machine): each entry is fitted under
 a lock file ``OUT_DIR/NAME.lock`` holding the process id, so no entry is fitted twice; an
