@@ -273,6 +273,37 @@ def _loose(lights, free_per, names: list[str], std, undetermined: set[int]) -> l
     return out
 
 
+_INWARD_CHI2 = 25.0  # a bound the loss leaves: moving inside lowers chi-square by more
+
+
+def _inward(J: np.ndarray, r: np.ndarray, nat: np.ndarray, names: list[str], refs,
+            sigma: float) -> list[str]:
+    """Attenuation coefficients at their bound 0 (under 0.1% of the light's attenuation at
+    its reference distance) where the loss falls moving inside: the gradient ``J_k . r`` is
+    negative and the step along that coefficient alone would lower chi-square (``sigma``
+    the residuals' sd) by more than :data:`_INWARD_CHI2` (5 sd of evidence: a trap on issue
+    11's oblique wall gave 333 and 106, the Mitsuba and Cycles oblique renders' genuine
+    inverse-square bound at most 8.5). Not a stationary point of the constrained problem:
+    the shape's sigmoid saturated there and its gradient vanished (a trap, not an answer);
+    :func:`difflight._fit.fit` solves again from inside."""
+    out = []
+    for i in {int(n[5:].split(".")[0]) for n in names if ".attenuation[" in n}:
+        cols = [names.index(f"light{i}.attenuation[{k}]") for k in range(3)
+                if f"light{i}.attenuation[{k}]" in names]
+        if len(cols) != 3 or not sigma > 0:
+            continue
+        d = float(refs[i]) if refs is not None else 1.0
+        terms = np.maximum(np.asarray(nat, np.float64)[cols], 0.0) * d ** np.arange(3)
+        for k, j in enumerate(cols):
+            if terms[k] > 1e-3 * terms.sum():
+                continue
+            col = np.asarray(J[:, j], np.float64)
+            g, h = float(col @ np.asarray(r, np.float64)), float(col @ col)
+            if g < 0 and h > 0 and g * g / h / sigma**2 > _INWARD_CHI2:
+                out.append(names[j])
+    return sorted(out)
+
+
 @eqx.filter_jit
 def _at_solution(problem: _Problem, u):
     """Renders, natural values, residuals and Jacobian in natural coordinates at ``u``."""
@@ -345,6 +376,7 @@ def _diagnose(setup: Setup, solution: Solution, i: int, targets, solver: str,
         ident["unidentified"] += _loose(lights, setup.free, nat_names, ident["std"],
                                         undetermined)
         ident["undetermined"] = sorted(undetermined)
+        inward = _inward(J, r, np.asarray(nat), nat_names, problem.refs, ident["noise_sigma"])
         record = Identifiability(
             rank=ident["rank"], n_free=ident["n_free"],
             condition_number=ident["condition_number"],
@@ -354,6 +386,7 @@ def _diagnose(setup: Setup, solution: Solution, i: int, targets, solver: str,
             gauges=tuple(layout.gauges), at_bound=tuple(at_bound),
             noise_sigma=ident["noise_sigma"], names=tuple(nat_names),
             correlation=np.asarray(ident["correlation"]), covariance=ident["covariance"],
+            inward=tuple(inward),
             std_gauss_newton=tuple(None if j in ident["undetermined"] else float(x)
                                    for j, x in enumerate(ident["std_gauss_newton"])))
         rss, stds, undetermined = ident["rss"], ident["std"], set(ident["undetermined"])

@@ -134,8 +134,10 @@ def recheck(first: FitResult, targets, scene, options: FitOptions, *, free: Free
                 f"residual autocorrelation {g.autocorr:.2f}){tail}; {how}")
 
 
-def _fit_once(targets, scene, options: FitOptions, free, lights, monitor) -> FitResult:
-    """One fit: build the problem, solve, diagnose (no recheck)."""
+def _fit_once(targets, scene, options: FitOptions, free, lights, monitor,
+              leave_bounds: bool = True) -> FitResult:
+    """One fit: build the problem, solve, diagnose (no recheck); then, once, from inside
+    the attenuation's bounds that the loss would leave (:func:`_leave_bounds`)."""
     t_start = time.perf_counter()
     release_if_crowded()  # a long run over many problem structures: free old programs
     setup = build_problem(targets, scene, options, free=free, lights=lights)
@@ -148,7 +150,46 @@ def _fit_once(targets, scene, options: FitOptions, free, lights, monitor) -> Fit
     result.time_s = {"setup": t_setup, "compile": solution.compile_s,
                      "solve": solution.solve_s, "diagnostics": time.perf_counter() - t0,
                      "total": time.perf_counter() - t_start}
+    if (leave_bounds and result.identifiability.inward
+            and result.status is not FitStatus.INTERRUPTED):
+        result = _leave_bounds(result, problem.refs, targets, scene, options, free, monitor)
     return result
+
+
+_INSIDE = 0.2  # share of the attenuation at its reference distance given to a left bound
+
+
+def _leave_bounds(first: FitResult, refs, targets, scene, options: FitOptions, free,
+                  monitor) -> FitResult:
+    """``first`` stopped with attenuation coefficients at their bound 0 where the loss falls
+    moving inside (``Identifiability.inward``: the shape's sigmoid saturated on the way and
+    its gradient vanished). Solved once more from ``first``'s lights with each such term
+    given :data:`_INSIDE` of the attenuation at the reference distance (the value there
+    kept); the lower of the two is kept, and its message says so."""
+    import numpy as np
+
+    lights = list(first.lights)
+    for name in first.identifiability.inward:
+        i, k = int(name[5:].split(".")[0]), int(name.split("[")[1][0])
+        lt = lights[i]
+        powers = float(refs[i]) ** np.arange(3)
+        terms = np.maximum(np.asarray(lt.attenuation, np.float64), 0.0) * powers
+        terms = (1 - _INSIDE) * terms + _INSIDE * terms.sum() * (np.arange(3) == k)
+        lights[i] = dataclasses.replace(lt, attenuation=jax.numpy.asarray(
+            terms / powers, jax.numpy.asarray(lt.attenuation).dtype))
+    monitor.stage("attenuation left its bound: " + ", ".join(first.identifiability.inward)
+                  + " solved again from inside")
+    again = _fit_once(targets, scene, options.replace(init="scene"), free, lights, monitor,
+                      leave_bounds=False)
+    time_s = {k: first.time_s.get(k, 0.0) + again.time_s.get(k, 0.0)
+              for k in set(first.time_s) | set(again.time_s)}
+    better = (math.isfinite(again.rss) and again.rss < first.rss
+              and again.status is not FitStatus.INTERRUPTED)
+    best = again if better else first
+    how = ("; " + ", ".join(first.identifiability.inward) + " stopped at 0 where the loss "
+           "falls inside: solved again from inside" + ("" if better else " (no lower)"))
+    return dataclasses.replace(best, message=best.message + how, time_s=time_s,
+                               iterations=first.iterations + again.iterations)
 
 
 def fit_batch(targets: Sequence, scene: Scene, options: FitOptions = FitOptions(), *,

@@ -78,7 +78,9 @@ class Identifiability:
     deviations were estimated (``method``: ``"tile sandwich"`` with its ``tile_px`` and
     ``tiles``, or ``"gauss-newton"``, with ``why`` when the sandwich had too few tiles; see
     :mod:`difflight._covariance`); ``std_gauss_newton`` the Gauss-Newton sd of each name
-    (``None`` where undetermined), for comparison.
+    (``None`` where undetermined), for comparison; ``inward`` coefficients at their bound
+    where the loss falls moving inside (not a stationary point; :func:`~difflight.fit`
+    solves again from inside).
     """
 
     rank: int
@@ -94,6 +96,7 @@ class Identifiability:
     correlation: np.ndarray = dataclasses.field(repr=False)
     covariance: dict = dataclasses.field(default_factory=lambda: {"method": "gauss-newton"})
     std_gauss_newton: tuple = ()
+    inward: tuple[str, ...] = ()
 
     def to_json(self) -> dict:
         return {"rank": self.rank, "n_free": self.n_free,
@@ -103,7 +106,8 @@ class Identifiability:
                 "noise_sigma": self.noise_sigma, "undetermined": list(self.undetermined),
                 "gauges": list(self.gauges), "at_bound": list(self.at_bound),
                 "covariance": dict(self.covariance),
-                "std_gauss_newton": dict(zip(self.names, self.std_gauss_newton))}
+                "std_gauss_newton": dict(zip(self.names, self.std_gauss_newton)),
+                "inward": list(self.inward)}
 
     def covariance_line(self) -> str:
         """How the reported standard deviations were estimated, in a few words."""
