@@ -274,33 +274,46 @@ def _loose(lights, free_per, names: list[str], std, undetermined: set[int]) -> l
 
 
 _INWARD_CHI2 = 25.0  # a bound the loss leaves: moving inside lowers chi-square by more
+_INWARD_LOSS = 0.01  # ... and the loss by more than this fraction of itself
 
 
 def _inward(J: np.ndarray, r: np.ndarray, nat: np.ndarray, names: list[str], refs,
             sigma: float) -> list[str]:
     """Attenuation coefficients at their bound 0 (under 0.1% of the light's attenuation at
-    its reference distance) where the loss falls moving inside: the gradient ``J_k . r`` is
-    negative and the step along that coefficient alone would lower chi-square (``sigma``
-    the residuals' sd) by more than :data:`_INWARD_CHI2` (5 sd of evidence: a trap on issue
-    11's oblique wall gave 333 and 106, the Mitsuba and Cycles oblique renders' genuine
-    inverse-square bound at most 8.5). Not a stationary point of the constrained problem:
-    the shape's sigmoid saturated there and its gradient vanished (a trap, not an answer);
+    its reference distance) that the loss would leave: the Gauss-Newton step along that
+    coefficient, with every parameter off a bound re-fitted with it (the Schur complement),
+    moves it inside and lowers chi-square (``sigma`` the residuals' sd) by more than
+    :data:`_INWARD_CHI2` and the loss by more than :data:`_INWARD_LOSS` of itself. Not a
+    stationary point of the constrained problem: the shape's sigmoid saturated there and
+    its gradient vanished. Measured: a trap on issue 11's oblique wall predicted 2.6-9%
+    (the truth was 10^3-10^8 times lower), the Mitsuba and Cycles oblique renders'
+    inverse-square bound 0.1-0.2% (a solve from inside lowered it by 0.2-0.6%).
     :func:`difflight._fit.fit` solves again from inside."""
-    out = []
+    J = np.asarray(J, np.float64)
+    r = np.asarray(r, np.float64)
+    rss = float(r @ r)
+    if not (sigma > 0 and rss > 0):
+        return []
+    at_bound = []
     for i in {int(n[5:].split(".")[0]) for n in names if ".attenuation[" in n}:
         cols = [names.index(f"light{i}.attenuation[{k}]") for k in range(3)
                 if f"light{i}.attenuation[{k}]" in names]
-        if len(cols) != 3 or not sigma > 0:
-            continue
-        d = float(refs[i]) if refs is not None else 1.0
-        terms = np.maximum(np.asarray(nat, np.float64)[cols], 0.0) * d ** np.arange(3)
-        for k, j in enumerate(cols):
-            if terms[k] > 1e-3 * terms.sum():
-                continue
-            col = np.asarray(J[:, j], np.float64)
-            g, h = float(col @ np.asarray(r, np.float64)), float(col @ col)
-            if g < 0 and h > 0 and g * g / h / sigma**2 > _INWARD_CHI2:
-                out.append(names[j])
+        if len(cols) == 3:
+            d = float(refs[i]) if refs is not None else 1.0
+            terms = np.maximum(np.asarray(nat, np.float64)[cols], 0.0) * d ** np.arange(3)
+            at_bound += [j for k, j in enumerate(cols) if terms[k] <= 1e-3 * terms.sum()]
+    if not at_bound:
+        return []
+    inner = [j for j in range(J.shape[1]) if j not in at_bound]
+    Ji = J[:, inner]
+    proj = np.linalg.pinv(Ji.T @ Ji) @ Ji.T  # least-squares refit of the inner parameters
+    out = []
+    for j in at_bound:
+        col = J[:, j] - Ji @ (proj @ J[:, j])  # the coefficient's column, inner ones refitted
+        g, h = float(col @ (r - Ji @ (proj @ r))), float(col @ col)
+        if g < 0 and h > 0 and g * g / h / sigma**2 > _INWARD_CHI2 \
+                and g * g / h > _INWARD_LOSS * rss:
+            out.append(names[j])
     return sorted(out)
 
 

@@ -136,8 +136,8 @@ def recheck(first: FitResult, targets, scene, options: FitOptions, *, free: Free
 
 def _fit_once(targets, scene, options: FitOptions, free, lights, monitor,
               leave_bounds: bool = True) -> FitResult:
-    """One fit: build the problem, solve, diagnose (no recheck); then, once, from inside
-    the attenuation's bounds that the loss would leave (:func:`_leave_bounds`)."""
+    """One fit: build the problem, solve, diagnose (no recheck); then again from inside the
+    attenuation's bounds that the loss would leave (:func:`_leave_bounds`)."""
     t_start = time.perf_counter()
     release_if_crowded()  # a long run over many problem structures: free old programs
     setup = build_problem(targets, scene, options, free=free, lights=lights)
@@ -157,19 +157,16 @@ def _fit_once(targets, scene, options: FitOptions, free, lights, monitor,
 
 
 _INSIDE = 0.2  # share of the attenuation at its reference distance given to a left bound
+_BOUND_ROUNDS = 3  # solves from inside at most (each from the best point so far)
 
 
-def _leave_bounds(first: FitResult, refs, targets, scene, options: FitOptions, free,
-                  monitor) -> FitResult:
-    """``first`` stopped with attenuation coefficients at their bound 0 where the loss falls
-    moving inside (``Identifiability.inward``: the shape's sigmoid saturated on the way and
-    its gradient vanished). Solved once more from ``first``'s lights with each such term
-    given :data:`_INSIDE` of the attenuation at the reference distance (the value there
-    kept); the lower of the two is kept, and its message says so."""
+def _inside(result: FitResult, refs) -> list:
+    """``result``'s lights with each ``Identifiability.inward`` term given :data:`_INSIDE` of
+    the attenuation at the reference distance (the value there kept)."""
     import numpy as np
 
-    lights = list(first.lights)
-    for name in first.identifiability.inward:
+    lights = list(result.lights)
+    for name in result.identifiability.inward:
         i, k = int(name[5:].split(".")[0]), int(name.split("[")[1][0])
         lt = lights[i]
         powers = float(refs[i]) ** np.arange(3)
@@ -177,19 +174,36 @@ def _leave_bounds(first: FitResult, refs, targets, scene, options: FitOptions, f
         terms = (1 - _INSIDE) * terms + _INSIDE * terms.sum() * (np.arange(3) == k)
         lights[i] = dataclasses.replace(lt, attenuation=jax.numpy.asarray(
             terms / powers, jax.numpy.asarray(lt.attenuation).dtype))
-    monitor.stage("attenuation left its bound: " + ", ".join(first.identifiability.inward)
-                  + " solved again from inside")
-    again = _fit_once(targets, scene, options.replace(init="scene"), free, lights, monitor,
-                      leave_bounds=False)
-    time_s = {k: first.time_s.get(k, 0.0) + again.time_s.get(k, 0.0)
-              for k in set(first.time_s) | set(again.time_s)}
-    better = (math.isfinite(again.rss) and again.rss < first.rss
-              and again.status is not FitStatus.INTERRUPTED)
-    best = again if better else first
-    how = ("; " + ", ".join(first.identifiability.inward) + " stopped at 0 where the loss "
-           "falls inside: solved again from inside" + ("" if better else " (no lower)"))
+    return lights
+
+
+def _leave_bounds(first: FitResult, refs, targets, scene, options: FitOptions, free,
+                  monitor) -> FitResult:
+    """``first`` stopped with attenuation coefficients at their bound 0 where the loss falls
+    moving inside (``Identifiability.inward``: the shape's sigmoid saturated on the way and
+    its gradient vanished). Solved again from its lights moved inside (:func:`_inside`),
+    up to :data:`_BOUND_ROUNDS` times while the loss falls and some bound is still left;
+    the lowest is kept, and its message says so."""
+    best, iterations, time_s, left = first, first.iterations, dict(first.time_s), []
+    for _ in range(_BOUND_ROUNDS):
+        if not best.identifiability.inward:
+            break
+        left += [n for n in best.identifiability.inward if n not in left]
+        monitor.stage("attenuation left its bound: " + ", ".join(
+            best.identifiability.inward) + " solved again from inside")
+        again = _fit_once(targets, scene, options.replace(init="scene"), free,
+                          _inside(best, refs), monitor, leave_bounds=False)
+        iterations += again.iterations
+        time_s = {k: time_s.get(k, 0.0) + again.time_s.get(k, 0.0)
+                  for k in set(time_s) | set(again.time_s)}
+        if not (math.isfinite(again.rss) and again.rss < best.rss
+                and again.status is not FitStatus.INTERRUPTED):
+            break
+        best = again
+    how = ("; " + ", ".join(left) + " stopped at 0 where the loss falls inside: solved "
+           "again from inside" + ("" if best is not first else " (no lower)"))
     return dataclasses.replace(best, message=best.message + how, time_s=time_s,
-                               iterations=first.iterations + again.iterations)
+                               iterations=iterations)
 
 
 def fit_batch(targets: Sequence, scene: Scene, options: FitOptions = FitOptions(), *,
