@@ -1,0 +1,55 @@
+"""Attenuation that stopped at a false bound (difflight._diagnostics._inward and
+difflight._fit._leave_bounds): the check against a reference written out, and issue 11's
+oblique wall, where the solve from the rough guess stopped at attenuation (0, 0, 1.3)
+(the shape's sigmoid saturated, its gradient vanished) and now reaches the truth."""
+
+import os
+
+import numpy as np
+from exact_photo import GUESSES, TRUTH, exact_image, scene_text
+
+import difflight as dl
+from difflight._diagnostics import _inward
+
+NAMES = ["light0.theta_deg", "light0.attenuation[0]", "light0.attenuation[1]",
+         "light0.attenuation[2]"]
+
+
+def test_inward_names_only_bounds_the_loss_would_leave():
+    """One coefficient at 0 whose column, the inner parameters refitted, points downhill by
+    far more than the noise and 1% of the loss: named. The same at a gradient pointing out
+    of the domain, or by too little: not."""
+    rng = np.random.default_rng(0)
+    n = 4000
+    J = rng.normal(size=(n, 4))
+    nat = np.array([25.0, 0.0, 0.4, 0.5])
+    noise = rng.normal(0.0, 0.01, n)
+    noise -= J @ np.linalg.lstsq(J, noise, rcond=None)[0]  # stationary in every column
+
+    def named(pull):
+        r = noise - pull * J[:, 1]  # the loss falls as attenuation[0] grows when pull > 0
+        return _inward(J, r, nat, NAMES, np.ones(1), float(np.std(r)))
+
+    assert named(1.0) == ["light0.attenuation[0]"]
+    assert named(-1.0) == []  # a genuine bound: the loss rises inside
+    assert named(1e-4) == []  # within the noise
+    inside = nat.copy()
+    inside[1] = 0.3
+    r = noise - J[:, 1]
+    assert _inward(J, r, inside, NAMES, np.ones(1), float(np.std(r))) == []  # not at 0
+
+
+def test_oblique_wall_attenuation_leaves_its_false_bound(tmp_path):
+    """Issue 11's photo at 48^2 (numpy D3D9 at the pixel centres, no noise), fitted per pixel
+    from the rough guess: the attenuation (0.3, 0.4, 0.5) within 1%, not a corner."""
+    path = os.path.join(tmp_path, "scene.toml")
+    with open(path, "w") as f:
+        f.write(scene_text(48, 12, GUESSES["rough"]))
+    scene = dl.load_scene(path)
+    target = exact_image(scene.camera, 1).astype(np.float32)
+    res = dl.fit(target, scene, dl.FitOptions(shading="pixel"))
+    assert res.status is dl.FitStatus.CONVERGED, res.message
+    np.testing.assert_allclose(res.light_dicts()[0]["attenuation"], TRUTH["attenuation"],
+                               rtol=0.01)
+    assert "solved again from inside" in res.message
+    assert res.identifiability.inward == ()
