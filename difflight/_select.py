@@ -58,6 +58,20 @@ def model_error_floor(result: FitResult, model_error: float = MODEL_ERROR) -> fl
     return total / count if count else 0.0
 
 
+def pixel_rss(result: FitResult) -> tuple[float, int]:
+    """``(RSS, n)`` of ``fit - target`` over the fitted pixels' channels of every target:
+    what the model-error floor bounds. The solve's own ``result.rss`` also holds the
+    censored stage's likelihood terms for channels at the black level (8-bit and JPEG
+    photos), which are no squared error: scored with them, one-spot fits of JPEG photos of
+    one light sat above the floor and gained a dim second spot (E1)."""
+    rss, n = 0.0, 0
+    for img, t in zip(result.images, result.targets):
+        d = (np.asarray(img, np.float64) - np.asarray(t.image, np.float64))[t.mask]
+        rss += float(np.sum(d * d))
+        n += int(d.size)
+    return (rss if math.isfinite(rss) else math.inf), n
+
+
 def floored_bic(rss: float, n: int, k: int, floor: float = 0.0) -> float:
     """``n ln(max(RSS / n, floor)) + k ln(n)``; ``floor = 0`` is plain BIC."""
     return n * math.log(max(rss / n, floor, 1e-300)) + k * math.log(n)
@@ -141,17 +155,20 @@ class Candidate:
     def of(cls, model: str, lights: int, result: FitResult, floor: float = 0.0) -> Candidate:
         """A fit scored as :func:`select_model` scores its candidates (also for fits it
         does not make itself): BIC with the identifiable parameters and the model-error
-        ``floor`` of ``RSS / n`` (0: plain BIC), inf where the fit ended non-finite."""
+        ``floor`` of ``RSS / n`` (0: plain BIC) over the fitted pixels (:func:`pixel_rss`),
+        inf where the fit ended non-finite."""
         k = int(result.identifiability.rank)
-        score = (floored_bic(result.rss, result.n_residuals, k, floor)
-                 if math.isfinite(result.rss) else math.inf)
+        rss, n = pixel_rss(result)
+        score = (floored_bic(rss, n, k, floor) if math.isfinite(result.rss)
+                 and math.isfinite(rss) and n else math.inf)
         return cls(model, lights, result, k, score)
 
     def row(self) -> dict:
         r = self.result
+        rss, n = pixel_rss(r)
         return {"model": self.model, "lights": self.lights, "status": r.status.value,
-                "rmse": None if r.metrics is None else r.metrics.rmse, "rss": r.rss,
-                "n": r.n_residuals, "n_params": self.n_params, "bic": self.bic}
+                "rmse": None if r.metrics is None else r.metrics.rmse, "rss": rss,
+                "n": n, "n_params": self.n_params, "bic": self.bic}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -257,12 +274,13 @@ def select_model(targets, scene, options: FitOptions = FitOptions(), *, models=M
     notes = []
     interrupted = any(r.status.value == "interrupted" for r in singles.values())
     finite = [c for c in candidates if math.isfinite(c.bic)]
-    best_ratio = (min(c.result.rss / c.result.n_residuals for c in finite) / floor
-                  if finite and floor > 0 else math.inf)
+    per_pixel = {id(c): pixel_rss(c.result) for c in finite}
+    mse = {k: rss / max(n, 1) for k, (rss, n) in per_pixel.items()}
+    best_ratio = (min(mse.values()) / floor if finite and floor > 0 else math.inf)
     if max_lights >= 2 and not interrupted and best_ratio <= 1.0:
-        best = min(finite, key=lambda c: c.result.rss)
+        best = min(finite, key=lambda c: mse[id(c)])
         notes.append(f"two-spot candidates not fitted: the best one-spot fit ({best.model}, "
-                     f"RMSE {math.sqrt(best.result.rss / best.result.n_residuals):.4g}) is "
+                     f"RMSE {math.sqrt(mse[id(best)]):.4g}) is "
                      f"within the model-error floor (RMSE {math.sqrt(floor):.4g}, "
                      f"{100 * model_error:g}% of the peak), so no two-spot model can score "
                      "better")
