@@ -27,7 +27,7 @@ d, n = sys.argv[1], int(sys.argv[2])
 for i in range(n):
     assert main(["render", f"{d}/true{i}.toml", "--out", f"{d}/t{i}.png", "--quiet"]) == 0
 code = fit_light_params(["--batch", f"{d}/list.txt", "--out-dir", f"{d}/out4", "--free",
-                         "theta,phi", "--quiet", "--no-timings", "--no-recheck",
+                         "theta,phi", "--no-timings", "--no-recheck",
                          "--batch-size", "4"])
 scene, options = dl.load_scene(f"{d}/guess.toml"), dl.FitOptions(recheck=False)
 targets = [f"{d}/t{i}.png" for i in range(n)]
@@ -60,6 +60,9 @@ def test_four_devices_give_the_one_device_answers(tmp_path):
     assert child.returncode == 0, child.stderr[-3000:]
     out = json.loads(child.stdout.strip().splitlines()[-1])
     assert out["devices"] == 4 and out["code"] == 1  # 1: the missing target
+    progress = [x for x in child.stderr.splitlines() if "fits/s" in x]
+    assert len(progress) == 2 and progress[0].startswith("[4/6] 4 fitted in ")
+    assert ", ETA " in progress[0] and progress[1].startswith("[6/6] 1 fitted in ")
 
     for (status, theta, phi), (s1, theta1, phi1) in zip(out["batch"], out["alone"]):
         assert status == s1 == "converged"
