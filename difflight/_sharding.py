@@ -4,6 +4,8 @@ problem split over the devices on its leading (batch) axis (``NamedSharding`` on
 XLA partitions it over the devices (GSPMD). The scene and its fragments are replicated on
 every device. Members are independent, so each gets the result the one-device vmapped solve
 gives it, to float tolerance; as there, the batch iterates until its slowest member stops.
+On 4 forced CPU devices the compiled steps hold two all-reduces (the batch's stop test) and
+no other collective: each device iterates on its own members.
 
 (``jax.shard_map`` around the loop was tried first: the solver state's operator structures
 then carry the shard_map's manual mesh, and lineax refuses to compose those of two traces.)
