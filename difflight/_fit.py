@@ -283,8 +283,11 @@ def fit_batch(targets: Sequence, scene: Scene, options: FitOptions = FitOptions(
                       "solve": solution.solve_s, "diagnostics": time.perf_counter() - t0}
         results[i] = res
     total = time.perf_counter() - t_start
-    for i in good:
+    for k, i in enumerate(good):
         results[i].time_s["total"] = total
+        if results[i].identifiability.inward and solution.status[k].value != "interrupted":
+            results[i] = _leave_bounds(results[i], problems[k].refs, [targets[i]], scene,
+                                       options, free, monitor)
     if options.recheck:
         results = [recheck(r, [t], scene, options, free=free, lights=lights, monitor=monitor)
                    if isinstance(r, FitResult) and _inconsistent(r) else r
