@@ -274,7 +274,6 @@ def _loose(lights, free_per, names: list[str], std, undetermined: set[int]) -> l
 
 
 _INWARD_CHI2 = 25.0  # a bound the loss leaves: moving inside lowers chi-square by more
-_INWARD_LOSS = 0.01  # ... and the loss by more than this fraction of itself
 
 
 def _inward(J: np.ndarray, r: np.ndarray, nat: np.ndarray, names: list[str], refs,
@@ -283,16 +282,14 @@ def _inward(J: np.ndarray, r: np.ndarray, nat: np.ndarray, names: list[str], ref
     its reference distance) that the loss would leave: the Gauss-Newton step along that
     coefficient, with every parameter off a bound re-fitted with it (the Schur complement),
     moves it inside and lowers chi-square (``sigma`` the residuals' sd) by more than
-    :data:`_INWARD_CHI2` and the loss by more than :data:`_INWARD_LOSS` of itself. Not a
-    stationary point of the constrained problem: the shape's sigmoid saturated there and
-    its gradient vanished. Measured: a trap on issue 11's oblique wall predicted 2.6-9%
-    (the truth was 10^3-10^8 times lower), the Mitsuba and Cycles oblique renders'
-    inverse-square bound 0.1-0.2% (a solve from inside lowered it by 0.2-0.6%).
-    :func:`difflight._fit.fit` solves again from inside."""
+    :data:`_INWARD_CHI2`. Not a stationary point of the constrained problem: the shape's
+    sigmoid saturated there and its gradient vanished. Measured: traps on issue 11's
+    oblique wall predicted 723-1128 (the truth's loss was 10^3-10^8 times lower); the
+    Mitsuba and Cycles oblique renders' inverse-square bound 79-146 (a solve from inside
+    lowered the loss by 0.2-0.6%). :func:`difflight._fit.fit` solves again from inside."""
     J = np.asarray(J, np.float64)
     r = np.asarray(r, np.float64)
-    rss = float(r @ r)
-    if not (sigma > 0 and rss > 0):
+    if not sigma > 0:
         return []
     at_bound = []
     for i in {int(n[5:].split(".")[0]) for n in names if ".attenuation[" in n}:
@@ -311,8 +308,7 @@ def _inward(J: np.ndarray, r: np.ndarray, nat: np.ndarray, names: list[str], ref
     for j in at_bound:
         col = J[:, j] - Ji @ (proj @ J[:, j])  # the coefficient's column, inner ones refitted
         g, h = float(col @ (r - Ji @ (proj @ r))), float(col @ col)
-        if g < 0 and h > 0 and g * g / h / sigma**2 > _INWARD_CHI2 \
-                and g * g / h > _INWARD_LOSS * rss:
+        if g < 0 and h > 0 and g * g / h / sigma**2 > _INWARD_CHI2:
             out.append(names[j])
     return sorted(out)
 
