@@ -9,10 +9,13 @@ is asked to explain: another renderer's spot (Blender's smoothstep blend, Mitsub
 ramp) differs from every D3D9 spot by a few thousandths of the peak, and two stacked D3D9
 spots shaped to that difference lowered the RSS tenfold on a single Cycles spot, which plain
 BIC with ~10^5 pixels then chose. Below the floor candidates tie on fit and the one with
-fewer parameters wins. So where the best one-spot fit already reaches the floor no two-spot
-candidate can win, and none is fitted (the selection's ``notes`` say so): the usual case,
-one light, costs one fit per model. Above it, the second spot is a light of its own where the
-one-spot fit leaves a region of light off its axis (:func:`separate_spot`), else a spill.
+fewer parameters wins: that decides the number of spots. So where the best one-spot fit
+already reaches the floor no two-spot candidate can win, and none is fitted (the selection's
+``notes`` say so): the usual case, one light, costs one fit per model. Above it, the second
+spot is a light of its own where the one-spot fit leaves a region of light off its axis
+(:func:`separate_spot`), else a spill. Among the candidates with the chosen number of spots
+the models are ranked by plain BIC (:func:`_rank`). RSS and n are over the fitted pixels
+(:func:`pixel_rss`).
 """
 
 from __future__ import annotations
@@ -149,7 +152,8 @@ class Candidate:
     lights: int
     result: FitResult
     n_params: int  # identifiable parameters (the Jacobian's rank)
-    bic: float
+    bic: float  # with the model-error floor: decides the number of spots
+    plain_bic: float = math.inf  # without it: ranks the models of that number
 
     @classmethod
     def of(cls, model: str, lights: int, result: FitResult, floor: float = 0.0) -> Candidate:
@@ -159,23 +163,25 @@ class Candidate:
         inf where the fit ended non-finite."""
         k = int(result.identifiability.rank)
         rss, n = pixel_rss(result)
-        score = (floored_bic(rss, n, k, floor) if math.isfinite(result.rss)
-                 and math.isfinite(rss) and n else math.inf)
-        return cls(model, lights, result, k, score)
+        ok = math.isfinite(result.rss) and math.isfinite(rss) and n
+        return cls(model, lights, result, k, floored_bic(rss, n, k, floor) if ok else math.inf,
+                   floored_bic(rss, n, k) if ok else math.inf)
 
     def row(self) -> dict:
         r = self.result
         rss, n = pixel_rss(r)
         return {"model": self.model, "lights": self.lights, "status": r.status.value,
                 "rmse": None if r.metrics is None else r.metrics.rmse, "rss": rss,
-                "n": n, "n_params": self.n_params, "bic": self.bic}
+                "n": n, "n_params": self.n_params, "bic": self.bic,
+                "bic_plain": self.plain_bic}
 
 
 @dataclasses.dataclass(frozen=True)
 class Selection:
-    """Every candidate of a model selection, best (lowest BIC, then fewest parameters)
-    first. ``best`` is the winner's :class:`~difflight.FitResult`; ``floor_rmse`` the
-    model-error floor as an RMSE; ``notes`` what was not fitted and why."""
+    """Every candidate of a model selection, best first (:func:`_rank`: the number of spots
+    by the floored BIC, the models of that number by plain BIC). ``best`` is the winner's
+    :class:`~difflight.FitResult`; ``floor_rmse`` the model-error floor as an RMSE;
+    ``notes`` what was not fitted and why."""
 
     candidates: tuple[Candidate, ...]
     floor_rmse: float = 0.0
@@ -302,15 +308,28 @@ def select_model(targets, scene, options: FitOptions = FitOptions(), *, models=M
             candidates.append(scored(model, 2, res))
             if res.status.value == "interrupted":
                 break
-    candidates.sort(key=lambda c: (c.bic, c.n_params))
+    _rank(candidates)
     top = candidates[0]
     if check and _inconsistent(top.result):
         lights, free_top = starts[top.model, top.lights]
         again = recheck(top.result, targets, scene, options.replace(model=top.model),
                         free=free_top, lights=lights, monitor=_Labelled(monitor, "the choice"))
         candidates[0] = scored(top.model, top.lights, again)
-        candidates.sort(key=lambda c: (c.bic, c.n_params))
+        _rank(candidates)
     return Selection(tuple(candidates), floor_rmse=math.sqrt(floor), notes=tuple(notes))
+
+
+def _rank(candidates: list[Candidate]) -> None:
+    """Best first, in place: the number of spots by the floored BIC (then fewer
+    parameters); among the candidates with that number, the models by plain BIC. Under the
+    floor all fits tie, which is right for adding a light for a tiny gain but would hide a
+    clearly better model of the same size (E4: gltf's flat top, chi2 0.97 and structured,
+    beat the d3d9 truth's 0.53 by one parameter fewer)."""
+    if not candidates:
+        return
+    count = min(candidates, key=lambda c: (c.bic, c.n_params, c.lights)).lights
+    candidates.sort(key=lambda c: (c.lights != count,
+                                   c.plain_bic if c.lights == count else c.bic, c.n_params))
 
 
 def _candidate_fit(targets, scene, options, model, lights, free, monitor) -> FitResult:
