@@ -19,6 +19,11 @@ Several processes may share one output folder (on one machine): each entry is fi
 a lock file ``OUT_DIR/NAME.lock`` holding the process id, so no entry is fitted twice; an
 entry locked by a live process is recorded as ``elsewhere``, a lock left by a dead process is
 taken over. The output folder is made when it does not exist and its parent does.
+
+Under ``--distributed`` (several processes, maybe on several hosts, through
+``jax.distributed``) each process takes a share of the list (``share=(i, n)``: the entries
+``k % n == i``), writes ``batch.<i>-of-<n>.json`` and merges the shares present into
+``batch.json`` (:mod:`difflight._distributed`).
 """
 
 from __future__ import annotations
@@ -118,12 +123,17 @@ FitGroup = Callable[[str, list[str]], list]
 
 
 def run_batch(list_path: str, out_dir: str, fit_group: FitGroup, *, chunk: int = 8,
-              redo: bool = False, say: Callable[[str], None] = lambda m: None) -> dict:
+              redo: bool = False, say: Callable[[str], None] = lambda m: None,
+              share: tuple[int, int] | None = None) -> dict:
     """Fit every entry of ``list_path``. Entries that share a scene file (the same resolved
     path) are fitted together, ``chunk`` at a time, in the order of the list:
     ``fit_group(scene, targets)`` returns per target its JSON result, the exception that
     made it bad input, or ``None`` when it was not started (a stop request). Only one
-    chunk's targets are read at a time. Returns the summary (also written)."""
+    chunk's targets are read at a time. Returns the summary (also written).
+
+    ``share=(i, n)`` (``--distributed``): only the entries whose index ``k`` in the list has
+    ``k % n == i``; the summary goes to ``batch.<i>-of-<n>.json`` and is then merged with
+    the other shares present into ``batch.json`` (:mod:`difflight._distributed`)."""
     t_run = time.perf_counter()  # the summary's wall_s starts here
     if not os.path.isdir(out_dir):
         parent = os.path.dirname(os.path.abspath(out_dir))
@@ -131,10 +141,21 @@ def run_batch(list_path: str, out_dir: str, fit_group: FitGroup, *, chunk: int =
             why = "not a folder" if os.path.exists(out_dir) else f"no parent folder {parent}"
             raise ValueError(f"{out_dir}: output folder does not exist and cannot be made "
                              f"({why})")
-        os.mkdir(out_dir)
+        with contextlib.suppress(FileExistsError):  # another process made it just now
+            os.mkdir(out_dir)
     check_output_path(os.path.join(out_dir, "batch.json"), overwrite=True)
     entries = read_batch_list(list_path)
-    run = _Run(entries, out_dir, chunk, redo, say, list_path, t_run)
+    summary_path = os.path.join(out_dir, "batch.json")
+    if share is not None:
+        from ._distributed import share_path
+
+        i, n = share
+        entries = [e for k, e in enumerate(entries) if k % n == i]
+        summary_path = share_path(out_dir, i, n)
+        say(f"process {i} of {n}: {len(entries)} entries of the list")
+    run = _Run(entries, out_dir, chunk, redo, say, list_path, t_run, summary_path)
+    if share is not None:
+        run.summary = {"process": i, "processes": n, "host": _host()} | run.summary
     groups: dict[str, list[int]] = {}
     names, again = set(), []
     for k, e in enumerate(entries):
@@ -155,7 +176,21 @@ def run_batch(list_path: str, out_dir: str, fit_group: FitGroup, *, chunk: int =
         say(f"batch interrupted after {len(run.rows)} of {len(entries)} entries; run again "
             "to resume")
         run.summary["interrupted"] = True
-    return run.write(final=True)
+    summary = run.write(final=True)
+    if share is not None:
+        from ._distributed import merge_shares
+
+        merged = merge_shares(out_dir, share[1], say)
+        if merged["shares_missing"]:
+            say(f"batch.json: shares {merged['shares_present']} of {share[1]} merged; the "
+                "last process to finish merges them all")
+    return summary
+
+
+def _host() -> str:
+    import socket
+
+    return socket.gethostname()
 
 
 class _Stopped(Exception):
@@ -166,13 +201,13 @@ class _Run:
     """The state of one ``run_batch``: a row per entry done, the throughput so far, and the
     summary (rewritten after a chunk, at most every few seconds, and at the end)."""
 
-    def __init__(self, entries, out_dir, chunk, redo, say, list_path, t0):
+    def __init__(self, entries, out_dir, chunk, redo, say, list_path, t0, summary_path):
         import jax
 
         self.entries, self.out_dir, self.redo, self.say = entries, out_dir, redo, say
         self.rows: dict[int, dict] = {}
         self.fitted, self.fit_s, self.t0 = 0, 0.0, t0
-        self.last_write, self.write_s = 0.0, 0.0
+        self.last_write, self.write_s, self.summary_path = 0.0, 0.0, summary_path
         self.summary = {"list": os.path.abspath(list_path),
                         "devices": [str(d) for d in jax.local_devices()],
                         "batch_size": chunk, "entries": []}
@@ -292,7 +327,7 @@ class _Run:
         s["fit_s"] = self.fit_s
         s["fits_per_s"] = self.fitted / self.fit_s if self.fit_s > 0 else None
         s["wall_s"] = now - self.t0
-        _write_json(os.path.join(self.out_dir, "batch.json"), s)
+        _write_json(self.summary_path, s)
         self.last_write = time.perf_counter()
         self.write_s = self.last_write - now
         return s

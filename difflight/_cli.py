@@ -166,6 +166,8 @@ def _fit(args) -> int:
     from ._params import parse_free
 
     free = parse_free(args.free)
+    if args.distributed and not args.batch:
+        raise ValueError("--distributed needs --batch LIST --out-dir DIR")
     if args.batch:
         with SignalMonitor(quiet=args.quiet) as monitor:
             return _fit_batch(args, free, monitor)
@@ -212,6 +214,13 @@ def _fit_batch(args, free, monitor) -> int:
                          "--out-dir (no TARGET, --scene, --out or --report)")
     if not args.out_dir:
         raise ValueError("--batch needs --out-dir DIR")
+    share = None
+    if args.distributed:  # before anything touches a device
+        from ._distributed import initialize
+
+        share = initialize(args.coordinator, args.num_processes, args.process_id)
+    elif (args.coordinator, args.num_processes, args.process_id) != (None, None, None):
+        raise ValueError("--coordinator, --num-processes and --process-id need --distributed")
     enable_persistent_cache()
     size = args.batch_size or 8 * jax.local_device_count()
 
@@ -230,7 +239,7 @@ def _fit_batch(args, free, monitor) -> int:
                 for r in results]
 
     summary = run_batch(args.batch, args.out_dir, fit_group, chunk=size, redo=args.force,
-                        say=monitor.note)
+                        say=monitor.note, share=share)
     counts = summary["counts"]
     print("batch: " + ", ".join(f"{v} {k}" for k, v in sorted(counts.items())),
           file=sys.stderr if args.quiet else sys.stdout)
@@ -317,6 +326,17 @@ def _add_fit_arguments(f: argparse.ArgumentParser) -> None:
     f.add_argument("--batch-size", type=_int_in(1, 100_000), default=None, metavar="N",
                    help="--batch: entries of one scene file fitted together, sharded over "
                    "the local devices (default: 8 per device)")
+    f.add_argument("--distributed", action="store_true",
+                   help="--batch over several processes/hosts through jax.distributed: each "
+                   "takes its share of LIST (cluster auto-detection: SLURM, Open MPI; or "
+                   "the three flags below)")
+    f.add_argument("--coordinator", metavar="HOST:PORT", default=None,
+                   help="--distributed: process 0's address and a free port (default: "
+                   "auto-detected, or $JAX_COORDINATOR_ADDRESS)")
+    f.add_argument("--num-processes", type=_int_in(1, 100_000), default=None, metavar="N",
+                   help="--distributed: how many processes (default: auto-detected)")
+    f.add_argument("--process-id", type=_int_in(0, 99_999), default=None, metavar="I",
+                   help="--distributed: this process's id, 0 to N-1 (default: auto-detected)")
     f.add_argument("--quiet", action="store_true", help="no progress on stderr")
     f.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     f.set_defaults(run=_fit)
