@@ -236,8 +236,9 @@ _CHECK_PIXELS = 2048 * 2048
 
 
 def _available_bytes() -> tuple[int | None, str]:
-    """Free memory of the default device: the accelerator's own, or the machine's."""
-    device = jax.devices()[0]
+    """Free memory of this process's first device: the accelerator's own, or the machine's
+    (``local_devices``: under ``jax.distributed``, ``devices()[0]`` is process 0's)."""
+    device = jax.local_devices()[0]
     stats = device.memory_stats() if device.platform != "cpu" else None
     if stats and "bytes_limit" in stats:
         return stats["bytes_limit"] - stats.get("bytes_in_use", 0), str(device.device_kind)
