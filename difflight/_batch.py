@@ -137,12 +137,13 @@ def run_batch(list_path: str, out_dir: str, fit_group: FitGroup, *, chunk: int =
     t_run = time.perf_counter()  # the summary's wall_s starts here
     if not os.path.isdir(out_dir):
         parent = os.path.dirname(os.path.abspath(out_dir))
-        if os.path.exists(out_dir) or not os.path.isdir(parent):
+        if os.path.isdir(parent):
+            with contextlib.suppress(FileExistsError):  # another process made it just now
+                os.mkdir(out_dir)
+        if not os.path.isdir(out_dir):  # checked after the attempt: no race with the other
             why = "not a folder" if os.path.exists(out_dir) else f"no parent folder {parent}"
             raise ValueError(f"{out_dir}: output folder does not exist and cannot be made "
                              f"({why})")
-        with contextlib.suppress(FileExistsError):  # another process made it just now
-            os.mkdir(out_dir)
     check_output_path(os.path.join(out_dir, "batch.json"), overwrite=True)
     entries = read_batch_list(list_path)
     summary_path = os.path.join(out_dir, "batch.json")
