@@ -47,16 +47,19 @@ def tile_ids(shapes, tile: int, blocks: int) -> np.ndarray:
     """The tile of every residual row before masking: ``blocks`` copies (plain rows, then
     censored rows, as :meth:`difflight._problem._Problem.residuals` orders them) of each
     target's (H, W, 3) rows in order; tiles are numbered apart across targets."""
-    out, offset = [], 0
-    per_target = []
+    per_target, offset = [], 0
     for h, w in shapes:
         ty, tx = -(-h // tile), -(-w // tile)
         ids = ((np.arange(h)[:, None] // tile) * tx + np.arange(w)[None, :] // tile)
         per_target.append(np.repeat(ids.reshape(-1), 3) + offset)
         offset += ty * tx
-    for _ in range(blocks):
-        out.extend(per_target)
-    return np.concatenate(out)
+    return np.concatenate(per_target * blocks)
+
+
+def _occupied(tiles: np.ndarray) -> tuple[np.ndarray, int]:
+    """Each row's tile renumbered over the tiles that hold rows, and their number."""
+    _, index = np.unique(tiles, return_inverse=True)
+    return index, (int(index.max()) + 1 if index.size else 0)
 
 
 def sandwich(J: np.ndarray, residual: np.ndarray, tiles: np.ndarray,
@@ -64,8 +67,10 @@ def sandwich(J: np.ndarray, residual: np.ndarray, tiles: np.ndarray,
     """The tile sandwich ``T / (T - k) P (sum_t g_t g_t^T) P`` with ``P = pinv`` (q, q), the
     bread ``(J^T J)^+``, in the coordinates of ``J`` (n, q); ``tiles`` (n,) each row's tile.
     Returns the covariance and the number of tiles ``T`` that hold rows."""
-    _, index = np.unique(tiles, return_inverse=True)
-    count = int(index.max()) + 1 if index.size else 0
+    return _sandwich(J, residual, *_occupied(tiles), pinv, rank)
+
+
+def _sandwich(J, residual, index: np.ndarray, count: int, pinv: np.ndarray, rank: int):
     rJ = np.asarray(J, np.float64) * np.asarray(residual, np.float64)[:, None]
     scores = np.stack([np.bincount(index, weights=rJ[:, j], minlength=count)
                        for j in range(rJ.shape[1])], axis=1) if rJ.shape[1] else \
@@ -118,10 +123,9 @@ def estimate(J: np.ndarray, residual: np.ndarray, bread: np.ndarray, cov_gn: np.
         return cov_gn, {"method": GAUSS_NEWTON}
     count = 0
     for side, tiles in candidates:
-        _, index = np.unique(tiles, return_inverse=True)
-        count = int(index.max()) + 1 if index.size else 0
+        index, count = _occupied(tiles)
         if enough_tiles(count, rank):
-            cov_s, count = sandwich(J, residual, tiles, bread, rank)
+            cov_s, count = _sandwich(J, residual, index, count, bread, rank)
             return combine(cov_gn, cov_s), {"method": "tile sandwich", "tile_px": side,
                                              "tiles": count}
     return cov_gn, {"method": GAUSS_NEWTON,

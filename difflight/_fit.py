@@ -20,6 +20,7 @@ import time
 from collections.abc import Sequence
 
 import jax
+import numpy as np
 
 from ._cache import release_if_crowded
 from ._diagnostics import diagnose
@@ -163,8 +164,6 @@ _BOUND_ROUNDS = 3  # solves from inside at most (each from the best point so far
 def _inside(result: FitResult, refs) -> list:
     """``result``'s lights with each ``Identifiability.inward`` term given :data:`_INSIDE` of
     the attenuation at the reference distance (the value there kept)."""
-    import numpy as np
-
     lights = list(result.lights)
     for name in result.identifiability.inward:
         i, k = int(name[5:].split(".")[0]), int(name.split("[")[1][0])
@@ -173,7 +172,7 @@ def _inside(result: FitResult, refs) -> list:
         terms = np.maximum(np.asarray(lt.attenuation, np.float64), 0.0) * powers
         terms = (1 - _INSIDE) * terms + _INSIDE * terms.sum() * (np.arange(3) == k)
         lights[i] = dataclasses.replace(lt, attenuation=jax.numpy.asarray(
-            terms / powers, jax.numpy.asarray(lt.attenuation).dtype))
+            terms / powers, np.asarray(lt.attenuation).dtype))
     return lights
 
 
