@@ -102,7 +102,7 @@ def main(argv=None) -> int:
     ap.add_argument("--out-dir", default=RESULTS)
     args = ap.parse_args(argv)
     res, subdiv = (48, 16) if args.quick else (256, 64)
-    trials = 2 if args.quick else args.trials
+    trials = 1 if args.quick else args.trials
     rng = np.random.default_rng(0)
     report: dict = {"machine": f"{machine()}, float32", "resolution": res,
                     "subdivisions": subdiv}

@@ -48,7 +48,7 @@ def scene(res: int, cells: int, shading: str = "vertex") -> dl.Scene:
 
 def run_point(cfg: dict) -> dict:
     """Fit one configuration (in this process)."""
-    truth = np.asarray(dl.render(scene(cfg["res"], 128, "pixel")))
+    truth = np.asarray(dl.render(scene(cfg["res"], cfg.get("truth_cells", 128), "pixel")))
     s = scene(cfg["res"], cfg["cells"], cfg["shading"])
     guess = spot(18, 58, falloff=1.0, attenuation=(0.5, 0.1, 0.5), position=POSITION)
     times = []
@@ -65,11 +65,10 @@ def run_point(cfg: dict) -> dict:
             "dtype": str(r.lights[0].theta.dtype)}
 
 
-def noise_floor(res: int) -> float:
-    """Cone-angle std the baseline fit reports on an 8-bit + 1% photo of the truth."""
-    cfg = {"res": res, "cells": 64, "shading": "vertex", "solver": "lm", "repeats": 1}
-    run_point(cfg)  # warms the compile cache
-    truth = np.asarray(dl.render(scene(res, 128), shading="pixel"))
+def noise_floor(res: int, truth_cells: int) -> float:
+    """Cone-angle std the baseline fit reports on an 8-bit + 1% photo of the truth (a std,
+    not a time: no compile warm-up needed)."""
+    truth = np.asarray(dl.render(scene(res, truth_cells), shading="pixel"))
     r = dl.fit(photo(truth, np.random.default_rng(0)), scene(res, 64),
                dl.FitOptions(levels=EIGHT_BIT, max_steps=400), free=FREE)
     return max(r.std[0]["theta_deg"] or 0.0, r.std[0]["phi_deg"] or 0.0)
@@ -77,7 +76,8 @@ def noise_floor(res: int) -> float:
 
 def configs(quick: bool) -> list[dict]:
     base = {"res": 48 if quick else 256, "cells": 16 if quick else 64, "shading": "vertex",
-            "solver": "lm", "repeats": 1 if quick else 2}
+            "solver": "lm", "repeats": 1 if quick else 2,
+            "truth_cells": 32 if quick else 128}  # the target's own (finer) tessellation
     if quick:
         return [base, {**base, "cells": 8}]
     out = [base]
@@ -116,7 +116,7 @@ def main(argv=None) -> int:
     p = json.loads(next(line for line in out.splitlines() if line.startswith("POINT "))[6:])
     points.append(p)
     print(label(p), f"{p['time_s']:.3f}s", flush=True)
-    floor_deg = noise_floor(cfg["res"])
+    floor_deg = noise_floor(cfg["res"], cfg["truth_cells"])
     floor_img = 0.01
     # Pareto front: no other point is at least as fast and at least as accurate (both errors).
     def dominated(a):
