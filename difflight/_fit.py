@@ -138,13 +138,15 @@ def recheck(first: FitResult, targets, scene, options: FitOptions, *, free: Free
 def _fit_once(targets, scene, options: FitOptions, free, lights, monitor,
               leave_bounds: bool = True) -> FitResult:
     """One fit: build the problem, solve, diagnose (no recheck); then again from inside the
-    attenuation's bounds that the loss would leave (:func:`_leave_bounds`)."""
+    attenuation's bounds that the loss would leave (:func:`_leave_bounds`; ``leave_bounds``
+    False: such a solve from inside itself, every coordinate free from the start)."""
     t_start = time.perf_counter()
     release_if_crowded()  # a long run over many problem structures: free old programs
     setup = build_problem(targets, scene, options, free=free, lights=lights)
     problem = setup.problem(setup.targets)
     t_setup = time.perf_counter() - t_start
-    solution = solve(problem, options, monitor, censored=setup.censored)
+    solution = solve(problem, options, monitor, censored=setup.censored,
+                     hold_shape=leave_bounds)
     t0 = time.perf_counter()
     result = diagnose(setup, solution, 0, setup.targets, solver=options.solver,
                       settings=setup.settings(options))
@@ -157,7 +159,10 @@ def _fit_once(targets, scene, options: FitOptions, free, lights, monitor,
     return result
 
 
-_INSIDE = 0.2  # share of the attenuation at its reference distance given to a left bound
+# Share of the attenuation at its reference distance given to a left bound. Measured on the
+# Mitsuba and Cycles oblique renders (the answer 0.3-0.5% inside): from 20% inside the second
+# solve took 17-20 iterations (its start's loss 27 times the first solve's), from 1% 4-5.
+_INSIDE = 0.01
 _BOUND_ROUNDS = 3  # solves from inside at most (each from the best point so far)
 
 
@@ -182,7 +187,9 @@ def _leave_bounds(first: FitResult, refs, targets, scene, options: FitOptions, f
     moving inside (``Identifiability.inward``: the shape's sigmoid saturated on the way and
     its gradient vanished). Solved again from its lights moved inside (:func:`_inside`),
     up to :data:`_BOUND_ROUNDS` times while the loss falls and some bound is still left;
-    the lowest is kept, and its message says so."""
+    the lowest is kept, and its message says so. These solves free every coordinate from
+    their start (no stage with the shape held: the other parameters are at their optimum
+    already; holding it cost 3-4 more iterations on those renders)."""
     best, iterations, time_s, left = first, first.iterations, dict(first.time_s), []
     for _ in range(_BOUND_ROUNDS):
         if not best.identifiability.inward:

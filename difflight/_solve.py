@@ -140,7 +140,7 @@ def _restart_all(problem: _Problem, z, batched: bool) -> _Problem:
 
 
 def solve(problem: _Problem, options: FitOptions, monitor: Monitor, *, censored: bool,
-          batched: bool = False, shards=None) -> Solution:
+          batched: bool = False, shards=None, hold_shape: bool = True) -> Solution:
     """Solve ``problem`` (a stacked batch when ``batched``) in up to three stages:
 
     1. with the attenuation's shape held (only its level, the brightness, moves with the
@@ -154,6 +154,11 @@ def solve(problem: _Problem, options: FitOptions, monitor: Monitor, *, censored:
        noise level from stage 2 and those channels as censored observations (without them,
        noise clipped at 0 biases the cone edges outward).
 
+    Stage 1 is a warm start: it ends once the Gauss-Newton step left would lower the loss
+    by under 1% (``StopRule.warm_rtol``; converging it to the noise, as the last stage does,
+    spent 3-5 more iterations of under 0.3% each on the Cycles renders). ``hold_shape``
+    False skips it (a solve from a point already near the answer).
+
     The loss histories are joined; a stage that starts at its optimum ends after one
     evaluation (:class:`~difflight._solve_loop.StopRule`). ``shards`` (a batch only, a
     :class:`~difflight._sharding.Shards`) puts each stage's stacked problem on its devices
@@ -161,7 +166,7 @@ def solve(problem: _Problem, options: FitOptions, monitor: Monitor, *, censored:
     if batched and options.multistart > 1:
         raise ValueError("multistart is not available in a vectorized batch; use "
                          "FitOptions(vectorize=False)")
-    held = problem.layout.shape_coordinates()
+    held = problem.layout.shape_coordinates() if hold_shape else []
     cfg = config(problem.u0, options)
     place = shards.put if shards else (lambda p: p)
     compile_ = shards.compile if shards else (lambda p, z, c: compile_solve(p, z, c, batched))

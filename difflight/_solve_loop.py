@@ -72,6 +72,8 @@ class StopRule(eqx.Module):
       evaluates there), so a stage that starts at its optimum ends after one evaluation. A
       bounded coordinate run out to its bound that the step would push further is left
       out of the test (an optimum on a bound, such as inverse-square attenuation);
+    * warm (a stage that holds coordinates, the solve's first): the step left would lower
+      the loss by under ``warm_rtol`` (relative);
     * Adam: the loss changed by less than ``rtol`` (relative) plus ``atol`` over 10 steps;
     * a non-finite loss.
     """
@@ -84,6 +86,7 @@ class StopRule(eqx.Module):
     reject_window: int = eqx.field(static=True, default=10)
     chi2_tol: float = eqx.field(static=True, default=0.1)
     stationary_ulps: float = eqx.field(static=True, default=16.0)
+    warm_rtol: float = eqx.field(static=True, default=0.01)
 
     def start(self, loss0):
         """The tests' own state: (last accepted losses, accepted count, rejections in a
@@ -227,7 +230,10 @@ def _loop(problem: _Problem, z_like, cfg: _Config):
         # direction offsets), so a step below eps max(|u|, 1) moves the image by rounding.
         ulp = eps * (jnp.abs(z) + problem.scale * (jnp.abs(problem.u0)
                                                    + jnp.maximum(jnp.abs(u), 1.0)))
-        return cfg.stop.is_stationary(pred, x, loss, f_info.residual.size, ulp)
+        # A stage holding coordinates (the attenuation shape, stage 1) is a warm start for
+        # the next: it ends once the step left would lower the loss by under warm_rtol.
+        warm = jnp.any(problem.keep == 0) & (pred <= cfg.stop.warm_rtol * loss)
+        return cfg.stop.is_stationary(pred, x, loss, f_info.residual.size, ulp) | warm
 
     use_stationary = cfg.solver in ("lm", "gn", "dogleg")
 
