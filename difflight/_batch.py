@@ -6,7 +6,8 @@ comment; relative paths are relative to the list file's folder). Each pair gets 
 input, with the one-line message), where NAME is the target's file stem, a dash and 8 hex
 digits of a hash of the two paths (``demo_target-1a2b3c4d``), so a re-run finds what a
 killed run finished and skips it. ``batch.json`` in the output folder lists every entry with
-its status, the devices and the throughput; it is rewritten after a chunk (at most every few
+its status, the devices, the throughput and the process's memory maps and RSS as the fits
+went by (``memory``: about 100 samples, to show a long run stays flat); it is rewritten after a chunk (at most every few
 seconds) and at the end. Every file is written to a temporary name and renamed: a kill leaves
 no half-written output.
 
@@ -35,6 +36,7 @@ import os
 import time
 from collections.abc import Callable
 
+from ._cache import memory_maps, resident_mb
 from ._io import check_output_path, json_bytes, write_bytes_atomically
 
 __all__ = ["read_batch_list", "run_batch"]
@@ -212,6 +214,9 @@ class _Run:
         self.summary = {"list": os.path.abspath(list_path),
                         "devices": [str(d) for d in jax.local_devices()],
                         "batch_size": chunk, "entries": []}
+        # The process's memory maps and RSS as fits go by: about 100 samples over the run.
+        self.memory: list[dict] = []
+        self.sample_every = max(1, len(entries) // 100)
 
     def path(self, k: int, kind: str = "") -> str:
         return os.path.join(self.out_dir, self.entries[k]["name"] + kind + ".json")
@@ -299,6 +304,8 @@ class _Run:
                          + (f" ({row['message']})" if row["status"] == "error" else ""))
             self.fit_s += dt
             self._progress(self.fitted - before, dt)
+            if not self.memory or self.fitted - self.memory[-1]["fitted"] >= self.sample_every:
+                self._sample()
             self.write()
             return stopped
         finally:
@@ -311,6 +318,10 @@ class _Run:
         rate = self.fitted / self.fit_s if self.fit_s > 0 else 0.0
         eta = f", ETA {_duration((n - done) / rate)}" if rate > 0 and done < n else ""
         self.say(f"[{done}/{n}] {fitted} fitted in {dt:.1f} s; {rate:.3g} fits/s{eta}")
+
+    def _sample(self) -> None:
+        self.memory.append({"fitted": self.fitted, "wall_s": time.perf_counter() - self.t0,
+                            "memory_maps": memory_maps(), "rss_mb": resident_mb()})
 
     def write(self, final: bool = False) -> dict:
         """Write the summary: at the end, or when the last write is more than 5 s and ten
@@ -328,6 +339,10 @@ class _Run:
         s["fit_s"] = self.fit_s
         s["fits_per_s"] = self.fitted / self.fit_s if self.fit_s > 0 else None
         s["wall_s"] = now - self.t0
+        if final and self.fitted and (not self.memory
+                                      or self.memory[-1]["fitted"] != self.fitted):
+            self._sample()
+        s["memory"] = self.memory
         _write_json(self.summary_path, s)
         self.last_write = time.perf_counter()
         self.write_s = self.last_write - now

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import os
 
-__all__ = ["cache_sizes", "clear_caches", "enable_persistent_cache", "memory_maps",
+__all__ = ["cache_sizes", "clear_caches", "enable_persistent_cache", "memory_maps", "resident_mb",
            "release_if_crowded"]
 
 # Free everything above this many memory maps (the kernel's default limit is 65,530).
@@ -78,6 +78,16 @@ def memory_maps() -> int | None:
         with open("/proc/self/maps", "rb") as f:
             return sum(1 for _ in f)
     except OSError:
+        return None
+
+
+def resident_mb() -> float | None:
+    """This process's resident memory in MB (Linux), or None where it cannot be read."""
+    try:
+        with open("/proc/self/status") as f:
+            line = next(x for x in f if x.startswith("VmRSS:"))
+        return int(line.split()[1]) / 1024
+    except (OSError, StopIteration, ValueError, IndexError):
         return None
 
 

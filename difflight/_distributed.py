@@ -91,7 +91,7 @@ def merge_shares(out_dir: str, processes: int,
             "batch_size": shares[0]["batch_size"] if shares else None,
             "per_process": [{k: s.get(k) for k in (
                 "process", "host", "devices", "fitted", "fit_s", "fits_per_s", "wall_s",
-                "counts", "interrupted")} for s in shares],
+                "counts", "interrupted", "memory")} for s in shares],
             "entries": entries, "counts": counts,
             "fitted": sum(s["fitted"] for s in shares),
             "fit_s": sum(s["fit_s"] for s in shares),

@@ -166,6 +166,9 @@ def main(argv=None) -> int:
                     help="comma list of batch resolutions, or none (skip the vmapped table)")
     ap.add_argument("--batch-stream", default=None,
                     help="comma list of --batch list lengths (no time budget when given)")
+    ap.add_argument("--stream-res", type=int, default=None,
+                    help="resolution of the --batch photos (default 256; a 10,000-entry "
+                         "memory run at 32)")
     ap.add_argument("--batch-devices", default=None,
                     help="comma list of forced host device counts, or none (skip the table)")
     args = ap.parse_args(argv)
@@ -192,6 +195,9 @@ def main(argv=None) -> int:
     if args.batch_stream:
         cfg["stream_sizes"] = tuple(int(v) for v in args.batch_stream.split(","))
         cfg["stream_budget_s"] = float("inf")
+    if args.stream_res:
+        cfg["stream_res"] = args.stream_res
+        cfg["stream_subdiv"] = max(8, min(64, args.stream_res // 4))
     if args.batch_devices:
         cfg["scale_devices"] = () if args.batch_devices == "none" else tuple(
             int(v) for v in args.batch_devices.split(","))

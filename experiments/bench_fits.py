@@ -236,18 +236,28 @@ def _photo_targets(folder: str, res: int, subdiv: int, n: int) -> tuple[list[str
     return paths, guess_path
 
 
+def _spread(samples: list[dict], key: str, fmt: str) -> str:
+    vals = [m[key] for m in samples if m.get(key) is not None]
+    if not vals:
+        return "-"
+    return ", ".join(format(v, fmt) for v in (vals[0], max(vals), vals[-1]))
+
+
 def _stream(b: Bench, md: list[str], folder: str, paths: list[str], guess: str) -> list:
     """``difflight fit --batch`` over the first N photos (a fresh process, warm cache)."""
     res = b.cfg["stream_res"]
     t = Table(md, f"Streaming batches (`difflight fit --batch`, {res}x{res}, one device)",
               ["entries", "process wall s", "fits/s (batch.json)", "fit s", "converged",
-               "median iterations", "batch size", "devices"],
+               "median iterations", "batch size", "devices", "memory maps (first, max, last)",
+               "RSS MB (first, max, last)"],
               f"8-bit PNG photos (1% noise) of the demo scene, theta 20..30, phi 45..55; the "
               f"rough first guess theta {ROUGH['theta']:g}, phi {ROUGH['phi']:g}, falloff 1, "
               "attenuation (1, 0, 0) in one scene file; default options (init auto, free "
               "theta,phi,falloff,attenuation, recheck on). A warm-up batch of 2 fills the "
               "persistent cache first. fits/s = fitted entries / seconds inside the fit calls "
-              "(batch.json `fits_per_s`); process wall includes start-up and reading.")
+              "(batch.json `fits_per_s`); process wall includes start-up and reading. "
+              "Memory: the process's maps and RSS after its first chunk, the largest and "
+              "the last of batch.json's `memory` samples (about 100 over the run).")
     env = dict(os.environ, DIFFLIGHT_CACHE_DIR=os.path.join(folder, "cache"))
     rows = []
     sizes = list(b.cfg["stream_sizes"])
@@ -268,13 +278,16 @@ def _stream(b: Bench, md: list[str], folder: str, paths: list[str], guess: str) 
         row = {"entries": n, "process_wall_s": r["wall_s"], "peak_rss_mb": r["peak_rss_mb"],
                "fits_per_s": summary["fits_per_s"], "fit_s": summary["fit_s"],
                "counts": summary["counts"], "median_iterations": float(np.median(iters)),
-               "batch_size": summary["batch_size"], "devices": summary["devices"]}
+               "batch_size": summary["batch_size"], "devices": summary["devices"],
+               "memory": summary.get("memory", [])}
         if run == 0:
             continue  # the warm-up
         rows.append(row)
         t.row([n, f"{r['wall_s']:.1f}", f"{row['fits_per_s']:.2f}", f"{row['fit_s']:.1f}",
                f"{summary['counts'].get('converged', 0)}/{n}", f"{row['median_iterations']:g}",
-               row["batch_size"], len(row["devices"])])
+               row["batch_size"], len(row["devices"]),
+               _spread(row["memory"], "memory_maps", "d"),
+               _spread(row["memory"], "rss_mb", ".0f")])
         if n != sizes[-1]:
             budget = b.cfg["stream_budget_s"]
             nxt = sizes[sizes.index(n) + 1]

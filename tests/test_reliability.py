@@ -71,6 +71,11 @@ def test_batch_keeps_going_records_failures_and_resumes(folder, tmp_path, capsys
     summary = json.loads((out / "batch.json").read_text())
     statuses = [e["status"] for e in summary["entries"]]
     assert statuses.count("converged") == 2 and statuses.count("error") == 2
+    # The process's memory as the fits went by, the last sample after the last fit.
+    memory = summary["memory"]
+    assert memory and memory[-1]["fitted"] == summary["fitted"] >= 1
+    assert all(m["memory_maps"] > 0 and m["rss_mb"] > 0 for m in memory)
+    assert [m["fitted"] for m in memory] == sorted(m["fitted"] for m in memory)
     errors = sorted(p.name for p in out.glob("*.error.json"))
     assert len(errors) == 2
     missing = json.loads((out / next(e for e in errors if e.startswith("missing"))).read_text())
