@@ -213,9 +213,11 @@ print(json.dumps(out))
 """
 
 
-def _photo_targets(folder: str, res: int, subdiv: int, n: int) -> tuple[list[str], str]:
+def _photo_targets(folder: str, res: int, subdiv: int, n: int,
+                   truths: dict | None = None) -> tuple[list[str], str]:
     """``n`` 8-bit PNG photos (1% noise) of the demo scene at ``res``^2 with the spot's cone
-    spread over theta 20..30 and phi 45..55, and the rough first guess; their paths."""
+    spread over theta 20..30 and phi 45..55, and the rough first guess; their paths.
+    ``truths`` (if given) gets each path's true (theta, phi) in degrees."""
     true_path, guess_path = demo_scenes(folder, res, subdiv=subdiv, **ROUGH)
     with open(guess_path) as f:
         text = f.read().replace("attenuation = [0.2, 0.0, 1.0]", "attenuation = [1.0, 0.0, 0.0]")
@@ -233,6 +235,8 @@ def _photo_targets(folder: str, res: int, subdiv: int, n: int) -> tuple[list[str
         path = os.path.join(folder, f"t{k:05d}.png")
         dl.write_image(path, photo(np.asarray(render(np.radians(th), np.radians(ph))), rng))
         paths.append(path)
+        if truths is not None:
+            truths[os.path.normpath(path)] = (th, ph)
     return paths, guess_path
 
 
@@ -243,12 +247,32 @@ def _spread(samples: list[dict], key: str, fmt: str) -> str:
     return ", ".join(format(v, fmt) for v in (vals[0], max(vals), vals[-1]))
 
 
-def _stream(b: Bench, md: list[str], folder: str, paths: list[str], guess: str) -> list:
+def _verdicts(docs: list[tuple[str, dict]], truths: dict) -> dict:
+    """Right (phi within 1, theta within 2 degrees of the truth), wrong but flagged (status
+    not converged, or the angle off undetermined), and silent (converged, off, unflagged)."""
+    out = {"right": 0, "flagged": 0, "silent": 0}
+    for target, doc in docs:
+        th, ph = truths[os.path.normpath(target)]
+        lt = doc["lights"][0]
+        off = {"theta_deg": abs(lt["theta_deg"] - th) > 2.0,
+               "phi_deg": abs(lt["phi_deg"] - ph) > 1.0}
+        if not any(off.values()):
+            out["right"] += 1
+            continue
+        undetermined = doc.get("identifiability", {}).get("undetermined", [])
+        flagged = doc["status"] != "converged" or all(
+            f"light0.{k}" in undetermined for k, bad in off.items() if bad)
+        out["flagged" if flagged else "silent"] += 1
+    return out
+
+
+def _stream(b: Bench, md: list[str], folder: str, paths: list[str], guess: str,
+            truths: dict) -> list:
     """``difflight fit --batch`` over the first N photos (a fresh process, warm cache)."""
     res = b.cfg["stream_res"]
     t = Table(md, f"Streaming batches (`difflight fit --batch`, {res}x{res}, one device)",
               ["entries", "process wall s", "fits/s (batch.json)", "fit s", "converged",
-               "median iterations", "batch size", "devices", "memory maps (first, max, last)",
+               "right / flagged / silent", "median iterations", "batch size", "devices", "memory maps (first, max, last)",
                "RSS MB (first, max, last)"],
               f"8-bit PNG photos (1% noise) of the demo scene, theta 20..30, phi 45..55; the "
               f"rough first guess theta {ROUGH['theta']:g}, phi {ROUGH['phi']:g}, falloff 1, "
@@ -256,6 +280,8 @@ def _stream(b: Bench, md: list[str], folder: str, paths: list[str], guess: str) 
               "theta,phi,falloff,attenuation, recheck on). A warm-up batch of 2 fills the "
               "persistent cache first. fits/s = fitted entries / seconds inside the fit calls "
               "(batch.json `fits_per_s`); process wall includes start-up and reading. "
+              "Right: phi within 1 and theta within 2 degrees of the photo's cone; flagged: "
+              "off, but not `converged` or the angle off undetermined; silent: the rest. "
               "Memory: the process's maps and RSS after its first chunk, the largest and "
               "the last of batch.json's `memory` samples (about 100 over the run).")
     env = dict(os.environ, DIFFLIGHT_CACHE_DIR=os.path.join(folder, "cache"))
@@ -271,20 +297,25 @@ def _stream(b: Bench, md: list[str], folder: str, paths: list[str], guess: str) 
             raise RuntimeError(f"difflight fit --batch failed: {r['stderr_tail']}")
         with open(os.path.join(out, "batch.json")) as f:
             summary = json.load(f)
-        iters = []
+        iters, docs = [], []
         for e in summary["entries"]:
             with open(os.path.join(out, e["name"] + ".json")) as f:
-                iters.append(json.load(f)["iterations"])
+                doc = json.load(f)
+            iters.append(doc["iterations"])
+            docs.append((e["target"], doc))
+        verdicts = _verdicts(docs, truths)
         row = {"entries": n, "process_wall_s": r["wall_s"], "peak_rss_mb": r["peak_rss_mb"],
                "fits_per_s": summary["fits_per_s"], "fit_s": summary["fit_s"],
                "counts": summary["counts"], "median_iterations": float(np.median(iters)),
                "batch_size": summary["batch_size"], "devices": summary["devices"],
-               "memory": summary.get("memory", [])}
+               "memory": summary.get("memory", []), "verdicts": verdicts}
         if run == 0:
             continue  # the warm-up
         rows.append(row)
         t.row([n, f"{r['wall_s']:.1f}", f"{row['fits_per_s']:.2f}", f"{row['fit_s']:.1f}",
-               f"{summary['counts'].get('converged', 0)}/{n}", f"{row['median_iterations']:g}",
+               f"{summary['counts'].get('converged', 0)}/{n}",
+               "{right} / {flagged} / {silent}".format(**verdicts),
+               f"{row['median_iterations']:g}",
                row["batch_size"], len(row["devices"]),
                _spread(row["memory"], "memory_maps", "d"),
                _spread(row["memory"], "rss_mb", ".0f")])
@@ -338,10 +369,11 @@ def section_batch_stream(b: Bench, md: list[str]) -> dict:
         n = max(b.cfg["stream_sizes"])
     with tempfile.TemporaryDirectory() as folder:
         t0 = time.perf_counter()
-        paths, guess = _photo_targets(folder, res, b.cfg["stream_subdiv"], n)
+        truths: dict = {}
+        paths, guess = _photo_targets(folder, res, b.cfg["stream_subdiv"], n, truths)
         say(md, "", f"({n} photos rendered and written in {time.perf_counter() - t0:.1f} s)")
         scaling = _scaling(b, md, folder, paths, guess) if b.cfg["scale_devices"] else []
-        stream = _stream(b, md, folder, paths, guess)
+        stream = _stream(b, md, folder, paths, guess, truths)
     return {"stream": stream, "scaling": scaling}
 
 
