@@ -7,9 +7,9 @@ input, with the one-line message), where NAME is the target's file stem, a dash 
 digits of a hash of the two paths (``demo_target-1a2b3c4d``), so a re-run finds what a
 killed run finished and skips it. ``batch.json`` in the output folder lists every entry with
 its status, the devices, the throughput and the process's memory maps and RSS as the fits
-went by (``memory``: about 100 samples, to show a long run stays flat); it is rewritten after a chunk (at most every few
-seconds) and at the end. Every file is written to a temporary name and renamed: a kill leaves
-no half-written output.
+went by (``memory``: about 100 samples, to show a long run stays flat); it is rewritten
+after a chunk (at most every few seconds) and at the end. Every file is written to a
+temporary name and renamed: a kill leaves no half-written output.
 
 Entries whose scene files resolve to the same path are fitted together, a chunk at a time
 (``fit_group``, the CLI's: :func:`~difflight.fit_batch`, sharded over the local devices

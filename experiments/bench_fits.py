@@ -272,8 +272,8 @@ def _stream(b: Bench, md: list[str], folder: str, paths: list[str], guess: str,
     res = b.cfg["stream_res"]
     t = Table(md, f"Streaming batches (`difflight fit --batch`, {res}x{res}, one device)",
               ["entries", "process wall s", "fits/s (batch.json)", "fit s", "converged",
-               "right / flagged / silent", "median iterations", "batch size", "devices", "memory maps (first, max, last)",
-               "RSS MB (first, max, last)"],
+               "right / flagged / silent", "median iterations", "batch size", "devices",
+               "memory maps (first, max, last)", "RSS MB (first, max, last)"],
               f"8-bit PNG photos (1% noise) of the demo scene, theta 20..30, phi 45..55; the "
               f"rough first guess theta {ROUGH['theta']:g}, phi {ROUGH['phi']:g}, falloff 1, "
               "attenuation (1, 0, 0) in one scene file; default options (init auto, free "
