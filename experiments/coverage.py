@@ -27,6 +27,7 @@ and 95%. Silent: fits that ended ``converged`` (exit 0) with phi more than 1 deg
 more than 2 degrees off, or a parameter more than 4 reported sd off.
 
     python experiments/coverage.py [--quick] [--draws 50] [--targets numpy,mitsuba,cycles]
+                                   [--samples 4]
 """
 
 from __future__ import annotations
@@ -223,6 +224,10 @@ def main(argv=None) -> int:
     p.add_argument("--draws", type=int, default=50)
     p.add_argument("--targets", default="numpy,mitsuba,cycles")
     p.add_argument("--encodings", default=",".join(ENCODINGS))
+    p.add_argument("--samples", type=int, default=1,
+                   help="sub-pixel samples per side of the fits (the scene's sensor; the numpy "
+                        "target integrates 4 x 4 rays); results go to coverage-samplesN.md "
+                        "when not 1")
     p.add_argument("--out-dir", default=RESULTS)
     p.add_argument("--from-rows", metavar="JSONL",
                    help="make the tables from the rows a run wrote (coverage-rows.jsonl, or "
@@ -235,7 +240,8 @@ def main(argv=None) -> int:
     rows: list[dict] = []
     t0 = time.perf_counter()
     os.makedirs(args.out_dir, exist_ok=True)
-    log = os.path.join(args.out_dir, "coverage-rows.jsonl")
+    stem = "coverage" if args.samples == 1 else f"coverage-samples{args.samples}"
+    log = os.path.join(args.out_dir, f"{stem}-rows.jsonl")
     if args.from_rows:
         with open(args.from_rows) as f:
             rows = [json.loads(line) for line in f if line.strip()]
@@ -243,6 +249,7 @@ def main(argv=None) -> int:
         dl.enable_persistent_cache()
         with tempfile.TemporaryDirectory() as tmp, open(log + ".part", "w") as rows_file:
             for tg in targets(names, args.quick, tmp):
+                tg["scene"] = dl.with_sensor(tg["scene"], args.samples)
                 tg["pseudo"] = pseudo_truth(tg, tmp)
                 for enc in encodings:
                     for k in range(draws):
@@ -255,7 +262,8 @@ def main(argv=None) -> int:
     wall = time.perf_counter() - t0 if not args.from_rows else sum(r["wall_s"] for r in rows)
     cmd = "python experiments/coverage.py" + (" --quick" if args.quick else "") + (
         f" --draws {args.draws}" if args.draws != 50 and not args.quick else "") + (
-        f" --targets {args.targets}" if args.targets != "numpy,mitsuba,cycles" else "")
+        f" --targets {args.targets}" if args.targets != "numpy,mitsuba,cycles" else "") + (
+        f" --samples {args.samples}" if args.samples != 1 else "")
     tiles = sorted({(r["covariance"].get("method"), r["covariance"].get("tile_px"))
                     for r in rows}, key=str)
     md = ["# Coverage of the reported uncertainties", "",
@@ -276,7 +284,7 @@ def main(argv=None) -> int:
           "that reported no sd for the parameter."]
     text = "\n".join(md) + "\n"
     print(text)
-    write_text(args.out_dir, "coverage.md", text)
+    write_text(args.out_dir, f"{stem}.md", text)
     return 0
 
 
