@@ -247,7 +247,12 @@ def select_model(targets, scene, options: FitOptions = FitOptions(), *, models=M
     aimed at a region of light the best one-spot fit leaves unexplained off its axis
     (:func:`separate_spot`; both spots then free ``direction`` too), or else a wider, dimmer
     spill on the same axis (:func:`spill_guess`, hot spot plus spill). Work is shared: the
-    targets are rasterized once and compiled programs are reused (both are cached by scene).
+    targets are rasterized once and compiled programs are reused (both are cached by scene);
+    the one-spot candidates after the first fit of a model using both cone angles (d3d9 with
+    the default order) that converged with its cone determined start from its fitted light
+    (``init="scene"``; from the first guess again where that ends non-finite). On the
+    Cycles facing wall that took gltf, paper and opengl from 28, 40 and 81 iterations to 15,
+    21 and 69, with RMSEs as low or lower (``experiments/results/bench-realistic-cpu.md``).
     Progress stages are labelled with the candidate.
     """
     free = parse_free(free)
@@ -265,19 +270,31 @@ def select_model(targets, scene, options: FitOptions = FitOptions(), *, models=M
     check, options = options.recheck, options.replace(recheck=False)
     starts: dict[tuple[str, int], tuple[list, list]] = {}  # (lights, free) of each candidate
     singles: dict[str, FitResult] = {}
+    notes: list[str] = []
+    source = None  # the first finite one-spot fit of a model that uses both cone angles
     for model in models:
         starts[model, 1] = ([spots[0]], [free])
-        res = _candidate_fit(targets, scene, options, model, *starts[model, 1], monitor)
+        opts, origin = options, ""
+        if source is not None:
+            starts[model, 1] = ([singles[source].lights[0]], [free])
+            opts, origin = options.replace(init="scene"), f" (from {source}'s fit)"
+        res = _candidate_fit(targets, scene, opts, model, *starts[model, 1], monitor,
+                             origin)
+        if origin and res.status.value in _FAILED[:2]:  # that start did not suit this model
+            starts[model, 1] = ([spots[0]], [free])
+            res = _candidate_fit(targets, scene, options, model, *starts[model, 1], monitor)
         singles[model] = res
         if res.status.value == "interrupted":
             break
+        if source is None and model in _BOTH_CONES and _cone_fitted(res):
+            source = model
+            notes.append(f"one-spot candidates after {model} started from its fit")
     floor = model_error_floor(next(iter(singles.values())), model_error)
 
     def scored(model, n_lights, res):
         return Candidate.of(model, n_lights, res, floor)
 
     candidates = [scored(m, 1, r) for m, r in singles.items()]
-    notes = []
     interrupted = any(r.status.value == "interrupted" for r in singles.values())
     finite = [c for c in candidates if math.isfinite(c.bic)]
     per_pixel = {id(c): pixel_rss(c.result) for c in finite}
@@ -332,8 +349,24 @@ def _rank(candidates: list[Candidate]) -> None:
                                    c.plain_bic if c.lights == count else c.bic, c.n_params))
 
 
-def _candidate_fit(targets, scene, options, model, lights, free, monitor) -> FitResult:
+# Models whose spot factor uses theta and phi (opengl ignores theta): a fit of one is a
+# start for the others.
+_BOTH_CONES = ("d3d9", "paper", "gltf")
+_FAILED = ("nonfinite", "diverged", "interrupted")
+
+
+def _cone_fitted(res: FitResult) -> bool:
+    """Converged with its cone angles determined and off their bounds: a start for the
+    other models (a cone at phi 180 with theta 0 made gltf's smoothstep non-finite)."""
+    ident = res.identifiability
+    cone = [n for n in (*ident.undetermined, *ident.at_bound)
+            if n.startswith("light0.theta") or n.startswith("light0.phi")]
+    return res.status.value == "converged" and not cone
+
+
+def _candidate_fit(targets, scene, options, model, lights, free, monitor,
+                   origin: str = "") -> FitResult:
     label = f"{model}, {len(lights)} spot{'s' if len(lights) > 1 else ''}"
-    monitor.stage(f"candidate {label}")
+    monitor.stage(f"candidate {label}{origin}")
     return fit(targets, scene, options.replace(model=model), free=free, lights=lights,
                monitor=_Labelled(monitor, label))

@@ -174,7 +174,8 @@ def main(argv=None) -> int:
             r, label = c.result, "1 spot" if c.lights == 1 else "2 spots"
             und = sorted({param_name(u) for u in r.identifiability.undetermined})
             lines.append(f"| {c.model}{tag} | {label} | {r.status.value} | {c.n_params} / "
-                         f"{r.identifiability.n_free} | {r.metrics.rmse:.5f} | "
+                         f"{r.identifiability.n_free} | "
+                         f"{f'{r.metrics.rmse:.5f}' if r.metrics else '-'} | "
                          f"{c.bic:.0f} | {goodness_cell(r)} | {', '.join(und) or 'none'} |")
             print(f"{name}: {c.model}{tag} {label}: {r.status.value} bic {c.bic:.0f}",
                   flush=True)
