@@ -130,19 +130,8 @@ def _cone(rho, prof):
     return min(c_theta, 1.0 - 1e-7), max(c_phi, 1e-3), falloff
 
 
-def _opengl_exponent(rho, prof, c_phi: float) -> float:
-    """OpenGL's spot exponent ``e`` of ``prof = rho^e`` inside the cutoff: the least-squares
-    slope of log profile against log rho over the lit pixels between 2% and 98%."""
-    ok = (rho > c_phi) & (rho < 1.0 - 1e-6) & (prof > 0.02) & (prof < 0.98)
-    if ok.sum() < 8:
-        return 1.0
-    lr, lp = np.log(rho[ok]), np.log(prof[ok])
-    return float(np.clip(np.sum(lr * lp) / np.sum(lr * lr), 0.1, 500.0))
-
-
-def _model(light, seen: _Seen, model: str = "d3d9"):
-    """Per-pixel diffuse brightness of ``light`` (luminance; OpenGL's profile for
-    ``model="opengl"``, else D3D9's)."""
+def _model(light, seen: _Seen):
+    """Per-pixel diffuse brightness of ``light`` (luminance, D3D9 profile)."""
     a = np.asarray(light.attenuation, np.float64)
     d = seen.d
     out = seen.geo * float(np.mean(light.diffuse)) / np.maximum(a[0] + d * (a[1] + a[2] * d),
@@ -150,21 +139,17 @@ def _model(light, seen: _Seen, model: str = "d3d9"):
     if isinstance(light, SpotLight):
         axis = np.asarray(light.direction, np.float64)
         rho = seen.v @ (axis / np.linalg.norm(axis))
-        c_phi = math.cos(float(light.phi) / 2)
-        if model == "opengl":
-            spot = np.where(rho >= c_phi, np.maximum(rho, 0.0) ** float(light.falloff), 0.0)
-        else:
-            spot = _spot(rho, math.cos(float(light.theta) / 2), c_phi, float(light.falloff))
-        out = out * spot
+        out = out * _spot(rho, math.cos(float(light.theta) / 2),
+                          math.cos(float(light.phi) / 2), float(light.falloff))
     return out
 
 
-def _score(light, seen: _Seen, lum, model: str = "d3d9") -> float:
-    return float(np.sum((_model(light, seen, model) - lum) ** 2))
+def _score(light, seen: _Seen, lum) -> float:
+    return float(np.sum((_model(light, seen) - lum) ** 2))
 
 
 def auto_guess(light, targets: Sequence, maps: Sequence, free: Sequence[str], *,
-               brightness: str | None, model: str = "d3d9") -> tuple[object, str]:
+               brightness: str | None) -> tuple[object, str]:
     """(first guess, what was done) for one ``light`` fitted to ``targets`` (``maps`` their
     vertex maps); ``brightness`` the free parameter that carries the scale (``attenuation``,
     ``diffuse``, ``gain`` or None). Returns the scene's light where no better guess exists."""
@@ -210,13 +195,12 @@ def auto_guess(light, targets: Sequence, maps: Sequence, free: Sequence[str], *,
                 vals["theta"] = min(th, vals.get("phi", float(light.phi)) * 0.999)
                 done.append("theta")
             if "falloff" in free:
-                vals["falloff"] = (_opengl_exponent(v @ axis, prof, c_phi)
-                                   if model == "opengl" else falloff)
+                vals["falloff"] = falloff
                 done.append("falloff")
         guess = _replace(light, {k: np.asarray(x, np.float64) for k, x in vals.items()})
     score = None
     if brightness in ("attenuation", "diffuse"):  # an exposure gain stays at 1
-        m = _model(guess, seen, model)
+        m = _model(guess, seen)
         scale = float(np.sum(m * lum) / max(np.sum(m * m), 1e-300))
         if scale > 0 and math.isfinite(scale):
             if brightness == "attenuation":
@@ -227,7 +211,7 @@ def auto_guess(light, targets: Sequence, maps: Sequence, free: Sequence[str], *,
             done.append("brightness")
     if not done:
         return light, "scene (no lit penumbra to read the cone from)"
-    mine = score if score is not None else _score(guess, seen, lum, model)
-    if mine >= _score(light, seen, lum, model):
+    mine = score if score is not None else _score(guess, seen, lum)
+    if mine >= _score(light, seen, lum):
         return light, f"scene (the image's estimate of {', '.join(done)} fitted worse)"
     return guess, "auto: " + ", ".join(done) + " from the image"

@@ -324,8 +324,7 @@ def build_problem(targets, scene, options: FitOptions, *, free, lights=None) -> 
             brightness = next((n for n in ("attenuation", "diffuse") if n in names),
                               "gain" if options.exposure else None)
             maps = [_render_cache(t, "vertex") for t in prepared]
-            base[0], init = auto_guess(base[0], prepared, maps, names, brightness=brightness,
-                                       model=options.model)
+            base[0], init = auto_guess(base[0], prepared, maps, names, brightness=brightness)
         else:
             init = "scene (auto reads one light only)"
     saturate = first_scene.saturate if options.saturate is None else options.saturate

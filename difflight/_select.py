@@ -248,11 +248,12 @@ def select_model(targets, scene, options: FitOptions = FitOptions(), *, models=M
     (:func:`separate_spot`; both spots then free ``direction`` too), or else a wider, dimmer
     spill on the same axis (:func:`spill_guess`, hot spot plus spill). Work is shared: the
     targets are rasterized once and compiled programs are reused (both are cached by scene);
-    the later one-spot candidates of models using both cone angles start from the fitted
-    light of the first such fit (d3d9 with the default order) that converged with its cone
+    the later one-spot candidates start from the fitted light of the first fit of a model
+    using both cone angles (d3d9 with the default order) that converged with its cone
     determined (``init="scene"``; from the first guess again where that ends non-finite).
-    On the Cycles facing wall that took gltf and paper from 28 and 40 iterations to 15 and
-    21, with RMSEs as low or lower (``experiments/results/bench-realistic-cpu.md``).
+    On the Cycles facing wall that took gltf, paper and opengl from 28, 40 and 81
+    iterations to 15, 21 and 69, with RMSEs as low or lower
+    (``experiments/results/bench-realistic-cpu.md``).
     Progress stages are labelled with the candidate.
     """
     free = parse_free(free)
@@ -275,7 +276,7 @@ def select_model(targets, scene, options: FitOptions = FitOptions(), *, models=M
     for model in models:
         starts[model, 1] = ([spots[0]], [free])
         opts, origin = options, ""
-        if source is not None and model in _BOTH_CONES:  # opengl reads its own exponent
+        if source is not None:
             starts[model, 1] = ([singles[source].lights[0]], [free])
             opts, origin = options.replace(init="scene"), f" (from {source}'s fit)"
         res = _candidate_fit(targets, scene, opts, model, *starts[model, 1], monitor,
@@ -349,10 +350,10 @@ def _rank(candidates: list[Candidate]) -> None:
                                    c.plain_bic if c.lights == count else c.bic, c.n_params))
 
 
-# Models whose spot factor uses theta and phi: a fit of one is a start for the others.
-# opengl ignores theta and its falloff is an exponent on rho: it starts from the image
-# (init auto reads the exponent), 37 iterations on the Cycles facing wall against 69 from
-# d3d9's fit.
+# Models whose spot factor uses theta and phi (opengl ignores theta): a fit of one is a
+# start for the others, opengl included (from the image with OpenGL's exponent read, tried
+# in session 9, it took 37 iterations on the Cycles facing wall against 69, but ended in
+# worse minima on E4's flat top and bell: RMSE 0.0257 and 0.0096 against 0.0178 and 0.0077).
 _BOTH_CONES = ("d3d9", "paper", "gltf")
 _FAILED = ("nonfinite", "diverged", "interrupted")
 

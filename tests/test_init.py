@@ -40,21 +40,6 @@ def test_cone_read_from_an_own_render():
     assert 0.7 < float(guess.falloff) < 1.4
 
 
-def test_opengl_exponent_read_from_an_opengl_render():
-    """An OpenGL spot (cutoff 2 x 25 degrees, exponent 12) rendered by difflight's opengl
-    model: with model="opengl" the guess reads the exponent of rho^e (D3D9's penumbra
-    falloff, read instead, is another quantity: 0.56 here) and the cutoff."""
-    true = dl.SpotLight(TRUE.position, TRUE.direction, diffuse=TRUE.diffuse,
-                        theta=math.radians(10), phi=math.radians(50), falloff=12.0,
-                        attenuation=TRUE.attenuation)
-    scene = _scene(true, res=96, subdiv=32)
-    target = np.asarray(dl.render(scene, shading="pixel", model="opengl"))
-    guess, how = _guess([target], scene, [_rough(true)], model="opengl")
-    assert how.startswith("auto: ") and "falloff" in how, how
-    assert 10.0 < float(guess.falloff) < 14.0
-    assert abs(math.degrees(float(guess.phi)) - 50) < 2.0
-
-
 def test_cone_read_from_a_cycles_render():
     """A Blender Cycles spot (size 50, blend 0.75: its smoothstep ramp runs from the cone at
     phi 50 to full at theta 24.85): the guess reads those edges from theta 20 / phi 70 (the
