@@ -272,7 +272,7 @@ def select_model(targets, scene, options: FitOptions = FitOptions(), *, models=M
     starts: dict[tuple[str, int], tuple[list, list]] = {}  # (lights, free) of each candidate
     singles: dict[str, FitResult] = {}
     notes: list[str] = []
-    source = None  # the first finite one-spot fit of a model that uses both cone angles
+    source = None  # the first model using both cone angles whose fit found its cone
     for model in models:
         starts[model, 1] = ([spots[0]], [free])
         opts, origin = options, ""
@@ -281,7 +281,7 @@ def select_model(targets, scene, options: FitOptions = FitOptions(), *, models=M
             opts, origin = options.replace(init="scene"), f" (from {source}'s fit)"
         res = _candidate_fit(targets, scene, opts, model, *starts[model, 1], monitor,
                              origin)
-        if origin and res.status.value in _FAILED[:2]:  # that start did not suit this model
+        if origin and res.status.value in ("nonfinite", "diverged"):  # a start unsuited
             starts[model, 1] = ([spots[0]], [free])
             res = _candidate_fit(targets, scene, options, model, *starts[model, 1], monitor)
         singles[model] = res
@@ -355,7 +355,6 @@ def _rank(candidates: list[Candidate]) -> None:
 # in session 9, it took 37 iterations on the Cycles facing wall against 69, but ended in
 # worse minima on E4's flat top and bell: RMSE 0.0257 and 0.0096 against 0.0178 and 0.0077).
 _BOTH_CONES = ("d3d9", "paper", "gltf")
-_FAILED = ("nonfinite", "diverged", "interrupted")
 
 
 def _cone_fitted(res: FitResult) -> bool:
