@@ -13,14 +13,9 @@ at its solution: uncertainties, identifiability, image metrics and goodness, ass
   Directions with a singular value below ``rtol * s_max`` cannot be determined by the data;
   the parameters they involve are reported as undetermined (no standard deviation), with a
   sentence naming the reason where it is a known degeneracy (lighting reference section 4).
-* Metrics: RMSE and PSNR in linear radiance over the fitted pixels, SSIM (scikit-image) on the
-  whole sRGB-encoded images, mean CIEDE2000 (scikit-image) over the fitted pixels.
+* Metrics and goodness (:mod:`difflight._metrics`, :func:`~difflight._metrics.finish`).
 * The rank ``k`` (identifiable parameters) is what model selection's BIC counts
   (:func:`difflight._select.floored_bic`).
-* Goodness (:func:`difflight._goodness.goodness`): the residuals against the noise of each
-  target estimated from the target alone (:mod:`difflight._noise`): reduced chi-square,
-  their lag-1 spatial autocorrelation, and the largest coherent blob of them. Diagnose sets
-  no status from them: :func:`difflight._fit.recheck` solves an inconsistent fit again.
 * Loose parameters (:func:`_loose`): a cone angle with an sd beyond a quarter of its range,
   a falloff with an sd beyond its value, the pair that an extreme falloff ties, and theta
   when both phi and falloff are so, are reported undetermined, with a sentence each.
@@ -28,7 +23,6 @@ at its solution: uncertainties, identifiability, image metrics and goodness, ass
 
 from __future__ import annotations
 
-import functools
 import math
 
 import equinox as eqx
@@ -36,16 +30,15 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _covariance
-from ._goodness import goodness
 from ._lights import SpotLight
+from ._metrics import finish, single_threaded_blas
 from ._problem import Setup, _Problem, noise_rows
-from ._result import FitResult, FitStatus, Identifiability, ImageMetrics
+from ._result import FitResult, FitStatus, Identifiability
 from ._solve import Solution
 
-__all__ = ["diagnose", "goodness", "identifiability", "image_metrics"]
+__all__ = ["diagnose", "identifiability"]
 
 _RANK_RTOL = 1e-4
-_MIN_R2 = 0.5  # a converged fit explaining less of the target's variance is "poor_fit"
 
 _INVOLVED = 0.01  # relative image effect above which a null direction involves a parameter
 _GRAM_RTOL = 1e-6  # below this singular-value ratio the Gram matrix is too coarse: SVD of J
@@ -158,51 +151,6 @@ def identifiability(J: np.ndarray, gauge: np.ndarray, residual: np.ndarray,
             "correlation": corr, "noise_sigma": math.sqrt(sigma2), "rss": rss, "n": n,
             "std_gauss_newton": np.sqrt(np.maximum(np.diag(cov_gn), 0.0)),
             "covariance": covariance}
-
-
-@functools.cache
-def _blas_controller():
-    from skimage.color import rgb2lab  # noqa: F401 - load the BLAS it uses before looking
-    from threadpoolctl import ThreadpoolController
-
-    return ThreadpoolController()
-
-
-def single_threaded_blas():
-    """Context: numpy's BLAS on one thread (the diagnostics' matrices are small or tall).
-
-    OpenBLAS's worker threads spin for a while after each threaded call; on a 2-core
-    machine they took half the cores from the XLA threads of the next solve (a 256^2 solve
-    right after a fit's diagnostics took 96 ms instead of 59 ms, measured). The threads are
-    restored on exit.
-    """
-    return _blas_controller().limit(limits=1, user_api="blas")
-
-
-def image_metrics(fit: np.ndarray, target: np.ndarray, mask: np.ndarray) -> ImageMetrics:
-    """RMSE/PSNR (linear) and mean CIEDE2000 over the ``mask`` (H, W) pixels; SSIM (sRGB)
-    over the whole image."""
-    from skimage.color import deltaE_ciede2000, rgb2lab
-    from skimage.metrics import structural_similarity
-
-    from ._io import linear_to_srgb
-
-    fit = np.asarray(fit, np.float64)
-    target = np.asarray(target, np.float64)
-    m = np.asarray(mask, bool)
-    diff = (fit - target)[m]
-    rmse = float(np.sqrt(np.mean(diff**2))) if diff.size else math.nan
-    peak = float(np.max(target[m])) if m.any() else 1.0
-    psnr = float(20 * math.log10(peak / rmse)) if rmse > 0 else math.inf
-    a = linear_to_srgb(np.clip(fit, 0.0, 1.0))
-    b = linear_to_srgb(np.clip(target, 0.0, 1.0))
-    win = min(7, *[d if d % 2 else d - 1 for d in a.shape[:2]])
-    ssim = float(structural_similarity(a, b, data_range=1.0, channel_axis=-1, win_size=win))
-    with np.errstate(all="ignore"):
-        # sRGB (D65) -> CIELAB (D65, 2 degree observer) -> CIEDE2000, by scikit-image.
-        de = deltaE_ciede2000(rgb2lab(a[m]), rgb2lab(b[m])) if m.any() else np.zeros(0)
-    return ImageMetrics(rmse=rmse, psnr=psnr, ssim=ssim,
-                        delta_e2000=float(np.mean(de)) if np.size(de) else math.nan)
 
 
 def _at_bounds(lights, free_per) -> list[str]:
@@ -323,13 +271,16 @@ def _at_solution(problem: _Problem, u):
 
 
 def diagnose(setup: Setup, solution: Solution, i: int, targets, *, solver: str,
-             settings: dict) -> FitResult:
+             settings: dict, metrics: bool = True) -> FitResult:
     """The :class:`FitResult` of member ``i`` of ``solution`` (fitted to ``targets``):
     uncertainties, identifiability and image metrics at its point, and the final status.
     Eager (Jacobians, Gram matrix, metrics), with numpy's BLAS on one thread (see
-    :func:`single_threaded_blas`)."""
+    :func:`single_threaded_blas`). ``metrics`` False leaves the image metrics, goodness and
+    the poor-fit verdict to :func:`finish` (a fit that may be solved again: a third of the
+    diagnostics' time at 256^2)."""
     with single_threaded_blas():
-        return _diagnose(setup, solution, i, targets, solver, settings)
+        result = _diagnose(setup, solution, i, targets, solver, settings)
+        return finish(result) if metrics else result
 
 
 def _nonfinite_identifiability(names: list[str], gauges) -> Identifiability:
@@ -414,20 +365,6 @@ def _diagnose(setup: Setup, solution: Solution, i: int, targets, solver: str,
         status = FitStatus.NONFINITE
     if status is FitStatus.CONVERGED and record.rank == 0:
         status = FitStatus.UNDETERMINED
-    metrics = fit_quality = None
-    if finite:
-        tgt = np.concatenate([t.image[t.mask].reshape(-1) for t in targets])
-        fit_px = np.concatenate([img[t.mask].reshape(-1) for img, t in zip(images, targets)])
-        tss = float(np.sum((tgt - tgt.mean()) ** 2))
-        r2 = 1.0 - float(np.sum((fit_px - tgt) ** 2)) / max(tss, 1e-300)
-        if status is FitStatus.CONVERGED and r2 < _MIN_R2:
-            status = FitStatus.POOR_FIT
-        per = [image_metrics(img, t.image, t.mask) for img, t in zip(images, targets)]
-        mean = {k: float(np.mean([getattr(p, k) for p in per]))
-                for k in ("rmse", "psnr", "ssim", "delta_e2000")}
-        metrics = ImageMetrics(**mean, r2=r2, per_target=tuple(per) if len(per) > 1 else ())
-        fit_quality = goodness(images, targets, record.rank,
-                               model_error=float(settings.get("model_error", 0.0)))
     message = status.message
     if record.at_bound:
         message += "; at a bound: " + "; ".join(record.at_bound)
@@ -436,7 +373,7 @@ def _diagnose(setup: Setup, solution: Solution, i: int, targets, solver: str,
     return FitResult(
         model=setup.model, status=status, message=message, iterations=solution.steps[i],
         loss_history=solution.history[i], time_s={}, lights=lights, gain=float(gain),
-        std=std_lists, identifiability=record, metrics=metrics, n_residuals=n,
-        rss=float(rss), solver=solver, free=tuple(setup.free), goodness=fit_quality,
+        std=std_lists, identifiability=record, metrics=None, n_residuals=n,
+        rss=float(rss), solver=solver, free=tuple(setup.free), goodness=None,
         settings=settings,
         initial_lights=list(setup.base), images=images, targets=list(targets))

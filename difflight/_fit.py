@@ -23,7 +23,8 @@ import jax
 import numpy as np
 
 from ._cache import release_if_crowded
-from ._diagnostics import diagnose
+from ._diagnostics import diagnose, finish
+from ._lights import SpotLight
 from ._monitor import Monitor
 from ._options import DEFAULT_FREE, FitOptions
 from ._problem import build_problem, stack
@@ -93,39 +94,57 @@ def recheck(first: FitResult, targets, scene, options: FitOptions, *, free: Free
             lights: Sequence | None = None, monitor: Monitor | None = None) -> FitResult:
     """A converged fit ``first`` that is inconsistent with its image (``Goodness.consistent``
     False: far above the noise and the model-error floor, with structured residuals), or a
-    poor one (``poor_fit``), solved again from the image's first guess (``init="auto"``)
-    and spread starts (``multistart`` at least :data:`RESTARTS`); the lower of the two is
-    kept. If it is consistent it is returned ``converged``, its message saying so; otherwise
-    it ends ``local_minimum`` where the restarts found a point more than 1% lower (the loss
-    has several minima) and ``model_mismatch`` where they did not (the scene, light type or
-    model does not match). Stopped by the monitor during the second solve, the lower of the
-    two ends ``interrupted``. ``time_s`` and ``iterations`` count both solves."""
+    poor one (``poor_fit``), solved again. Where a spot's cone collapsed (:func:`_reopened`)
+    it is first solved again from its own point with the penumbra re-opened; if that is not
+    consistent, from the image's first guess (``init="auto"``) and spread starts
+    (``multistart`` at least :data:`RESTARTS`). The lowest is kept. If it is consistent it
+    is returned ``converged``, its message saying so; otherwise it ends ``local_minimum``
+    where the restarts found a point more than 1% lower (the loss has several minima) and
+    ``model_mismatch`` where they did not (the scene, light type or model does not match).
+    Stopped by the monitor during a second solve, the lowest ends ``interrupted``.
+    ``time_s`` and ``iterations`` count every solve."""
     monitor = Monitor() if monitor is None else monitor
     g = first.goodness
-    monitor.stage(f"inconsistent with the image (chi2/dof {g.chi2_model:.3g} with the "
-                  f"model-error floor, autocorrelation {g.autocorr:.2f}): solving again from "
-                  "the image's first guess and spread starts")
-    starts = max(options.multistart, RESTARTS)
-    again = _fit_once(targets, scene, options.replace(init="auto", multistart=starts),
-                      free, lights, monitor)
-    better = math.isfinite(again.rss) and again.rss < first.rss
-    best = again if better else first
-    time_s = {k: first.time_s.get(k, 0.0) + again.time_s.get(k, 0.0)
-              for k in set(first.time_s) | set(again.time_s)}
-    how = (f"first solve inconsistent with the image (chi2/dof {g.chi2_model:.3g} with the "
-           f"{100 * g.model_error:g}% model-error floor, autocorrelation {g.autocorr:.2f}); "
-           f"solved again from the image's first guess and {starts - 1} spread starts")
-    iterations = first.iterations + again.iterations
-    if again.status is FitStatus.INTERRUPTED:
+    head = (f"first solve inconsistent with the image (chi2/dof {g.chi2_model:.3g} with the "
+            f"{100 * g.model_error:g}% model-error floor, autocorrelation {g.autocorr:.2f})")
+    runs, how, labels = [], [], []
+    reopened = _reopened(first)
+    if reopened is not None:
+        monitor.stage(f"inconsistent with the image (chi2/dof {g.chi2_model:.3g} with the "
+                      f"model-error floor, autocorrelation {g.autocorr:.2f}): solving again "
+                      "from its own point with the cone's penumbra re-opened")
+        runs.append(_fit_once(targets, scene, options.replace(init="scene", multistart=1),
+                              free, reopened, monitor))
+        how.append("from its own point with the collapsed penumbra re-opened (theta "
+                   f"{_REOPEN:g} phi, falloff 1)")
+        labels.append("the re-opened solve")
+    if not runs or not (runs[-1].status is FitStatus.INTERRUPTED or _consistent(runs[-1])):
+        monitor.stage(f"inconsistent with the image (chi2/dof {g.chi2_model:.3g} with the "
+                      f"model-error floor, autocorrelation {g.autocorr:.2f}): solving again "
+                      "from the image's first guess and spread starts")
+        starts = max(options.multistart, RESTARTS)
+        runs.append(_fit_once(targets, scene, options.replace(init="auto", multistart=starts),
+                              free, lights, monitor))
+        how.append(f"from the image's first guess and {starts - 1} spread starts")
+        labels.append("the restart from the image's first guess")
+    time_s = {k: sum(r.time_s.get(k, 0.0) for r in [first, *runs])
+              for k in set(first.time_s).union(*(r.time_s for r in runs))}
+    iterations = first.iterations + sum(r.iterations for r in runs)
+    lowest = min(runs, key=lambda r: r.rss if math.isfinite(r.rss) else math.inf)
+    best = lowest if math.isfinite(lowest.rss) and lowest.rss < first.rss else first
+    how = (f"{head}; solved again " + ", then ".join(how) + "; kept "
+           + next((lb for r, lb in zip(runs, labels) if r is best), "the first solve (no lower)"))
+    if any(r.status is FitStatus.INTERRUPTED for r in runs):
         return dataclasses.replace(best, status=FitStatus.INTERRUPTED, time_s=time_s,
                                    iterations=iterations,
                                    message=f"{FitStatus.INTERRUPTED.message}; {how}")
-    if best.status is FitStatus.CONVERGED and not _inconsistent(best):
+    if _consistent(best):
         return dataclasses.replace(best, message=f"{best.message}; {how}", time_s=time_s,
                                    iterations=iterations)
-    if best is again and best.status not in (FitStatus.CONVERGED, FitStatus.POOR_FIT):
+    if best is not first and best.status not in (FitStatus.CONVERGED, FitStatus.POOR_FIT):
+        how += f" (but it ended {best.status.value}: the first solve kept)"
         best = first  # the restart ended worse in kind (max_steps, nonfinite): keep the first
-    status = (FitStatus.LOCAL_MINIMUM if again.rss < first.rss * (1 - 0.01)
+    status = (FitStatus.LOCAL_MINIMUM if lowest.rss < first.rss * (1 - 0.01)
               else FitStatus.MODEL_MISMATCH)
     g = best.goodness
     tail = best.message[len(best.status.message):]  # at-bound and undetermined notes
@@ -133,6 +152,37 @@ def recheck(first: FitResult, targets, scene, options: FitOptions, *, free: Free
         best, status=status, time_s=time_s, iterations=iterations,
         message=f"{status.message} (chi2/dof {g.chi2_model:.3g} with the model-error floor, "
                 f"residual autocorrelation {g.autocorr:.2f}){tail}; {how}")
+
+
+def _consistent(result: FitResult) -> bool:
+    return result.status is FitStatus.CONVERGED and not _inconsistent(result)
+
+
+# A spot whose cone collapsed (theta under _COLLAPSED of phi, at the transform's floor, or
+# over 1 - _COLLAPSED of it: no penumbra, or no inner cone) is solved again with theta
+# _REOPEN phi and falloff 1. E3's LM failures (16 of 21) ended at theta 0.16 or theta = phi
+# with the position 0.1-0.3 m off; from their own points re-opened, 6 of 6 probed reached
+# the truth (from the image's first guess and spread starts: 0 of 6).
+_COLLAPSED = 0.1
+_REOPEN = 0.6
+
+
+def _reopened(result: FitResult) -> list | None:
+    """``result``'s lights with each collapsed spot's penumbra re-opened (theta and falloff
+    where free), or None where no free cone collapsed."""
+    lights, changed = list(result.lights), False
+    for i, (lt, names) in enumerate(zip(lights, result.free)):
+        if not (isinstance(lt, SpotLight) and "theta" in names):
+            continue
+        theta, phi = float(lt.theta), float(lt.phi)
+        if _COLLAPSED * phi < theta < (1 - _COLLAPSED) * phi:
+            continue
+        dtype = np.asarray(lt.theta).dtype
+        lights[i] = dataclasses.replace(
+            lt, theta=np.asarray(_REOPEN * phi, dtype),
+            falloff=np.asarray(1.0, dtype) if "falloff" in names else lt.falloff)
+        changed = True
+    return lights if changed else None
 
 
 def _fit_once(targets, scene, options: FitOptions, free, lights, monitor,
@@ -149,12 +199,15 @@ def _fit_once(targets, scene, options: FitOptions, free, lights, monitor,
                      hold_shape=leave_bounds)
     t0 = time.perf_counter()
     result = diagnose(setup, solution, 0, setup.targets, solver=options.solver,
-                      settings=setup.settings(options))
+                      settings=setup.settings(options), metrics=False)
+    again = (leave_bounds and bool(result.identifiability.inward)
+             and result.status is not FitStatus.INTERRUPTED)
+    if not again:
+        result = finish(result)  # else only if it stays the best (_leave_bounds)
     result.time_s = {"setup": t_setup, "compile": solution.compile_s,
                      "solve": solution.solve_s, "diagnostics": time.perf_counter() - t0,
                      "total": time.perf_counter() - t_start}
-    if (leave_bounds and result.identifiability.inward
-            and result.status is not FitStatus.INTERRUPTED):
+    if again:
         result = _leave_bounds(result, problem.refs, targets, scene, options, free, monitor)
     return result
 
@@ -208,6 +261,11 @@ def _leave_bounds(first: FitResult, refs, targets, scene, options: FitOptions, f
         best = again
     how = ("; " + ", ".join(left) + " stopped at 0 where the loss falls inside: solved "
            "again from inside" + ("" if best is not first else " (no lower)"))
+    if best is first:
+        t0 = time.perf_counter()
+        best = finish(first)
+        time_s["diagnostics"] += time.perf_counter() - t0
+        time_s["total"] += time.perf_counter() - t0
     return dataclasses.replace(best, message=best.message + how, time_s=time_s,
                                iterations=iterations)
 

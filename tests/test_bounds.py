@@ -53,3 +53,30 @@ def test_oblique_wall_attenuation_leaves_its_false_bound(tmp_path):
                                rtol=0.01)
     assert "solved again from inside" in res.message
     assert res.identifiability.inward == ()
+    assert res.metrics is not None and res.goodness is not None  # of the solve kept
+
+
+def test_first_solve_kept_gets_its_metrics(tmp_path, monkeypatch):
+    """Where the solve from inside is no lower (here: made to end non-finite), the first solve
+    is kept, and its image metrics and goodness, left out while it might be replaced, are
+    there."""
+    import dataclasses
+
+    from difflight import _fit
+
+    path = os.path.join(tmp_path, "scene.toml")
+    with open(path, "w") as f:
+        f.write(scene_text(48, 12, GUESSES["rough"]))
+    scene = dl.load_scene(path)
+    target = exact_image(scene.camera, 1).astype(np.float32)
+    once = _fit._fit_once
+
+    def no_lower(*args, leave_bounds=True, **kw):
+        res = once(*args, leave_bounds=leave_bounds, **kw)
+        return res if leave_bounds else dataclasses.replace(res, rss=float("nan"))
+    monkeypatch.setattr(_fit, "_fit_once", no_lower)
+    res = dl.fit(target, scene, dl.FitOptions(shading="pixel"))
+    assert "solved again from inside (no lower)" in res.message
+    assert res.identifiability.inward != ()
+    assert res.metrics is not None and res.goodness is not None
+    assert res.metrics.rmse > 0 and res.time_s["diagnostics"] > 0

@@ -10,7 +10,8 @@ from common import EIGHT_BIT, photo
 from fit_scenes import GUESS, TRUE, _scene
 
 import difflight as dl
-from difflight._diagnostics import goodness, identifiability
+from difflight._diagnostics import identifiability
+from difflight._goodness import goodness
 from difflight._noise import NoiseEstimate
 from difflight._targets import Target
 

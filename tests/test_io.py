@@ -384,7 +384,7 @@ def test_one_bit_png(tmp_path: Path) -> None:
 def test_image_metrics_delta_e_matches_colour_science() -> None:
     """Mean CIEDE2000 of image_metrics (scikit-image) against colour-science's chain."""
     colour = pytest.importorskip("colour")
-    from difflight._diagnostics import image_metrics
+    from difflight._metrics import image_metrics
 
     rng = np.random.default_rng(3)
     a = rng.random((24, 20, 3))

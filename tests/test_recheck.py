@@ -48,7 +48,8 @@ def test_a_far_start_is_solved_again_from_the_image(photo):
     assert plain.status is not dl.FitStatus.CONVERGED or not plain.goodness.consistent
     r = dl.fit(target, scene, OPTIONS, lights=[far])
     assert r.status is dl.FitStatus.CONVERGED and r.goodness.consistent
-    assert "solved again from the image's first guess" in r.message
+    assert "then from the image's first guess" in r.message  # the re-opened cone did not do
+    assert "kept the restart from the image's first guess" in r.message
     assert abs(math.degrees(float(r.lights[0].phi)) - 50.0) < 0.5
     assert abs(math.degrees(float(r.lights[0].theta)) - 25.0) < 1.0
     assert r.time_s["total"] > plain.time_s["total"] * 0.5  # both solves counted
@@ -106,3 +107,24 @@ def test_stopped_during_the_second_solve_ends_interrupted(photo):
     r = dl.fit(target, scene, OPTIONS, lights=[off], monitor=_StopAtSecondSolve())
     assert r.status is dl.FitStatus.INTERRUPTED
     assert "solved again" in r.message
+
+
+def test_only_a_collapsed_free_cone_is_reopened():
+    """_reopened: theta at the floor or at phi gets 0.6 phi and falloff 1 (where free); an
+    open cone, or one whose theta is held, is left alone."""
+    from difflight._fit import _reopened
+
+    def result(theta_deg, free=("theta", "phi", "falloff")):
+        lt = _spot(theta=math.radians(theta_deg), phi=math.radians(50.0), falloff=0.3)
+        return dl.FitResult(model="d3d9", status=dl.FitStatus.CONVERGED, message="",
+                            iterations=1, loss_history=[1.0], time_s={}, lights=[lt],
+                            gain=1.0, std=[{}], identifiability=None, metrics=None,
+                            n_residuals=1, rss=1.0, solver="lm", free=(free,))
+    for collapsed in (0.16, 4.9, 45.1, 50.0):
+        (lt,) = _reopened(result(collapsed))
+        assert math.degrees(float(lt.theta)) == pytest.approx(30.0, rel=1e-6)
+        assert float(lt.falloff) == 1.0 and math.degrees(float(lt.phi)) == pytest.approx(50.0)
+    assert _reopened(result(25.0)) is None
+    assert _reopened(result(0.16, free=("phi", "falloff"))) is None
+    (lt,) = _reopened(result(0.16, free=("theta", "phi")))
+    assert float(lt.falloff) == pytest.approx(0.3)  # held: kept
