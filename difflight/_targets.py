@@ -2,7 +2,8 @@
 
 ``mask="auto"`` keeps the pixels the geometry covers, drops pixels clipped at white (no
 information) and marks channels at code 0 as *censored* ("at most the black level"), which the
-fitter treats with a censored-Gaussian residual instead of as zeros.
+fitter treats with a censored-Gaussian residual instead of as zeros. A float image's exact
+zeros are censored ("at most 0") where they are noise clipped at 0 (:func:`clipped_noise`).
 """
 
 from __future__ import annotations
@@ -110,7 +111,9 @@ def prepare_targets(targets, scenes, mask="auto", levels=None, colourspace=None
 
     ``mask="auto"`` keeps pixels the geometry covers and drops clipped pixels (any channel at
     the file's clip level: 8/16-bit images); channels at code 0 are marked *censored* (the
-    fit treats them as "at most the black level", not as 0). ``"none"`` keeps every pixel; a
+    fit treats them as "at most the black level", not as 0), and so are the exact zeros of
+    a float image (EXR, or an array without ``levels``) where they are noise clipped at 0
+    (:func:`clipped_noise`). ``"none"`` keeps every pixel; a
     path or an (H, W) array is a user mask (non-zero = fit) combined with the geometry
     coverage. ``levels=(black, white)`` gives the censoring levels of array targets (linear;
     files know their own). ``colourspace`` overrides what image files say their colour space
@@ -162,6 +165,8 @@ def prepare_targets(targets, scenes, mask="auto", levels=None, colourspace=None
             clipped = np.any(_file_rgb(image, info) >= clip - 1e-6, axis=-1)
         if black is not None:
             dark = image <= black  # channels at code 0: censored, "at most black"
+        elif clip is None and clipped_noise(image):
+            black, dark = 0.0, image <= 0.0  # a noisy float image clipped at 0
         if isinstance(mask, str) and mask == "auto":
             m = covered & ~clipped
         elif isinstance(mask, str) and mask == "none":
@@ -195,6 +200,32 @@ def prepare_targets(targets, scenes, mask="auto", levels=None, colourspace=None
                           black=0.0 if black is None else black, fragments=frags,
                           info=info))
     return out
+
+
+# Share of a float image's exact zeros with a positive 4-neighbour in the same channel above
+# which they are noise clipped at 0 (censored, "at most 0"), not dark regions. Measured: 1%
+# noise clipped at 0 on issue 11's numpy wall 0.93-0.94 (at 0.01% noise too); the noise-free
+# numpy wall 0.006 and difflight's demo render 0.009; the Mitsuba and Cycles EXRs 0.007-0.030,
+# but 0.82 and 0.997 on the two with a floor (Monte Carlo zeros among lit pixels).
+_INTERLEAVED = 0.5
+
+
+def clipped_noise(image: np.ndarray) -> bool:
+    """Whether the exact zeros of float ``image`` (H, W, 3) are noise clipped at 0: most of
+    them (:data:`_INTERLEAVED`) next to a positive value of their channel. Uncensored, such
+    zeros read as measured zeros and lift the fit outside a spot's cone (phi 0.05-0.12
+    degrees wide at 1% noise on issue 11's wall, 2-3 sd)."""
+    zero = image <= 0.0
+    n = int(zero.sum())
+    if n == 0:
+        return False
+    pos = image > 0.0
+    near = np.zeros_like(zero)
+    near[1:] |= pos[:-1]
+    near[:-1] |= pos[1:]
+    near[:, 1:] |= pos[:, :-1]
+    near[:, :-1] |= pos[:, 1:]
+    return int((zero & near).sum()) > _INTERLEAVED * n
 
 
 def _turned(info, shape) -> str:

@@ -41,3 +41,27 @@ def test_fast_jacobian_matches_jacfwd(tobit, sensor):
     np.testing.assert_allclose(jac, ref, rtol=1e-9, atol=1e-11 * float(jnp.max(jnp.abs(ref))))
 
 
+
+
+def test_float_zeros_censored_only_where_they_are_clipped_noise(tmp_path):
+    """A float target's exact zeros are censored ("at most 0") where noise was clipped at 0
+    (zeros interleaved with positive values), not where they are a dark region of a
+    noise-free render; an EXR file is read the same way."""
+    from difflight._targets import prepare_targets
+
+    scene = _scene(TRUE, res=48, subdiv=16)
+    clean = np.asarray(dl.render(scene), np.float32)
+    (t,) = prepare_targets(clean, scene)
+    assert (clean <= 0).sum() > 100 and not t.censored.any()  # dark, not censored
+    rng = np.random.default_rng(0)
+    noisy = np.maximum(clean + rng.normal(0, 0.01 * clean.max(), clean.shape), 0)
+    noisy = noisy.astype(np.float32)
+    (t,) = prepare_targets(noisy, scene)
+    zeros = (noisy <= 0) & t.mask[..., None]
+    assert zeros.sum() > 100 and np.array_equal(t.censored, zeros) and t.black == 0.0
+    path = str(tmp_path / "noisy.exr")
+    dl.write_image(path, noisy)
+    (t_exr,) = prepare_targets(path, scene)
+    assert np.array_equal(t_exr.censored, zeros)
+    (t_lv,) = prepare_targets(noisy, scene, levels=(-1.0, 10.0))  # levels given: theirs
+    assert not t_lv.censored.any()
