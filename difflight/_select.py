@@ -243,7 +243,8 @@ def select_model(targets, scene, options: FitOptions = FitOptions(), *, models=M
 
     Every model is fitted with one spot first. Two-spot candidates are fitted only where the
     best one-spot fit is above the floor (otherwise none can score better), from the model's
-    one-spot fit plus a second spot that also frees its ``diffuse`` (its share of the light):
+    one-spot fit (for a spill, the first guess where that did not find its cone) plus a second spot
+    that also frees its ``diffuse`` (its share of the light):
     aimed at a region of light the best one-spot fit leaves unexplained off its axis
     (:func:`separate_spot`; both spots then free ``direction`` too), or else a wider, dimmer
     spill on the same axis (:func:`spill_guess`, hot spot plus spill). Work is shared: the
@@ -318,8 +319,13 @@ def select_model(targets, scene, options: FitOptions = FitOptions(), *, models=M
             free2 = [tuple(dict.fromkeys(free + ("direction",))),
                      tuple(dict.fromkeys(free + ("diffuse", "direction")))]
         for model, single in singles.items():
-            start = spots[0] if single.status.value in ("nonfinite", "diverged") else \
-                single.lights[0]
+            # From the one-spot fit; a spill pair only where that found its cone, else from
+            # the first guess (E4's spot plus spill: d3d9's one spot at phi 180 / theta 0.16
+            # / falloff 21 widened to a spill ended at RMSE 0.0206, the guess widened at the
+            # truth, 0.0035). A separate pair keeps the fit, which found one of the lights.
+            failed = single.status.value in ("nonfinite", "diverged")
+            start = spots[0] if failed or (separate is None and not _cone_fitted(single)) \
+                else single.lights[0]
             second = spill_guess(start) if separate is None else separate
             starts[model, 2] = ([start, second], free2)
             res = _candidate_fit(targets, scene, options, model, *starts[model, 2], monitor)
