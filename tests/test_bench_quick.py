@@ -28,3 +28,19 @@ def test_bench_quick(tmp_path, capsys):
     for title in ("## Render", "## Fit", "## Scaling", "## Memory", "## Floor", "## Peers",
                   "## Realistic targets", "## Targets"):
         assert title in text, title
+
+
+def test_bench_batch_quick(tmp_path, capsys):
+    """Section batch (vmapped table and a streaming --batch run with its memory samples;
+    no forced-device subprocesses) end to end."""
+    import bench
+
+    assert bench.main(["--quick", "--out-dir", str(tmp_path), "--sections", "batch",
+                       "--batch-res", "32", "--batch-devices", "none", "--batch-stream", "3",
+                       "--stream-res", "32"]) == 0
+    doc = json.loads((tmp_path / "bench.json").read_text())
+    assert doc["errors"] == {}
+    batch = doc["batch"]
+    assert batch["rows"] and batch["stream"] and batch["scaling"] == []
+    text = (tmp_path / "bench.md").read_text()
+    assert "## Batched fits" in text

@@ -73,3 +73,24 @@ def test_no_second_llvm_in_the_test_process():
     with open("/proc/self/maps") as f:
         libs = sorted({ln.split()[-1] for ln in f if "libLLVM" in ln})
     assert not libs, f"libLLVM loaded in the test process: {libs}"
+
+
+def test_coverage_quick(tmp_path, capsys):
+    """experiments/coverage.py on the numpy target (two encodings, two draws each): the
+    rows and the tables are written, every row judged."""
+    import importlib.util
+    import json
+    import pathlib
+
+    # by path: the name is also coverage.py's (pytest-cov imports that one first)
+    path = pathlib.Path(__file__).parents[1] / "experiments" / "coverage.py"
+    spec = importlib.util.spec_from_file_location("experiments_coverage", path)
+    coverage = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(coverage)
+    assert coverage.main(["--quick", "--targets", "numpy", "--encodings", "exr,png",
+                          "--out-dir", str(tmp_path)]) == 0
+    rows = [json.loads(line) for line in (tmp_path / "coverage-rows.jsonl").open()]
+    assert len(rows) == 4 and {r["encoding"] for r in rows} == {"exr", "png"}
+    assert all(isinstance(r["silent"], bool) and r["truth"]["z"] for r in rows)
+    text = (tmp_path / "coverage.md").read_text()
+    assert "## Against the truth" in text and "| numpy | exr |" in text
