@@ -150,7 +150,8 @@ def identifiability(J: np.ndarray, gauge: np.ndarray, residual: np.ndarray,
             "undetermined": sorted(undetermined), "std": std, "cov": cov,
             "correlation": corr, "noise_sigma": math.sqrt(sigma2), "rss": rss, "n": n,
             "std_gauss_newton": np.sqrt(np.maximum(np.diag(cov_gn), 0.0)),
-            "covariance": covariance}
+            "covariance": covariance, "gram": gram,
+            "jtr": Jt @ np.asarray(residual, np.float64)}
 
 
 def _at_bounds(lights, free_per) -> list[str]:
@@ -224,7 +225,7 @@ def _loose(lights, free_per, names: list[str], std, undetermined: set[int]) -> l
 _INWARD_CHI2 = 25.0  # a bound the loss leaves: moving inside lowers chi-square by more
 
 
-def _inward(J: np.ndarray, r: np.ndarray, nat: np.ndarray, names: list[str], refs,
+def _inward(gram: np.ndarray, jtr: np.ndarray, nat: np.ndarray, names: list[str], refs,
             sigma: float) -> list[str]:
     """Attenuation coefficients at their bound 0 (under 0.1% of the light's attenuation at
     its reference distance) that the loss would leave: the Gauss-Newton step along that
@@ -234,9 +235,14 @@ def _inward(J: np.ndarray, r: np.ndarray, nat: np.ndarray, names: list[str], ref
     sigmoid saturated there and its gradient vanished. Measured: traps on issue 11's
     oblique wall predicted 723-1128 (the truth's loss was 10^3-10^8 times lower); the
     Mitsuba and Cycles oblique renders' inverse-square bound 79-146 (a solve from inside
-    lowered the loss by 0.2-0.6%). :func:`difflight._fit.fit` solves again from inside."""
-    J = np.asarray(J, np.float64)
-    r = np.asarray(r, np.float64)
+    lowered the loss by 0.2-0.6%). :func:`difflight._fit.fit` solves again from inside.
+
+    From the Gram matrix ``gram`` = J^T J and ``jtr`` = J^T r (float64, of
+    :func:`identifiability`): with I the other parameters, the coefficient's column with
+    them refitted has squared norm h = G_jj - G_jI G_II^+ G_Ij and meets the refitted
+    residual in g = b_j - G_jI G_II^+ b_I (11-14 ms on the tall J at 256^2 before)."""
+    gram = np.asarray(gram, np.float64)
+    jtr = np.asarray(jtr, np.float64)
     if not sigma > 0:
         return []
     at_bound = []
@@ -249,13 +255,13 @@ def _inward(J: np.ndarray, r: np.ndarray, nat: np.ndarray, names: list[str], ref
             at_bound += [j for k, j in enumerate(cols) if terms[k] <= 1e-3 * terms.sum()]
     if not at_bound:
         return []
-    inner = [j for j in range(J.shape[1]) if j not in at_bound]
-    Ji = J[:, inner]
-    proj = np.linalg.pinv(Ji.T @ Ji) @ Ji.T  # least-squares refit of the inner parameters
+    inner = [j for j in range(gram.shape[0]) if j not in at_bound]
+    pinv = np.linalg.pinv(gram[np.ix_(inner, inner)])
     out = []
     for j in at_bound:
-        col = J[:, j] - Ji @ (proj @ J[:, j])  # the coefficient's column, inner ones refitted
-        g, h = float(col @ (r - Ji @ (proj @ r))), float(col @ col)
+        cross = gram[j, inner] @ pinv  # G_jI G_II^+
+        g = float(jtr[j] - cross @ jtr[inner])
+        h = float(gram[j, j] - cross @ gram[inner, j])
         if g < 0 and h > 0 and g * g / h / sigma**2 > _INWARD_CHI2:
             out.append(names[j])
     return sorted(out)
@@ -336,7 +342,8 @@ def _diagnose(setup: Setup, solution: Solution, i: int, targets, solver: str,
         ident["unidentified"] += _loose(lights, setup.free, nat_names, ident["std"],
                                         undetermined)
         ident["undetermined"] = sorted(undetermined)
-        inward = _inward(J, r, np.asarray(nat), nat_names, problem.refs, ident["noise_sigma"])
+        inward = _inward(ident["gram"], ident["jtr"], np.asarray(nat), nat_names,
+                         problem.refs, ident["noise_sigma"])
         record = Identifiability(
             rank=ident["rank"], n_free=ident["n_free"],
             condition_number=ident["condition_number"],

@@ -28,7 +28,7 @@ def test_inward_names_only_bounds_the_loss_would_leave():
 
     def named(pull):
         r = noise - pull * J[:, 1]  # the loss falls as attenuation[0] grows when pull > 0
-        return _inward(J, r, nat, NAMES, np.ones(1), float(np.std(r)))
+        return _inward(J.T @ J, J.T @ r, nat, NAMES, np.ones(1), float(np.std(r)))
 
     assert named(1.0) == ["light0.attenuation[0]"]
     assert named(-1.0) == []  # a genuine bound: the loss rises inside
@@ -36,7 +36,23 @@ def test_inward_names_only_bounds_the_loss_would_leave():
     inside = nat.copy()
     inside[1] = 0.3
     r = noise - J[:, 1]
-    assert _inward(J, r, inside, NAMES, np.ones(1), float(np.std(r))) == []  # not at 0
+    assert _inward(J.T @ J, J.T @ r, inside, NAMES, np.ones(1), float(np.std(r))) == []
+
+    # Written out on the tall J: the column refitted on the others, against the residual
+    # refitted; the Gram-matrix form decides the same on both sides of the threshold.
+    inner = [0, 2, 3]
+    Ji = J[:, inner]
+    proj = np.linalg.pinv(Ji.T @ Ji) @ Ji.T
+    col = J[:, 1] - Ji @ (proj @ J[:, 1])
+    decided = set()
+    for pull in np.geomspace(1e-5, 1e-2, 31):
+        r = noise - pull * J[:, 1]
+        sigma = float(np.std(r))
+        g, h = col @ (r - Ji @ (proj @ r)), col @ col
+        want = g < 0 and g * g / h / sigma**2 > 25.0
+        assert named(pull) == (["light0.attenuation[0]"] if want else []), pull
+        decided.add(bool(want))
+    assert decided == {True, False}  # the sweep crosses the threshold
 
 
 def test_oblique_wall_attenuation_leaves_its_false_bound(tmp_path):
