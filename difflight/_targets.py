@@ -211,11 +211,14 @@ _INTERLEAVED = 0.5
 
 
 def clipped_noise(image: np.ndarray) -> bool:
-    """Whether the exact zeros of float ``image`` (H, W, 3) are noise clipped at 0: most of
-    them (:data:`_INTERLEAVED`) next to a positive value of their channel. Uncensored, such
-    zeros read as measured zeros and lift the fit outside a spot's cone (phi 0.05-0.12
-    degrees wide at 1% noise on issue 11's wall, 2-3 sd)."""
-    zero = image <= 0.0
+    """Whether the exact zeros of float ``image`` (H, W, 3) are noise clipped at 0: nothing
+    below 0 (an image with negative values kept its noise, and its zeros are measurements),
+    and most zeros (:data:`_INTERLEAVED`) next to a positive value of their channel.
+    Uncensored, such zeros read as measured zeros and lift the fit outside a spot's cone
+    (phi 0.05-0.12 degrees wide at 1% noise on issue 11's wall, 2-3 sd)."""
+    if np.any(image < 0.0):
+        return False
+    zero = image == 0.0
     n = int(zero.sum())
     if n == 0:
         return False

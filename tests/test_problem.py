@@ -45,8 +45,9 @@ def test_fast_jacobian_matches_jacfwd(tobit, sensor):
 
 def test_float_zeros_censored_only_where_they_are_clipped_noise(tmp_path):
     """A float target's exact zeros are censored ("at most 0") where noise was clipped at 0
-    (zeros interleaved with positive values), not where they are a dark region of a
-    noise-free render; an EXR file is read the same way."""
+    (zeros interleaved with positive values, nothing below 0), not where they are a dark
+    region of a noise-free render, nor where the noise kept its negative values; an EXR file
+    is read the same way."""
     from difflight._targets import prepare_targets
 
     scene = _scene(TRUE, res=48, subdiv=16)
@@ -65,3 +66,7 @@ def test_float_zeros_censored_only_where_they_are_clipped_noise(tmp_path):
     assert np.array_equal(t_exr.censored, zeros)
     (t_lv,) = prepare_targets(noisy, scene, levels=(-1.0, 10.0))  # levels given: theirs
     assert not t_lv.censored.any()
+    kept = (clean + rng.normal(0, 0.01 * clean.max(), clean.shape)).astype(np.float32)
+    kept[:4] = 0.0  # some exact zeros, but negative values too: the noise was not clipped
+    (t_neg,) = prepare_targets(kept, scene)
+    assert (kept < 0).any() and not t_neg.censored.any()
