@@ -108,20 +108,18 @@ def recheck(first: FitResult, targets, scene, options: FitOptions, *, free: Free
     head = (f"first solve inconsistent with the image (chi2/dof {g.chi2_model:.3g} with the "
             f"{100 * g.model_error:g}% model-error floor, autocorrelation {g.autocorr:.2f})")
     runs, how, labels = [], [], []
+    said = (f"inconsistent with the image (chi2/dof {g.chi2_model:.3g} with the model-error "
+            f"floor, autocorrelation {g.autocorr:.2f}): solving again from ")
     reopened = _reopened(first)
     if reopened is not None:
-        monitor.stage(f"inconsistent with the image (chi2/dof {g.chi2_model:.3g} with the "
-                      f"model-error floor, autocorrelation {g.autocorr:.2f}): solving again "
-                      "from its own point with the cone's penumbra re-opened")
+        monitor.stage(said + "its own point with the cone's penumbra re-opened")
         runs.append(_fit_once(targets, scene, options.replace(init="scene", multistart=1),
                               free, reopened, monitor))
         how.append("from its own point with the collapsed penumbra re-opened (theta "
                    f"{_REOPEN:g} phi, falloff 1)")
         labels.append("the re-opened solve")
     if not runs or not (runs[-1].status is FitStatus.INTERRUPTED or _consistent(runs[-1])):
-        monitor.stage(f"inconsistent with the image (chi2/dof {g.chi2_model:.3g} with the "
-                      f"model-error floor, autocorrelation {g.autocorr:.2f}): solving again "
-                      "from the image's first guess and spread starts")
+        monitor.stage(said + "the image's first guess and spread starts")
         starts = max(options.multistart, RESTARTS)
         runs.append(_fit_once(targets, scene, options.replace(init="auto", multistart=starts),
                               free, lights, monitor))
