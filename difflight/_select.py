@@ -243,8 +243,8 @@ def select_model(targets, scene, options: FitOptions = FitOptions(), *, models=M
 
     Every model is fitted with one spot first. Two-spot candidates are fitted only where the
     best one-spot fit is above the floor (otherwise none can score better), from the model's
-    one-spot fit (for a spill, the first guess where that did not find its cone) plus a second spot
-    that also frees its ``diffuse`` (its share of the light):
+    one-spot fit (for a spill, the first guess where that did not find its cone) plus a
+    second spot that also frees its ``diffuse`` (its share of the light):
     aimed at a region of light the best one-spot fit leaves unexplained off its axis
     (:func:`separate_spot`; both spots then free ``direction`` too), or else a wider, dimmer
     spill on the same axis (:func:`spill_guess`, hot spot plus spill). Work is shared: the
@@ -282,7 +282,7 @@ def select_model(targets, scene, options: FitOptions = FitOptions(), *, models=M
             opts, origin = options.replace(init="scene"), f" (from {source}'s fit)"
         res = _candidate_fit(targets, scene, opts, model, *starts[model, 1], monitor,
                              origin)
-        if origin and res.status.value in ("nonfinite", "diverged"):  # a start unsuited
+        if origin and _failed(res):  # a start unsuited
             starts[model, 1] = ([spots[0]], [free])
             res = _candidate_fit(targets, scene, options, model, *starts[model, 1], monitor)
         singles[model] = res
@@ -323,9 +323,8 @@ def select_model(targets, scene, options: FitOptions = FitOptions(), *, models=M
             # the first guess (E4's spot plus spill: d3d9's one spot at phi 180 / theta 0.16
             # / falloff 21 widened to a spill ended at RMSE 0.0206, the guess widened at the
             # truth, 0.0035). A separate pair keeps the fit, which found one of the lights.
-            failed = single.status.value in ("nonfinite", "diverged")
-            start = spots[0] if failed or (separate is None and not _cone_fitted(single)) \
-                else single.lights[0]
+            start = spots[0] if _failed(single) or (
+                separate is None and not _cone_fitted(single)) else single.lights[0]
             second = spill_guess(start) if separate is None else separate
             starts[model, 2] = ([start, second], free2)
             res = _candidate_fit(targets, scene, options, model, *starts[model, 2], monitor)
@@ -361,6 +360,11 @@ def _rank(candidates: list[Candidate]) -> None:
 # in session 9, it took 37 iterations on the Cycles facing wall against 69, but ended in
 # worse minima on E4's flat top and bell: RMSE 0.0257 and 0.0096 against 0.0178 and 0.0077).
 _BOTH_CONES = ("d3d9", "paper", "gltf")
+
+
+def _failed(res: FitResult) -> bool:
+    """Ended non-finite or diverged: no start for another candidate."""
+    return res.status.value in ("nonfinite", "diverged")
 
 
 def _cone_fitted(res: FitResult) -> bool:
