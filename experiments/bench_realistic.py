@@ -49,6 +49,7 @@ def realistic_targets(quick: bool) -> list[dict]:
         eq = doc["d3d9_equivalent"]
         out.append(dict(name=name, renderer="cycles", dir="blender", quads=t.quads,
                         position=t.position, direction=t.direction, res=doc["resolution"][0],
+                        profile=smoothstep_profile(t),
                         nominal=dict(phi_deg=t.spot_size_deg, theta_deg=eq["nominal_theta_deg"]),
                         best=eq.get("image_space") or image_space_equivalent(
                             t.quads, t.position, t.direction, smoothstep_profile(t), eq,
@@ -58,10 +59,11 @@ def realistic_targets(quick: bool) -> list[dict]:
         lt = t.light
         nominal = dict(phi_deg=2 * lt.cutoff_angle, theta_deg=2 * lt.beam_width,
                        falloff=doc["d3d9_equivalent"]["falloff"])
-        best = image_space_equivalent(t.quads, lt.position, lt.direction,
-                                      _mitsuba_profile(lt.cutoff_angle, lt.beam_width),
-                                      nominal, doc["resolution"][0])
+        profile = _mitsuba_profile(lt.cutoff_angle, lt.beam_width)
+        best = image_space_equivalent(t.quads, lt.position, lt.direction, profile, nominal,
+                                      doc["resolution"][0])
         out.append(dict(name=name, renderer="mitsuba", dir="mitsuba", quads=t.quads,
+                        profile=profile,
                         position=lt.position, direction=lt.direction,
                         res=doc["resolution"][0], nominal=nominal, best=best, guess=ROUGH))
     return out[:1] if quick else out

@@ -11,9 +11,13 @@ Targets (each independent of difflight's renderer):
 * ``mitsuba``: Mitsuba 3's spot on the oblique wall (``data/mitsuba/spot_oblique``), and
   ``cycles``: Blender Cycles' (``data/blender/cycles_oblique``), fitted with the default
   options from the rough guess of ``experiments/bench_realistic.py``. Their truth is the
-  D3D9 cone closest to the render (``image_space_equivalent``, numpy least squares over the
-  pixels): theta and phi only, since the renderers' falloff and attenuation have no D3D9
-  counterpart.
+  D3D9 light closest to the render with the fit's free set (``image_space_equivalent`` with
+  the attenuation free, numpy least squares over the pixels of the renderer's own spot
+  profile, independent of difflight): theta, phi and falloff (the attenuation terms' scale
+  follows the profile's unit intensity, not the render's, so they are not compared).
+  Until session 11 the truth held the attenuation at the renderers' inverse square, which
+  the fit does not: that moved Cycles' theta by 0.33 degrees, 2.6 reported sd (the line
+  "D3D9 equivalents" below gives both).
 
 Encodings of each target: linear EXR (float32) plus Gaussian noise; 8-bit sRGB PNG; JPEG at
 quality 95 and 80 (PIL, 4:2:0). Noise: Gaussian, sd 1% of the target's peak, added in linear
@@ -44,6 +48,7 @@ import numpy as np
 from bench_realistic import DATA, _guess_light, realistic_targets
 from common import RESULTS, machine, md_table, write_text
 from exact_photo import GUESSES, TRUTH, exact_image, scene_text
+from make_blender_targets import image_space_equivalent
 
 import difflight as dl
 
@@ -85,10 +90,13 @@ def targets(names: list[str], quick: bool, tmp: str) -> list[dict]:
         tg = real[name]
         scene = dl.load_scene(os.path.join(DATA, tg["dir"], name + ".toml"))
         clean = dl.read_image(os.path.join(DATA, tg["dir"], name + ".exr"))
+        eq = image_space_equivalent(tg["quads"], tg["position"], tg["direction"],
+                                    tg["profile"], tg["best"], tg["res"],
+                                    free_attenuation=True)
         out.append(dict(name=key, clean=clean, scene=scene,
                         lights=[_guess_light(scene, tg["guess"])], options=dl.FitOptions(),
-                        truth={"theta_deg": tg["best"]["theta_deg"],
-                               "phi_deg": tg["best"]["phi_deg"]}))
+                        truth={k: eq[k] for k in ("theta_deg", "phi_deg", "falloff")},
+                        held={k: tg["best"][k] for k in ("theta_deg", "phi_deg")}))
     if "numpy" in names:
         res, subdiv = (64, 16) if quick else (192, 32)
         path = os.path.join(tmp, "numpy.toml")
@@ -135,6 +143,20 @@ def pseudo_truth(tg: dict, tmp: str) -> dict:
     return {k: v[0] for k, v in fitted(res).items()}
 
 
+def equivalents_line(rows: list[dict]) -> str:
+    """The renderers' truths: the D3D9 equivalent with the fit's free set, and with the
+    attenuation held at inverse square (the bench's 'best')."""
+    seen: dict = {}
+    for r in rows:
+        if r.get("held_value") and r["target"] not in seen:
+            seen[r["target"]] = (r["truth_value"], r["held_value"])
+    parts = [f"{name}: theta {t['theta_deg']:.3f}, phi {t['phi_deg']:.3f}, falloff "
+             f"{t['falloff']:.3f} (attenuation held: theta {h['theta_deg']:.3f}, phi "
+             f"{h['phi_deg']:.3f})" for name, (t, h) in seen.items()]
+    return ("D3D9 equivalents (the truth of each renderer's target, attenuation free): "
+            + "; ".join(parts) + ".") if parts else ""
+
+
 def _z(err: float, sd) -> float | None:
     return None if sd in (None, 0) else err / sd
 
@@ -148,7 +170,8 @@ def one(tg: dict, encoding: str, draw: int, tmp: str, rng) -> dict:
     row = dict(target=tg["name"], encoding=encoding, draw=draw, status=res.status.value,
                value={k: v[0] for k, v in vals.items()}, sd={k: v[1] for k, v in vals.items()},
                sd_gn={k: v[2] for k, v in vals.items()},
-               covariance=res.identifiability.covariance, wall_s=wall)
+               covariance=res.identifiability.covariance, wall_s=wall,
+               truth_value=tg["truth"], held_value=tg.get("held"))
     for label, ref in (("truth", tg["truth"]), ("pseudo", tg["pseudo"])):
         err = {k: vals[k][0] - x for k, x in ref.items()}
         row[label] = {"err": err, "z": {k: _z(e, vals[k][1]) for k, e in err.items()},
@@ -272,9 +295,10 @@ def main(argv=None) -> int:
           __doc__.split("\n\n", 1)[1].rsplit("\n\n", 1)[0], "",
           "Covariances used: " + ", ".join(f"{m} ({t} px tiles)" if t else str(m)
                                            for m, t in tiles) + ".", "",
-          silent_line(rows), "",
+          silent_line(rows), "", equivalents_line(rows), "",
           "## Against the truth", "",
-          "The numpy target's six parameters; the renderers' D3D9-equivalent theta and phi.",
+          "The numpy target's six parameters; the renderers' D3D9-equivalent theta, phi "
+          "and falloff.",
           ""] + summary(rows, "truth") + [""] + tables(rows, "truth") + [
           "", "## Against the pseudo-truth (the fit of the noise-free render)", "",
           "What the sandwich is built to cover: the scatter of the fit about the value the "

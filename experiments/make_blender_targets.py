@@ -163,28 +163,41 @@ def d3d9_ramp(rho, phi_deg: float, theta_deg: float, falloff: float):
 
 
 def image_space_equivalent(quads, position, direction, profile, nominal: dict,
-                           res: int = 128) -> dict:
+                           res: int = 128, free_attenuation: bool = False) -> dict:
     """The D3D9 spot (phi, theta, falloff) whose image is closest, in least squares over
     the pixels, to a renderer's spot profile ``profile(cos off-axis)`` on ``quads`` (direct
     light, Lambertian, the same camera): the best any D3D9 light can do, which the fit
     should find, as against the renderer's nominal cone (the two differ where the ramp
-    shapes do). Computed by ray casting in numpy, independent of difflight."""
+    shapes do). Computed by ray casting in numpy, independent of difflight.
+
+    By default the attenuation is held at the renderer's inverse square and the brightness
+    at the profile's. With ``free_attenuation`` the three attenuation terms are fitted too
+    (they carry the brightness), as difflight's default fit frees them: the projection with
+    the fit's own free set, which is what a fit converges to as the noise vanishes (the
+    pseudo-true values of a misspecified model). The terms' scale follows the profile's unit
+    intensity, not the render's, so only the cone and falloff are comparable."""
     from scipy.optimize import least_squares
 
     _, rho, geo, d = cast_pixels(quads, position, direction, res)
-    geo = geo / d**2
-    target = geo * profile(rho)
+    target = geo / d**2 * profile(rho)
+    x0 = [nominal["phi_deg"], nominal["theta_deg"], nominal.get("falloff", 1.0)]
+    lo, hi, scale = [1.0, 0.1, 0.1], [179.0, 178.0, 20.0], [1.0, 1.0, 0.1]
+    if free_attenuation:
+        x0, lo, hi = x0 + [0.0, 0.0, 1.0], lo + [0.0] * 3, hi + [np.inf] * 3
+        scale = "jac"
 
     def d3d9(x):
-        return geo * d3d9_ramp(rho, *x) - target
+        att = x[3] + d * (x[4] + x[5] * d) if free_attenuation else d**2
+        return geo * d3d9_ramp(rho, *x[:3]) / att - target
 
-    x0 = [nominal["phi_deg"], nominal["theta_deg"], nominal.get("falloff", 1.0)]
-    sol = least_squares(d3d9, x0, bounds=([1.0, 0.1, 0.1], [179.0, 178.0, 20.0]),
-                        x_scale=[1.0, 1.0, 0.1], diff_step=1e-4)
-    phi, theta, falloff = (float(x) for x in sol.x)
-    return {"phi_deg": round(phi, 3), "theta_deg": round(theta, 3),
-            "falloff": round(falloff, 3),
-            "rms_over_max": round(float(np.sqrt(np.mean(sol.fun**2)) / target.max()), 5)}
+    sol = least_squares(d3d9, x0, bounds=(lo, hi), x_scale=scale, diff_step=1e-4)
+    phi, theta, falloff = (float(x) for x in sol.x[:3])
+    out = {"phi_deg": round(phi, 3), "theta_deg": round(theta, 3),
+           "falloff": round(falloff, 3),
+           "rms_over_max": round(float(np.sqrt(np.mean(sol.fun**2)) / target.max()), 5)}
+    if free_attenuation:
+        out["attenuation"] = [float(a) for a in sol.x[3:]]
+    return out
 
 
 def smoothstep_profile(t: Target):
