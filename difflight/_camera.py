@@ -16,6 +16,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
+from ._arrays import device_array
+
 __all__ = ["Camera"]
 
 
@@ -94,8 +96,8 @@ class Camera(eqx.Module):
         extent = width if fov_axis == "x" else height
         focal = (extent / 2) / half
         dtype = jnp.result_type(float)
-        return cls(eye=jnp.asarray(eye_np, dtype), rotation=jnp.asarray(rotation, dtype),
-                   focal=jnp.asarray(focal, dtype), width=int(width), height=int(height),
+        return cls(eye=device_array(eye_np, dtype), rotation=device_array(rotation, dtype),
+                   focal=device_array(focal, dtype), width=int(width), height=int(height),
                    near=float(near), far=float(far))
 
     def to_camera(self, points: Float[Array, "*N 3"]) -> Float[Array, "*N 3"]:

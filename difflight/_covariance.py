@@ -43,17 +43,17 @@ def auto_tile(shape: tuple[int, int]) -> int:
     return max(_MIN_TILE, round(math.sqrt(shape[0] * shape[1]) / _TILES_PER_SIDE))
 
 
-def tile_ids(shapes, tile: int, blocks: int) -> np.ndarray:
-    """The tile of every residual row before masking: ``blocks`` copies (plain rows, then
-    censored rows, as :meth:`difflight._problem._Problem.residuals` orders them) of each
-    target's (H, W, 3) rows in order; tiles are numbered apart across targets."""
+def tile_ids(shapes, tile: int) -> np.ndarray:
+    """The tile of every residual row before masking: each target's (H, W, 3) rows in order
+    (one per channel, as :meth:`difflight._problem._Problem.residuals` orders them); tiles
+    are numbered apart across targets."""
     per_target, offset = [], 0
     for h, w in shapes:
         ty, tx = -(-h // tile), -(-w // tile)
         ids = ((np.arange(h)[:, None] // tile) * tx + np.arange(w)[None, :] // tile)
         per_target.append(np.repeat(ids.reshape(-1), 3) + offset)
         offset += ty * tx
-    return np.concatenate(per_target * blocks)
+    return np.concatenate(per_target)
 
 
 def _occupied(tiles: np.ndarray) -> tuple[np.ndarray, int]:
@@ -100,7 +100,7 @@ def combine(cov_gn: np.ndarray, cov_sandwich: np.ndarray) -> np.ndarray:
     return out
 
 
-def tile_candidates(shapes, keep: np.ndarray, blocks: int, tile: int | None):
+def tile_candidates(shapes, keep: np.ndarray, tile: int | None):
     """``(tile_px, row tiles)`` to try in order: ``tile`` alone when given, else the default
     side halved down to 4 pixels."""
     shapes = [tuple(s[:2]) for s in shapes]
@@ -110,7 +110,7 @@ def tile_candidates(shapes, keep: np.ndarray, blocks: int, tile: int | None):
         sides = [auto_tile(shapes[0])]
         while sides[-1] // 2 >= 4:
             sides.append(sides[-1] // 2)
-    return [(s, tile_ids(shapes, s, blocks)[keep]) for s in sides]
+    return [(s, tile_ids(shapes, s)[keep]) for s in sides]
 
 
 def estimate(J: np.ndarray, residual: np.ndarray, bread: np.ndarray, cov_gn: np.ndarray,

@@ -26,7 +26,6 @@ from __future__ import annotations
 import math
 
 import equinox as eqx
-import jax.numpy as jnp
 import numpy as np
 
 from . import _covariance
@@ -250,7 +249,7 @@ def _inward(gram: np.ndarray, jtr: np.ndarray, nat: np.ndarray, names: list[str]
         cols = [names.index(f"light{i}.attenuation[{k}]") for k in range(3)
                 if f"light{i}.attenuation[{k}]" in names]
         if len(cols) == 3:
-            d = float(refs[i]) if refs is not None else 1.0
+            d = float(np.asarray(refs)[i]) if refs is not None else 1.0
             terms = np.maximum(np.asarray(nat, np.float64)[cols], 0.0) * d ** np.arange(3)
             at_bound += [j for k, j in enumerate(cols) if terms[k] <= 1e-3 * terms.sum()]
     if not at_bound:
@@ -265,6 +264,12 @@ def _inward(gram: np.ndarray, jtr: np.ndarray, nat: np.ndarray, names: list[str]
         if g < 0 and h > 0 and g * g / h / sigma**2 > _INWARD_CHI2:
             out.append(names[j])
     return sorted(out)
+
+
+@eqx.filter_jit
+def _lights_at(problem: _Problem, u):
+    """(lights, exposure gain) at ``u``: one compiled program, not ~20 eager operations."""
+    return problem.lights(u)
 
 
 @eqx.filter_jit
@@ -302,18 +307,17 @@ def _diagnose(setup: Setup, solution: Solution, i: int, targets, solver: str,
     problem, u, status = solution.problems[i], solution.u[i], solution.status[i]
     layout = setup.layout
     status = FitStatus(status.value)
-    lights, gain = problem.lights(u)
-    finite = bool(jnp.all(jnp.isfinite(u)))
+    lights, gain = _lights_at(problem, u)
+    finite = bool(np.all(np.isfinite(np.asarray(u))))
     if finite:
         imgs, nat, r, J = _at_solution(problem, u)
         images = [np.asarray(x) for x in imgs]
     else:
         images = [np.full_like(t.image, np.nan) for t in targets]
-    rows = [np.asarray(m).reshape(-1) > 0 for m in problem.masks]
-    if problem.tobit:
-        rows += [np.asarray(c).reshape(-1) > 0 for c in problem.censored]
-    keep = np.concatenate(rows)
-    n_plain = sum(int(np.asarray(m).size) for m in problem.masks)
+    plain_all = np.concatenate([np.asarray(m).reshape(-1) > 0 for m in problem.masks])
+    keep = plain_all.copy()
+    if problem.is_censored():
+        keep |= np.concatenate([np.asarray(c).reshape(-1) > 0 for c in problem.censored])
     nat_keys = layout.natural_names()
     nat_names = [f"light{j}.{k}" + ("" if c is None else f"[{c}]") if j >= 0 else k
                  for j, k, c in nat_keys]
@@ -327,12 +331,11 @@ def _diagnose(setup: Setup, solution: Solution, i: int, targets, solver: str,
         # and float64 alike: it is the data, not the arithmetic, that cannot fix them (with
         # 8-bit noise they would need ~1e4 times the signal of the best-determined one).
         fit_all = np.concatenate([np.asarray(x).reshape(-1) for x in images])
-        plain = (np.arange(keep.size) < n_plain)[keep]
-        fit_rows = np.concatenate([fit_all, np.zeros(keep.size - n_plain)])[keep]
-        noise_mask = plain & noise_rows(r[plain], fit_rows)
+        plain = plain_all[keep]
+        noise_mask = plain.copy()
+        noise_mask[plain] = noise_rows(r[plain], fit_all[keep][plain])
         tiles = _covariance.tile_candidates(
-            [np.shape(m) for m in problem.masks], keep, 2 if problem.tobit else 1,
-            settings.get("covariance_tile"))
+            [np.shape(m) for m in problem.masks], keep, settings.get("covariance_tile"))
         ident = identifiability(J, layout.gauge_vectors(np.asarray(nat, np.float64)), r,
                                 nat_names, setup.model, _RANK_RTOL, noise_mask=noise_mask,
                                 tiles=tiles,

@@ -134,8 +134,8 @@ def _model(light, seen: _Seen):
     """Per-pixel diffuse brightness of ``light`` (luminance, D3D9 profile)."""
     a = np.asarray(light.attenuation, np.float64)
     d = seen.d
-    out = seen.geo * float(np.mean(light.diffuse)) / np.maximum(a[0] + d * (a[1] + a[2] * d),
-                                                                1e-12)
+    brightness = float(np.mean(np.asarray(light.diffuse)))
+    out = seen.geo * brightness / np.maximum(a[0] + d * (a[1] + a[2] * d), 1e-12)
     if isinstance(light, SpotLight):
         axis = np.asarray(light.direction, np.float64)
         rho = seen.v @ (axis / np.linalg.norm(axis))

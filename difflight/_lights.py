@@ -23,11 +23,19 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
+from ._arrays import device_array
+
 __all__ = ["DirectionalLight", "PointLight", "SpotLight", "Material", "Light", "as_light_list"]
 
 
+def _float_array(x: ArrayLike) -> Array:
+    if isinstance(x, jax.core.Tracer):
+        return jnp.asarray(x, dtype=jnp.result_type(float))
+    return device_array(x, jnp.result_type(float))  # a host value: no compiled conversion
+
+
 def _vec(x: ArrayLike, name: str, size: int = 3) -> Array:
-    a = jnp.asarray(x, dtype=jnp.result_type(float))
+    a = _float_array(x)
     if a.ndim == 0 and size == 1:
         return a
     if a.shape[-1:] != (size,):
@@ -36,8 +44,7 @@ def _vec(x: ArrayLike, name: str, size: int = 3) -> Array:
 
 
 def _scalar(x: ArrayLike, name: str) -> Array:
-    a = jnp.asarray(x, dtype=jnp.result_type(float))
-    return a
+    return _float_array(x)
 
 
 def _concrete(*xs) -> list[np.ndarray] | None:

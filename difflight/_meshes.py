@@ -18,6 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int
 
+from ._arrays import device_array
 from ._lights import Material
 
 __all__ = ["Mesh", "quad", "box", "load_mesh", "merge_meshes", "edge_partners"]
@@ -72,7 +73,7 @@ def _edge_partners(verts, faces) -> Array:
     partner = np.full(lo_e.shape, -1, np.int32)
     partner[order[pair]] = order[pair + 1]
     partner[order[pair + 1]] = order[pair]
-    return jnp.asarray(partner.reshape(f.shape))
+    return device_array(partner.reshape(f.shape))
 
 
 class Mesh(eqx.Module):
@@ -111,8 +112,8 @@ class Mesh(eqx.Module):
 
 
 def _per_vertex_material(material: Material, n: int) -> Material:
-    def bc(x, shape):
-        return jnp.broadcast_to(jnp.asarray(x), shape)
+    def bc(x, shape):  # on the host: broadcasting device arrays compiles once per shape
+        return device_array(np.broadcast_to(np.asarray(x), shape), jnp.result_type(float))
 
     return Material(diffuse=bc(material.diffuse, (n, 3)), ambient=bc(material.ambient, (n, 3)),
                     emissive=bc(material.emissive, (n, 3)),
@@ -123,8 +124,8 @@ def _make(vertices: np.ndarray, normals: np.ndarray, faces: np.ndarray,
           material: Material | None) -> Mesh:
     material = Material() if material is None else material
     dtype = jnp.result_type(float)
-    verts, faces = jnp.asarray(vertices, dtype), jnp.asarray(faces, jnp.int32)
-    return Mesh(vertices=verts, normals=jnp.asarray(normals, dtype), faces=faces,
+    verts, faces = device_array(vertices, dtype), device_array(faces, np.int32)
+    return Mesh(vertices=verts, normals=device_array(normals, dtype), faces=faces,
                 material=_per_vertex_material(material, len(vertices)),
                 partners=_edge_partners(verts, faces))
 

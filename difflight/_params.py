@@ -44,6 +44,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._arrays import device_array
 from ._lights import SpotLight
 
 __all__ = ["FREE_NAMES", "ParamLayout", "attenuation_shape", "parse_free"]
@@ -204,7 +205,7 @@ class ParamLayout:
             elif b.name == "position":
                 u[b.start:b.start + 3] = np.asarray(lt.position)
             # direction: u = 0 is the first guess
-        return jnp.asarray(u, dtype=jnp.result_type(float))
+        return device_array(u, jnp.result_type(float))
 
     def lights(self, u: jnp.ndarray, base: Sequence, refs=None) -> tuple[list, jnp.ndarray]:
         """(lights with the free parameters replaced, exposure gain); ``refs`` as for
@@ -377,4 +378,12 @@ def _replace(light, vals: dict):
 
     keys = list(vals)
     return eqx.tree_at(lambda lt: [getattr(lt, k) for k in keys], light,
-                       [jnp.asarray(vals[k], getattr(light, k).dtype) for k in keys])
+                       [_as(vals[k], getattr(light, k).dtype) for k in keys])
+
+
+def _as(x, dtype):
+    """``x`` as ``dtype``: traced values in the trace, host values without a compiled
+    conversion (see :func:`difflight._cache.device_array`)."""
+    import jax
+
+    return jnp.asarray(x, dtype) if isinstance(x, jax.core.Tracer) else device_array(x, dtype)

@@ -23,6 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._arrays import device_array
 from ._init import auto_guess, scene_pixels
 from ._options import FitOptions
 from ._params import ParamLayout, parse_free
@@ -53,7 +54,8 @@ class _Problem(eqx.Module):
     model: str = eqx.field(static=True)
     shading: str = eqx.field(static=True)
     saturate: bool = eqx.field(static=True)
-    tobit: bool = eqx.field(static=True, default=False)
+    # () 1.0 in the censored stage, else 0.0: traced, so both stages run one compiled solve
+    tobit: jax.Array
 
     def to_u(self, z):
         return self.u0 + z / self.scale
@@ -71,16 +73,27 @@ class _Problem(eqx.Module):
         return self.layout.lights(u, self.base, self.refs)
 
     def residuals_of(self, imgs):
-        """Plain residuals ``img - target`` on fitted channels; with ``tobit``, channels
-        censored at the black level add ``sigma sqrt(-2 log Phi((black - img) / sigma))``
-        (the censored-Gaussian likelihood, as a least-squares residual): a model brighter
-        than the black level there is penalised, a darker one is not."""
-        r = [((img - t) * m).reshape(-1) for img, t, m in zip(imgs, self.targets, self.masks)]
-        if self.tobit:
-            for img, c, b in zip(imgs, self.censored, self.black):
+        """One residual per channel of each target, in order: ``img - target`` on fitted
+        channels; with ``tobit`` on, a channel censored at the black level (never also
+        fitted plainly) has ``sigma sqrt(-2 log Phi((black - img) / sigma))`` instead (the
+        censored-Gaussian likelihood, as a least-squares residual): a model brighter than
+        the black level there is penalised, a darker one is not. Other channels are 0."""
+        def plain(imgs):
+            return [(img - t) * m for img, t, m in zip(imgs, self.targets, self.masks)]
+
+        def with_censored(imgs):
+            out = []
+            for r, img, c, b in zip(plain(imgs), imgs, self.censored, self.black):
                 nll = -2.0 * jax.scipy.special.log_ndtr((b - img) / self.sigma)
-                r.append((self.sigma * jnp.sqrt(jnp.maximum(nll, 0.0) + 1e-30) * c).reshape(-1))
-        return jnp.concatenate(r)
+                out.append(r + self.sigma * jnp.sqrt(jnp.maximum(nll, 0.0) + 1e-30) * c)
+            return out
+
+        r = jax.lax.cond(self.tobit > 0, with_censored, plain, imgs)
+        return jnp.concatenate([x.reshape(-1) for x in r])
+
+    def is_censored(self) -> bool:
+        """Whether the censored stage's residuals are on (host side)."""
+        return bool(np.asarray(self.tobit) > 0)
 
     def residuals(self, u, args=None):
         """Residuals at unconstrained parameters ``u`` (flat)."""
@@ -126,8 +139,6 @@ class _Problem(eqx.Module):
         # its Jacobian row is its derivative in that channel times the channel's tangents.
         r, dr = jax.jvp(self.residuals_of, (imgs,), ([jnp.ones_like(x) for x in imgs],))
         rows = [d.reshape(-1, d.shape[-1]) for d in dimgs]
-        if self.tobit:
-            rows = rows + rows  # the censored rows follow the plain ones, same pixel order
         return r, dr[:, None] * jnp.concatenate(rows, 0)
 
 
@@ -167,14 +178,14 @@ def holding(problem: _Problem, held) -> _Problem:
     """The problem with coordinates ``held`` (indices) kept where they are."""
     keep = np.ones(problem.u0.shape[-1])
     keep[list(held)] = 0.0
-    return dataclasses.replace(problem, keep=jnp.broadcast_to(
-        jnp.asarray(keep, problem.u0.dtype), problem.u0.shape))
+    return dataclasses.replace(problem, keep=device_array(
+        np.broadcast_to(keep, problem.u0.shape), problem.u0.dtype))
 
 
 def restarted(problem: _Problem, u) -> _Problem:
     """The problem started again at ``u``, every coordinate free and preconditioned there."""
-    fresh = dataclasses.replace(problem, u0=u, keep=jnp.ones_like(u),
-                                scale=jnp.ones_like(u))
+    ones = device_array(np.ones(u.shape, u.dtype))
+    fresh = dataclasses.replace(problem, u0=u, keep=ones, scale=ones)
     return precondition(fresh, ["restart"], check=False)
 
 
@@ -188,8 +199,8 @@ def with_censoring(problem: _Problem, u) -> _Problem:
     ok = noise_rows(r[used], fit_vals[used])
     sigma = (math.sqrt(float(np.mean(r[used][ok] ** 2))) if ok.sum() > 10
              else math.sqrt(float(np.mean(r[used] ** 2))))
-    return dataclasses.replace(problem, tobit=True, u0=u,
-                               sigma=jnp.asarray(max(sigma, 1e-6), u.dtype))
+    return dataclasses.replace(problem, tobit=device_array(1.0, u.dtype), u0=u,
+                               sigma=device_array(max(sigma, 1e-6), u.dtype))
 
 
 @eqx.filter_jit
@@ -261,16 +272,19 @@ class Setup:
         refs = reference_distances(group, [_render_cache(t, "vertex") for t in group],
                                    self.base)
         u0 = self.layout.initial(self.base, refs)
+        ones = device_array(np.ones(u0.shape, u0.dtype))
         problem = _Problem(
-            u0=u0, scale=jnp.ones_like(u0), keep=jnp.ones_like(u0),
-            refs=jnp.asarray(refs, u0.dtype), scenes=tuple(t.scene.content() for t in group),
+            u0=u0, scale=ones, keep=ones,
+            refs=device_array(refs, u0.dtype), scenes=tuple(t.scene.content() for t in group),
             fragments=tuple(self._cache_of(t) for t in group),
-            targets=tuple(jnp.asarray(t.image) for t in group),
-            masks=tuple(jnp.asarray(t.mask[..., None] & ~t.censored, jnp.float32)
+            targets=tuple(device_array(t.image) for t in group),
+            masks=tuple(device_array(t.mask[..., None] & ~t.censored, np.float32)
                         for t in group),
-            censored=tuple(jnp.asarray(t.censored, jnp.float32) for t in group),
-            black=tuple(jnp.asarray(t.black, jnp.float32) for t in group),
-            sigma=jnp.asarray(1.0), base=tuple(self.base), layout=self.layout,
+            censored=tuple(device_array(t.censored, np.float32) for t in group),
+            black=tuple(device_array(t.black, np.float32) for t in group),
+            sigma=device_array(1.0, jnp.result_type(float)),
+            tobit=device_array(0.0, jnp.result_type(float)), base=tuple(self.base),
+            layout=self.layout,
             model=self.model, shading=self.shading, saturate=bool(self.saturate))
         return precondition(problem, [t.source for t in group])
 
@@ -337,12 +351,13 @@ def precondition(problem: _Problem, sources, check: bool = True) -> _Problem:
     at the first guess (Marquardt's scaling; optimistix damps with the identity). The norm
     COLUMN_NORM sets optimistix LM's initial damping (lambda = 1) to 1 / COLUMN_NORM^2 of
     the Gauss-Newton curvature, so the first steps are close to Gauss-Newton steps."""
-    peaks, col = _first_look(problem, problem.u0)
-    if check and float(jnp.max(peaks)) <= 1e-6:
+    peaks, col = (np.asarray(x) for x in _first_look(problem, problem.u0))
+    if check and float(np.max(peaks)) <= 1e-6:
         where = "" if len(sources) != 1 else f"{sources[0]}: "
         raise ValueError(f"{where}the first-guess light lights none of the fitted pixels: it "
                          "points away, is outside the view, or its cone falls between the "
                          "vertices of a coarse mesh (more subdivisions or --shading pixel)")
-    fallback = jnp.where(jnp.max(col) > 0, jnp.max(col), 1.0)  # no gradient at all: unit scale
-    col = jnp.where(col > 1e-8 * jnp.max(col), col, fallback) / COLUMN_NORM
-    return dataclasses.replace(problem, scale=col)
+    top = float(np.max(col))
+    fallback = top if top > 0 else 1.0  # no gradient at all: unit scale
+    col = np.where(col > 1e-8 * top, col, fallback) / COLUMN_NORM
+    return dataclasses.replace(problem, scale=device_array(col, problem.u0.dtype))

@@ -18,13 +18,16 @@ import the rasterization kernel.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float, Int
 
+from ._arrays import device_array
 from ._camera import Camera
 
 __all__ = ["RasterSettings", "Fragments", "plan_raster", "RasterOverflowWarning",
@@ -111,15 +114,24 @@ class Fragments(eqx.Module):
         threshold at any pixel; the dropped weight (at most ``K * threshold`` per pixel) is
         moved to nothing, so ``threshold=0`` is exact. Eager only (K depends on the data).
         """
-        order = jnp.argsort(-self.weights, axis=-1)
-        take = lambda x: jnp.take_along_axis(x, order, axis=-1)  # noqa: E731
-        keep = int(jnp.max(jnp.sum(self.weights > threshold, axis=-1)))
-        keep = max(keep, 1)
-        bary = jnp.take_along_axis(self.bary, order[..., None], axis=-2)
-        return Fragments(pix_to_face=take(self.pix_to_face)[..., :keep],
-                         bary=bary[..., :keep, :], weights=take(self.weights)[..., :keep],
-                         background=self.background, zbuf=take(self.zbuf)[..., :keep],
-                         dists=take(self.dists)[..., :keep], overflow=self.overflow)
+        keep = max(int(_busiest(self.weights, threshold)), 1)
+        return _by_weight(self, keep)
+
+
+# Two compiled programs, not ~15 eagerly dispatched ones (each compiles in a fresh process).
+@eqx.filter_jit
+def _busiest(weights, threshold: float):
+    return jnp.max(jnp.sum(weights > threshold, axis=-1))
+
+
+@functools.partial(jax.jit, static_argnums=1)
+def _by_weight(fr: Fragments, keep: int) -> Fragments:
+    order = jnp.argsort(-fr.weights, axis=-1)
+    take = lambda x: jnp.take_along_axis(x, order, axis=-1)[..., :keep]  # noqa: E731
+    bary = jnp.take_along_axis(fr.bary, order[..., None], axis=-2)[..., :keep, :]
+    return Fragments(pix_to_face=take(fr.pix_to_face), bary=bary, weights=take(fr.weights),
+                     background=fr.background, zbuf=take(fr.zbuf), dists=take(fr.dists),
+                     overflow=fr.overflow)
 
 
 # ----------------------------------------------------------------------------------------
@@ -187,6 +199,12 @@ def _pairs(tri, tri_depth, alive, camera, settings, max_pairs: int):
 
 
 @eqx.filter_jit
+def _pair_total(verts, faces, camera, settings):
+    tri, _, alive = _face_screen(verts, faces, camera)
+    return jnp.sum(_tile_ranges(tri, alive, camera, settings)[3])
+
+
+@eqx.filter_jit
 def _bin_stats(verts, faces, camera, settings, max_pairs: int):
     tri, tri_depth, alive = _face_screen(verts, faces, camera)
     _, _, _, count = _tile_ranges(tri, alive, camera, settings)
@@ -214,12 +232,10 @@ def plan_raster(verts, faces, camera: Camera, settings: RasterSettings | None = 
         raise ValueError(
             "rasterize: inside jit the bin capacities must be static; call plan_raster(...) "
             "outside jit and pass its RasterSettings (max_faces_per_tile, max_tile_pairs)")
-    verts = jnp.asarray(verts)
-    faces = jnp.asarray(faces, jnp.int32)
+    verts = device_array(verts)
+    faces = device_array(faces, np.int32)
     camera = camera.subsampled(settings.samples)
-    tri, _, alive = eqx.filter_jit(_face_screen)(verts, faces, camera)
-    _, _, _, count = _tile_ranges(tri, alive, camera, settings)
-    total = int(jnp.sum(count))
+    total = int(_pair_total(verts, faces, camera, settings))
     max_pairs = settings.max_tile_pairs or 1 << max(int(total - 1).bit_length(), 4)
     _, per_tile = _bin_stats(verts, faces, camera, settings, max_pairs)
     per_tile = settings.max_faces_per_tile or _round_up(int(per_tile), 8)

@@ -18,6 +18,7 @@ from typing import Any, TypeVar
 
 import jax.numpy as jnp
 
+from ._arrays import device_array
 from ._camera import Camera
 from ._lighting import MODELS
 from ._lights import DirectionalLight, Light, Material, PointLight, SpotLight, first_broken
@@ -285,7 +286,7 @@ def load_scene(path: str | os.PathLike) -> Scene:
                    for i, data in enumerate(_array_of_tables(file, doc, "lights")))
     dtype = jnp.result_type(float)
     scene = Scene(camera=camera, mesh=merge_meshes(meshes), lights=lights,
-                  global_ambient=jnp.asarray(ambient.get("colour", (0.0, 0.0, 0.0)), dtype),
-                  background=jnp.asarray(background, dtype), raster=raster, source=file,
+                  global_ambient=device_array(ambient.get("colour", (0.0, 0.0, 0.0)), dtype),
+                  background=device_array(background, dtype), raster=raster, source=file,
                   files=(file,) + mesh_files, **settings)
     return plan_scene(scene)

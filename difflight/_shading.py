@@ -20,6 +20,7 @@ import numpy as np
 from jax.custom_derivatives import SymbolicZero
 from jaxtyping import Array, Float, Int
 
+from ._arrays import device_array
 from ._lighting import shade_vertices
 from ._lights import Material
 from ._meshes import Mesh
@@ -211,9 +212,9 @@ def vertex_map(fragments: Fragments, faces: Int[Array, "F 3"], *,
     if transpose:
         extra = _transposed(r, ids[r, c], merged[r, c], h * w, dtype)
     background = np.asarray(fragments.background).reshape(h, n, w, n).mean(axis=(1, 3))
-    return VertexMap(vertex=jnp.asarray(out_ids.reshape(h, w, u)),
-                     coef=jnp.asarray(out_coef.reshape(h, w, u), dtype),
-                     background=jnp.asarray(background, dtype), samples=n, **extra)
+    return VertexMap(vertex=device_array(out_ids.reshape(h, w, u)),
+                     coef=device_array(out_coef.reshape(h, w, u), dtype),
+                     background=device_array(background, dtype), samples=n, **extra)
 
 
 def _transposed(pixel: np.ndarray, vert: np.ndarray, coef: np.ndarray, pixels: int,

@@ -19,6 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._arrays import device_array
 from ._monitor import Monitor
 from ._options import FitOptions
 from ._problem import _Problem, holding, restarted, stack, unstack, with_censoring
@@ -127,8 +128,8 @@ def _starts(z0, scale, options: FitOptions) -> list:
     """The first guess (z = 0) and ``multistart - 1`` perturbed starts (normal, 0.5 in
     unit-column coordinates)."""
     rng = np.random.default_rng(options.seed)
-    return [jnp.zeros_like(z0)] + [
-        jnp.asarray(rng.normal(0.0, 0.5, z0.shape), z0.dtype) * scale
+    return [device_array(np.zeros(z0.shape, z0.dtype))] + [
+        device_array(rng.normal(0.0, 0.5, z0.shape), z0.dtype) * scale
         for _ in range(options.multistart - 1)]
 
 
@@ -171,7 +172,7 @@ def solve(problem: _Problem, options: FitOptions, monitor: Monitor, *, censored:
     place = shards.put if shards else (lambda p: p)
     compile_ = shards.compile if shards else (lambda p, z, c: compile_solve(p, z, c, batched))
     first = place(holding(problem, held) if held else problem)
-    z0 = jnp.zeros_like(first.u0)
+    z0 = device_array(np.zeros(first.u0.shape, first.u0.dtype))
     t0 = time.perf_counter()
     compiled = compile_(first, z0, cfg)
     t_compile = time.perf_counter() - t0

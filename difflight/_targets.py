@@ -91,7 +91,7 @@ def _check_front_facing(scene: Scene, frags, covered: np.ndarray, source: str) -
     """A camera inside or behind the geometry sees the back of its faces: say so."""
     if not covered.any():
         return
-    face = np.asarray(frags.pix_to_face[..., 0])[covered]
+    face = np.asarray(frags.pix_to_face)[..., 0][covered]
     face = face[face >= 0]
     mesh = scene.mesh
     tri = np.asarray(mesh.faces)  # facing per face once, then per covered pixel

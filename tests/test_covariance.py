@@ -21,14 +21,14 @@ def _design():
 
 
 def test_tile_ids_follow_the_residual_rows():
-    ids = _covariance.tile_ids([(5, 7), (2, 3)], 4, 2)
+    ids = _covariance.tile_ids([(5, 7), (2, 3)], 4)
+    assert ids.size == (5 * 7 + 2 * 3) * 3  # one row per channel, censored ones included
     first = ids[: 5 * 7 * 3].reshape(5, 7, 3)
     assert (first[..., 0] == first[..., 2]).all()  # channels of a pixel share its tile
     assert first[0, 0, 0] == 0 and first[0, 4, 0] == 1 and first[4, 0, 0] == 2
     assert first[4, 6, 0] == 3
     second = ids[5 * 7 * 3: 5 * 7 * 3 + 2 * 3 * 3]
     assert set(second) == {4}  # the next target's tiles are numbered apart
-    assert (ids[: ids.size // 2] == ids[ids.size // 2:]).all()  # censored rows follow
     assert _covariance.auto_tile((256, 256)) == 16 and _covariance.auto_tile((64, 64)) == 8
 
 
@@ -36,7 +36,7 @@ def test_sandwich_equals_a_float64_reference_tile_by_tile():
     rng = np.random.default_rng(1)
     J = _design() * rng.uniform(0.5, 2.0, 4)
     r = rng.normal(size=J.shape[0])
-    tiles = _covariance.tile_ids([(H, W)], 8, 1)
+    tiles = _covariance.tile_ids([(H, W)], 8)
     bread = np.linalg.inv(J.T @ J)
     got, count = _covariance.sandwich(J.astype(np.float32), r.astype(np.float32), tiles,
                                       bread, 4)
@@ -55,8 +55,8 @@ def test_robust_sd_covers_where_gauss_newton_does_not():
     than 95%; the tile sandwich's (8 px tiles, over the blocks) about 95%."""
     rng = np.random.default_rng(2)
     J = _design()
-    blocks = _covariance.tile_ids([(H, W)], 8, 1)
-    tiles8 = _covariance.tile_candidates([(H, W, 3)], np.ones(J.shape[0], bool), 1, 8)
+    blocks = _covariance.tile_ids([(H, W)], 8)
+    tiles8 = _covariance.tile_candidates([(H, W, 3)], np.ones(J.shape[0], bool), 8)
     beta = np.array([1.0, -0.5, 0.3, 0.2])
     hit_gn, hit_rb, sd_ratio = [], [], []
     for _ in range(300):
@@ -84,7 +84,7 @@ def test_white_noise_keeps_the_gauss_newton_sd_about():
     J = _design()
     r = rng.normal(0, 0.01, J.shape[0])
     r -= J @ np.linalg.lstsq(J, r, rcond=None)[0]  # residuals at a least-squares solution
-    tiles = _covariance.tile_candidates([(H, W, 3)], np.ones(J.shape[0], bool), 1, None)
+    tiles = _covariance.tile_candidates([(H, W, 3)], np.ones(J.shape[0], bool), None)
     out = identifiability(J, np.zeros((4, 0)), r, NAMES, "d3d9", 1e-6, tiles=tiles)
     ratio = out["std"] / out["std_gauss_newton"]
     assert np.all(ratio >= 1.0) and np.all(ratio < 1.3), ratio
@@ -93,7 +93,7 @@ def test_white_noise_keeps_the_gauss_newton_sd_about():
 def test_too_few_tiles_fall_back_to_gauss_newton_and_say_why():
     J = _design()[: 8 * W * 3]  # 8 rows of pixels: 8 tiles of 8 px, fewer than 10 x rank 4
     r = np.random.default_rng(4).normal(size=J.shape[0])
-    tiles = _covariance.tile_candidates([(8, W, 3)], np.ones(J.shape[0], bool), 1, 8)
+    tiles = _covariance.tile_candidates([(8, W, 3)], np.ones(J.shape[0], bool), 8)
     out = identifiability(J, np.zeros((4, 0)), r, NAMES, "d3d9", 1e-6, tiles=tiles)
     assert out["covariance"]["method"] == "gauss-newton"
     assert "only 8 image tiles" in out["covariance"]["why"]

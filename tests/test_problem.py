@@ -32,7 +32,9 @@ def test_fast_jacobian_matches_jacfwd(tobit, sensor):
                                             levels=(0.002, 10.0) if tobit else None),
         free="theta,phi,falloff,attenuation,diffuse,position,direction", lights=[GUESS])
     problem = setup.problem(setup.targets)
-    problem = dataclasses.replace(problem, tobit=tobit, sigma=jnp.asarray(0.01))
+    problem = dataclasses.replace(problem, tobit=jnp.asarray(float(tobit)),
+                                  sigma=jnp.asarray(0.01))
+    assert problem.is_censored() == tobit and (not tobit or np.asarray(problem.censored[0]).any())
     u = problem.u0 + 0.05 * jnp.arange(problem.u0.size) / problem.u0.size
     r, jac = problem.residuals_and_jac(u)
     np.testing.assert_allclose(r, problem.residuals(u), rtol=1e-10, atol=1e-12)
