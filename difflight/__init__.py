@@ -54,8 +54,10 @@ from ._select import Candidate as Candidate
 from ._select import Selection as Selection
 from ._select import model_error_floor as model_error_floor
 from ._select import select_model as select_model
+from ._shading import SlotMap as SlotMap
 from ._shading import VertexMap as VertexMap
 from ._shading import interpolate as interpolate
 from ._shading import shade_fragments as shade_fragments
+from ._shading import slot_map as slot_map
 from ._shading import vertex_map as vertex_map
 from ._version import __version__ as __version__

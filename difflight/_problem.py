@@ -29,7 +29,7 @@ from ._options import FitOptions
 from ._params import ParamLayout, parse_free
 from ._renderer import apply_vertex_map, light_vertices, lighting_options, render
 from ._scene import Scene
-from ._shading import VertexMap, vertex_map
+from ._shading import VertexMap, slot_map, vertex_map
 from ._targets import Target, prepare_targets, scene_extra
 
 # Jacobi preconditioning: the solver coordinates' Jacobian columns have this norm at the
@@ -219,11 +219,11 @@ def _first_look(problem: _Problem, u0):
 
 
 def _render_cache(target: Target, shading: str):
-    """Fixed-geometry render cache: the VertexMap for Gouraud, else the fragments (which
-    prepare_targets already rasterized)."""
+    """Fixed-geometry render cache of the fragments prepare_targets rasterized: the
+    VertexMap for Gouraud, the SlotMap (the live slots alone) for pixel shading."""
     frags = target.fragments
     if shading != "vertex":
-        return frags
+        return scene_extra(target.scene, "slot_map", lambda: slot_map(frags))
     return scene_extra(target.scene, "vertex_map",
                        lambda: vertex_map(frags, target.scene.mesh.faces, transpose=False,
                                           samples=target.scene.raster.samples))

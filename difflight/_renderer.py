@@ -26,7 +26,7 @@ from ._raster_plan import _CHECK_PIXELS, Fragments, check_memory, raster_work
 from ._rasterizer import rasterize
 from ._scene import Scene, plan_scene
 from ._sensor import blur, expose
-from ._shading import SHADINGS, VertexMap, shade_fragments
+from ._shading import SHADINGS, SlotMap, VertexMap, shade_fragments
 
 __all__ = ["render", "rasterize_scene", "with_sensor", "lighting_options", "light_vertices",
            "apply_vertex_map"]
@@ -88,6 +88,12 @@ def _render(scene: Scene, lights, fragments: Fragments | None, model: str, shadi
         colours = light_vertices(scene, lights, **options)
         return apply_vertex_map(scene, fragments, colours,
                                 jnp.asarray(scene.background, colours.dtype))
+    if isinstance(fragments, SlotMap):
+        colours = shade_fragments(fragments.slots, scene.mesh, lights, shading="pixel",
+                                  **options)
+        image = fragments.apply(colours.reshape(-1, 3),
+                                jnp.asarray(scene.background, colours.dtype))
+        return expose(image, scene.raster.samples, scene.raster.psf_sigma_px)
     if fragments is None:
         fragments = rasterize(scene.mesh.vertices, scene.mesh.faces, scene.camera, scene.raster,
                               partners=scene.mesh.partners)
@@ -97,7 +103,7 @@ def _render(scene: Scene, lights, fragments: Fragments | None, model: str, shadi
 
 
 def render(scene: Scene, lights=None, *, model: str | None = None, shading: str | None = None,
-           fragments: Fragments | VertexMap | None = None, saturate: bool | None = None,
+           fragments: Fragments | VertexMap | SlotMap | None = None, saturate: bool | None = None,
            specular: bool | None = None, check_domain: bool = True,
            samples: int | None = None, psf_sigma_px: float | None = None
            ) -> Float[Array, "H W 3"]:
@@ -110,7 +116,8 @@ def render(scene: Scene, lights=None, *, model: str | None = None, shading: str 
             ``"pixel"``, default ``scene.shading``; ``saturate``, ``specular``: default from the
             scene.
         fragments: precomputed :func:`rasterize_scene` output (geometry and camera fixed),
-            or its :func:`vertex_map` (vertex shading only, fastest); ``None`` rasterizes
+            or its :func:`vertex_map` (vertex shading only, fastest) or ``slot_map`` (pixel
+            shading only, the live slots alone); ``None`` rasterizes
             inside the call (differentiable in vertex positions).
         samples: N x N sub-pixel samples per pixel, default ``scene.raster.samples``;
             ``psf_sigma_px``: Gaussian optical blur in pixels, default
@@ -131,6 +138,9 @@ def render(scene: Scene, lights=None, *, model: str | None = None, shading: str 
     if isinstance(fragments, VertexMap) and shading != "vertex":
         raise ValueError("render: a VertexMap serves vertex shading only; pass the Fragments "
                          "for shading='pixel'")
+    if isinstance(fragments, SlotMap) and shading != "pixel":
+        raise ValueError("render: a SlotMap serves pixel shading only; pass the Fragments "
+                         "or a VertexMap for shading='vertex'")
     scene = with_sensor(scene, samples, psf_sigma_px, plan=False)
     if fragments is not None:
         n, cam = scene.raster.samples, scene.camera

@@ -26,7 +26,8 @@ from ._lights import Material
 from ._meshes import Mesh
 from ._raster_plan import Fragments
 
-__all__ = ["interpolate", "shade_fragments", "SHADINGS", "VertexMap", "vertex_map"]
+__all__ = ["interpolate", "shade_fragments", "SHADINGS", "SlotMap", "slot_map", "VertexMap",
+           "vertex_map"]
 
 Shading = Literal["vertex", "pixel"]
 SHADINGS: tuple[str, ...] = ("vertex", "pixel")
@@ -239,3 +240,56 @@ def _transposed(pixel: np.ndarray, vert: np.ndarray, coef: np.ndarray, pixels: i
     t_vertex[row] = vert
     return {"t_vertex": jnp.asarray(t_vertex), "t_pixel": jnp.asarray(t_pixel),
             "t_coef": jnp.asarray(t_coef, dtype)}
+
+
+class SlotMap(eqx.Module):
+    """Per-pixel shading of fixed geometry at only the fragment slots that carry weight.
+
+    A Fragments' K slots per pixel hold mostly zero weight (K is the busiest pixel's count;
+    on a 256^2 wall with 8192 faces K = 2 while 83% of the pixels have one live slot and
+    the rest none), and ``shade_fragments`` lights every slot. Here the S live slots are
+    listed once (``slots``: Fragments of shape (S, 1, 1), lit by ``shade_fragments``) and
+    each (sub-)pixel gathers its up to U of them: ``image[h, w] = sum_u coef[h, w, u] *
+    colour[index[h, w, u]] + background[h, w] * bg``, with index S (colour 0) for padding.
+    Exact: the dropped slots have weight 0 (:func:`slot_map`). Pixel shading only; with
+    ``samples`` N > 1 the image is at sub-pixel resolution, as the Fragments' blend is.
+    """
+
+    slots: Fragments
+    index: Int[Array, "H W U"]
+    coef: Float[Array, "H W U"]
+    background: Float[Array, "H W"]
+
+    def apply(self, colours: Float[Array, "S C"], bg: Float[Array, " C"]
+              ) -> Float[Array, "H W C"]:
+        padded = jnp.concatenate([colours, jnp.zeros((1, colours.shape[-1]), colours.dtype)])
+        return _gather(self.index, self.coef, padded) + self.background[..., None] * bg
+
+
+def slot_map(fragments: Fragments) -> SlotMap:
+    """The :class:`SlotMap` of ``fragments`` (host side, once per fixed geometry)."""
+    w = np.asarray(fragments.weights)
+    live = w > 0
+    h, wd, _ = w.shape
+    count = live.sum(-1)
+    u = max(int(count.max()), 1)
+    s = int(live.sum())
+    pix, slot = np.nonzero(live.reshape(h * wd, -1))  # row-major: each pixel's slots in order
+    col = (np.cumsum(live.reshape(h * wd, -1), 1) - 1)[pix, slot]
+    index = np.full((h * wd, u), s, np.int32)
+    coef = np.zeros((h * wd, u), w.dtype)
+    index[pix, col] = np.arange(s, dtype=np.int32)
+    coef[pix, col] = w.reshape(h * wd, -1)[pix, slot]
+    flat = live.reshape(-1)
+
+    def take(x, tail=()):
+        return device_array(np.asarray(x).reshape((-1,) + tail)[flat].reshape((s, 1, 1) + tail))
+
+    slots = Fragments(pix_to_face=take(fragments.pix_to_face), bary=take(fragments.bary, (3,)),
+                      weights=take(fragments.weights), background=device_array(np.zeros((s, 1),
+                                                                                        w.dtype)),
+                      zbuf=take(fragments.zbuf), dists=take(fragments.dists),
+                      overflow=fragments.overflow)
+    return SlotMap(slots=slots, index=device_array(index.reshape(h, wd, u)),
+                   coef=device_array(coef.reshape(h, wd, u)),
+                   background=device_array(np.asarray(fragments.background)))

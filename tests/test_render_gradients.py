@@ -160,6 +160,51 @@ def test_vertex_map_gradients(setup, transpose):
     _assert_grads_match(grad, fd, "d3d9", f"d3d9/vertex map/transpose={transpose}")
 
 
+def test_slot_map_gradients(setup):
+    """The SlotMap path (the fitter's cache for pixel shading: the live slots alone) gives
+    the fragments' image and their gradients, against finite differences too."""
+    scene, frags, weights = setup
+    sm = dl.slot_map(frags)
+    assert sm.slots.pix_to_face.shape[0] == int((np.asarray(frags.weights) > 0).sum())
+    p0 = jnp.asarray(P0)
+    np.testing.assert_allclose(
+        dl.render(scene, light_from(p0), fragments=sm, shading="pixel", saturate=False),
+        dl.render(scene, light_from(p0), fragments=frags, shading="pixel", saturate=False),
+        rtol=1e-12, atol=1e-14)
+    grad, fd = _grad_and_fd(p0, scene, sm, weights, model="d3d9", shading="pixel")
+    _assert_grads_match(grad, fd, "d3d9", "d3d9/slot map")
+    ref, _ = _grad_and_fd(p0, scene, frags, weights, model="d3d9", shading="pixel")
+    np.testing.assert_allclose(grad, ref, rtol=1e-10, atol=1e-12)
+    with pytest.raises(ValueError, match="pixel shading only"):
+        dl.render(scene, light_from(p0), fragments=sm, shading="vertex")
+
+
+def test_slot_map_with_silhouettes_and_a_sensor():
+    """Where pixels hold several live slots (a box's silhouettes and creases over the
+    background) and with 2 x 2 sub-pixels and an optical blur, the SlotMap renders the
+    fragments' image, in forward and reverse mode."""
+    material = dl.Material(diffuse=(0.6, 0.5, 0.4), ambient=(0.1, 0.1, 0.1))
+    camera = dl.Camera.look_at((1.6, -2.4, 1.3), (0, 0, 0), (0, 0, 1), 45.0, "x", 20, 16)
+    scene = dl.Scene(camera=camera, mesh=dl.box((0, 0, 0), (1.2, 1.0, 0.8), 3, material),
+                     lights=(light_from(P0),), global_ambient=jnp.asarray([0.02] * 3),
+                     background=jnp.asarray([0.05, 0.1, 0.02]),
+                     raster=dl.RasterSettings(samples=2, psf_sigma_px=0.6))
+    scene = dl.plan_scene(scene)
+    frags = dl.rasterize_scene(scene)
+    live = (np.asarray(frags.weights) > 0).sum(-1)
+    assert live.max() >= 2 and (live == 0).any()  # several live slots, and background
+    sm = dl.slot_map(frags)
+
+    def image(p, f):
+        return dl.render(scene, light_from(p), fragments=f, shading="pixel", saturate=False)
+
+    p0 = jnp.asarray(P0)
+    np.testing.assert_allclose(image(p0, sm), image(p0, frags), rtol=1e-12, atol=1e-14)
+    for jac in (jax.jacfwd, jax.jacrev):
+        a, b = jac(image)(p0, sm), jac(image)(p0, frags)
+        np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-12 * float(jnp.abs(b).max()))
+
+
 def test_vertex_map_transpose_in_every_mode(setup):
     """Forward mode, reverse mode, vmap of grad and the gradient with respect to the map's
     own coefficients agree between the transposed and the plain VertexMap."""
