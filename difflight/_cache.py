@@ -66,7 +66,10 @@ def enable_persistent_cache(path: str | None = None) -> bool:
         os.makedirs(path, exist_ok=True)
     except OSError:
         return False
+    from ._export import set_folder
+
     jax.config.update("jax_compilation_cache_dir", path)
+    set_folder(os.path.join(path, "difflight-exported"))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
     return True

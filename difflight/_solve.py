@@ -86,8 +86,8 @@ def _run(compiled: _Compiled, problem, z0, cfg: _Config, monitor: Monitor, batch
                 stopped = True
                 break
             t0 = time.perf_counter()
-            carry = jax.block_until_ready(compiled.steps(problem, carry, jnp.asarray(
-                step + chunk), cfg))
+            carry = jax.block_until_ready(compiled.steps(problem, carry, device_array(
+                step + chunk, jnp.result_type(int)), cfg))
             dt = time.perf_counter() - t0
             now = int(np.max(np.asarray(carry[0])))
             hist = lead(carry[4])

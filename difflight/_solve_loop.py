@@ -17,22 +17,26 @@ import dataclasses
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import lineax as lx
 import numpy as np
-import optimistix as optx
 
+from ._arrays import device_array
+from ._export import load_or_export
 from ._options import FitOptions
 from ._params import SATURATED
 from ._problem import COLUMN_NORM, _fields, _merge, _Problem
+
 
 # The damped Gauss-Newton system [J; sqrt(lambda) I] dz = [r; 0] is solved through its normal
 # equations (p x p, Cholesky) rather than a QR of the (n + p) x p matrix: XLA's QR of a tall
 # matrix costs ~8 ms at n = 196608, p = 6 on 2 CPU cores, the normal equations well under 1.
 # The Jacobi scaling of the coordinates keeps J^T J well conditioned.
-_LM_LINEAR_SOLVER = lx.Normal(lx.Cholesky())
 def _make_solver(name: str, rtol: float, atol: float):
+    import lineax as lx  # imported where a solve is traced: a fresh process whose solve
+    import optimistix as optx  # comes from its exported programs never needs them (0.2 s)
+
     if name == "lm":
-        return optx.LevenbergMarquardt(rtol=rtol, atol=atol, linear_solver=_LM_LINEAR_SOLVER)
+        return optx.LevenbergMarquardt(rtol=rtol, atol=atol,
+                                       linear_solver=lx.Normal(lx.Cholesky()))
     if name == "gn":
         return optx.GaussNewton(rtol=rtol, atol=atol)
     if name == "dogleg":
@@ -42,8 +46,16 @@ def _make_solver(name: str, rtol: float, atol: float):
     raise ValueError(f"unknown solver {name!r}")
 
 
+def _successful():
+    import optimistix as optx
+
+    return optx.RESULTS.successful
+
+
 def _state_loss(state, fallback):
     """Loss at the accepted point, read from the solver state when it holds it."""
+    import optimistix as optx
+
     info = getattr(state, "f_info", None)
     if isinstance(info, optx.FunctionInfo.ResidualJac):
         return 0.5 * jnp.sum(info.residual**2)
@@ -248,7 +260,7 @@ def _loop(problem: _Problem, z_like, cfg: _Config):
             extra, i, hist, loss,
             (lambda: stationary(state.f_info, z_new, loss)) if use_stationary else None,
             use_ftol=use_ftol)
-        done = done | stop | (result != optx.RESULTS.successful)
+        done = done | stop | (result != _successful())
         return (i + 1, z_new, eqx.partition(state, eqx.is_array)[0], done, hist, extra)
 
     return loss_of, start, step
@@ -348,7 +360,12 @@ def compile_solve(problem: _Problem, z0, cfg: _Config, batched: bool = False) ->
     return compiled
 
 
-def _trace_and_compile(problem: _Problem, z0, cfg: _Config, batched: bool) -> _Compiled:
+def _trace_and_compile(problem: _Problem, z0, cfg: _Config, batched: bool):
+    if not batched:  # from its exported programs where a persistent cache is on
+        exported = load_or_export(problem, z0, cfg, device_array(1, jnp.result_type(int)),
+                                  _start_impl, _steps_impl)
+        if exported is not None:
+            return exported
     if batched:
         start, steps = _solve_start_batch, _solve_steps_batch
         c_start = start.lower(problem, z0, cfg).compile()
