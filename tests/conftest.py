@@ -40,6 +40,14 @@ def _release_compiled_programs():
     persistent cache on disk keeps them for later modules: loaded, not compiled again).
     Keeping them in memory across modules instead made the suite slower here (1147 s against
     865 s for the whole run on this 2-core machine): every later compile got slower."""
+    from difflight import _export
+
+    # Exporting a solve costs its first fit 0.3-0.5 s more (the compile phase of a cold
+    # 32^2 fit: 3.09 against 2.57 s; it is lowered twice) and pays back only in a later
+    # process, so in-process tests trace as before (with exports in every module the
+    # fresh-clone suite took 826 s, 797 s in the session before them).
+    # tests/test_export.py turns it on, and the CLI's own subprocesses export.
+    _export.set_folder(None)
     yield
     import difflight
 
