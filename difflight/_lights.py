@@ -29,8 +29,6 @@ __all__ = ["DirectionalLight", "PointLight", "SpotLight", "Material", "Light", "
 
 
 def _float_array(x: ArrayLike) -> Array:
-    if isinstance(x, jax.core.Tracer):
-        return jnp.asarray(x, dtype=jnp.result_type(float))
     return device_array(x, jnp.result_type(float))  # a host value: no compiled conversion
 
 

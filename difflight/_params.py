@@ -378,12 +378,4 @@ def _replace(light, vals: dict):
 
     keys = list(vals)
     return eqx.tree_at(lambda lt: [getattr(lt, k) for k in keys], light,
-                       [_as(vals[k], getattr(light, k).dtype) for k in keys])
-
-
-def _as(x, dtype):
-    """``x`` as ``dtype``: traced values in the trace, host values without a compiled
-    conversion (see :func:`difflight._cache.device_array`)."""
-    import jax
-
-    return jnp.asarray(x, dtype) if isinstance(x, jax.core.Tracer) else device_array(x, dtype)
+                       [device_array(vals[k], getattr(light, k).dtype) for k in keys])
