@@ -361,20 +361,16 @@ def compile_solve(problem: _Problem, z0, cfg: _Config, batched: bool = False) ->
 
 
 def _trace_and_compile(problem: _Problem, z0, cfg: _Config, batched: bool):
+    until = device_array(1, jnp.result_type(int))  # a traced int: any chunk length
     if not batched:  # from its exported programs where a persistent cache is on
-        exported = load_or_export(problem, z0, cfg, device_array(1, jnp.result_type(int)),
-                                  _start_impl, _steps_impl)
+        exported = load_or_export(problem, z0, cfg, until, _start_impl, _steps_impl)
         if exported is not None:
             return exported
-    if batched:
-        start, steps = _solve_start_batch, _solve_steps_batch
-        c_start = start.lower(problem, z0, cfg).compile()
-        carry = c_start(problem, z0, cfg)
-        c_steps = steps.lower(problem, carry, jnp.asarray(1), cfg).compile()
-    else:
-        c_start = _solve_start.lower(problem, z0, cfg).compile()
-        carry = c_start(problem, z0, cfg)
-        c_steps = _solve_steps.lower(problem, carry, jnp.asarray(1), cfg).compile()
+    start, steps = ((_solve_start_batch, _solve_steps_batch) if batched
+                    else (_solve_start, _solve_steps))
+    c_start = start.lower(problem, z0, cfg).compile()
+    carry = c_start(problem, z0, cfg)
+    c_steps = steps.lower(problem, carry, until, cfg).compile()
     return _Compiled(start=c_start, steps=c_steps)
 
 
