@@ -93,7 +93,7 @@ def _scene_of(path, args):
     from ._renderer import with_sensor
     from ._scene_file import load_scene
 
-    return with_sensor(load_scene(path), args.samples, args.psf_sigma_px)
+    return with_sensor(load_scene(path), args.samples, args.psf_sigma_px, args.pixel_area)
 
 
 def _sensor_arguments(p) -> None:
@@ -103,6 +103,10 @@ def _sensor_arguments(p) -> None:
     p.add_argument("--psf-sigma-px", type=float, default=None, metavar="S",
                    help="Gaussian optical blur in pixels (default: the scene's [render] "
                    "psf_sigma_px, else 0)")
+    p.add_argument("--pixel-area", action=argparse.BooleanOptionalAction, default=None,
+                   help="correct each pixel to its area integral (second order, a 3-tap "
+                   "stencil; default: the scene's [render] pixel_area, else off); the cheap "
+                   "setting for photos and antialiased renders")
 
 
 def _render(args) -> int:

@@ -258,7 +258,7 @@ class Setup:
             "ftol": options.ftol_for(self.layout.initial(self.base).dtype),
             "free": [list(f) for f in self.free], "first_guess": self.init,
             "samples": first.raster.samples,
-            "psf_sigma_px": first.raster.psf_sigma_px}
+            "psf_sigma_px": first.raster.psf_sigma_px, "pixel_area": first.raster.pixel_area}
 
     def _cache_of(self, t: Target):
         key = id(t.fragments)  # targets of one scene share its fragments: one render cache

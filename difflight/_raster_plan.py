@@ -55,6 +55,9 @@ class RasterSettings(eqx.Module):
     ``samples``: N x N stratified sub-pixel positions per pixel; the fragments then hold
     (H N, W N) sub-pixels, which the renderer averages (:mod:`difflight._sensor`).
     ``psf_sigma_px``: Gaussian optical blur of the resolved image, in pixels (0: none).
+    ``pixel_area``: correct the sub-pixel average to the pixel's area integral to second order
+    (a 3-tap stencil, :func:`difflight._sensor.area`); for photos, the cheap alternative to
+    more ``samples``.
     """
 
     sigma: float = eqx.field(static=True, default=1e-5)
@@ -67,6 +70,7 @@ class RasterSettings(eqx.Module):
     max_tile_pairs: int | None = eqx.field(static=True, default=None)
     samples: int = eqx.field(static=True, default=1)
     psf_sigma_px: float = eqx.field(static=True, default=0.0)
+    pixel_area: bool = eqx.field(static=True, default=False)
 
     def __check_init__(self):
         if not self.hard and not (self.sigma > 0 and self.gamma > 0):
@@ -79,6 +83,9 @@ class RasterSettings(eqx.Module):
         if not (math.isfinite(self.psf_sigma_px) and 0 <= self.psf_sigma_px <= 64):
             raise ValueError(f"RasterSettings psf_sigma_px must be in [0, 64] pixels, got "
                              f"{self.psf_sigma_px}")
+        if not isinstance(self.pixel_area, bool):
+            raise ValueError(f"RasterSettings pixel_area must be true or false, got "
+                             f"{self.pixel_area!r}")
 
     @property
     def radius_ndc(self) -> float:

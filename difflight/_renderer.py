@@ -25,7 +25,7 @@ from ._lights import as_light_list
 from ._raster_plan import _CHECK_PIXELS, Fragments, check_memory, raster_work
 from ._rasterizer import rasterize
 from ._scene import Scene, plan_scene
-from ._sensor import blur, expose
+from ._sensor import expose, optics
 from ._shading import SHADINGS, SlotMap, VertexMap, shade_fragments
 
 __all__ = ["render", "rasterize_scene", "with_sensor", "lighting_options", "light_vertices",
@@ -33,7 +33,7 @@ __all__ = ["render", "rasterize_scene", "with_sensor", "lighting_options", "ligh
 
 
 def with_sensor(scene: Scene, samples: int | None = None, psf_sigma_px: float | None = None,
-                *, plan: bool = True) -> Scene:
+                pixel_area: bool | None = None, *, plan: bool = True) -> Scene:
     """``scene`` with other sensor settings (``None`` keeps one). A new ``samples`` resets
     the bin capacities, which depend on it; ``plan`` sizes them again (eager)."""
     raster = scene.raster
@@ -42,6 +42,8 @@ def with_sensor(scene: Scene, samples: int | None = None, psf_sigma_px: float | 
         changes.update(samples=int(samples), max_faces_per_tile=None, max_tile_pairs=None)
     if psf_sigma_px is not None and float(psf_sigma_px) != raster.psf_sigma_px:
         changes.update(psf_sigma_px=float(psf_sigma_px))
+    if pixel_area is not None and pixel_area != raster.pixel_area:
+        changes.update(pixel_area=pixel_area)
     if not changes:
         return scene
     scene = dataclasses.replace(scene, raster=dataclasses.replace(raster, **changes))
@@ -73,11 +75,14 @@ def light_vertices(scene: Scene, lights, **options) -> Array:
 def apply_vertex_map(scene: Scene, vmap: VertexMap, values: Array, background: Array
                      ) -> Array:
     """Image of per-vertex ``values`` (V, C, ...) through ``vmap`` (sub-pixels resolved),
-    plus ``background`` (C, ...) where nothing covers, then the optical blur: (H, W, C, ...)."""
+    plus ``background`` (C, ...) where nothing covers, then the pixel-area correction and
+    optical blur: (H, W, C, ...)."""
     flat = vmap.apply(values.reshape(values.shape[0], -1))
     image = flat.reshape(flat.shape[:2] + values.shape[1:])
     weight = vmap.background.reshape(vmap.background.shape + (1,) * (values.ndim - 1))
-    return blur(image + weight * background, scene.raster.psf_sigma_px)
+    raster = scene.raster
+    return optics(image + weight * background, raster.samples, raster.psf_sigma_px,
+                  raster.pixel_area)
 
 
 @eqx.filter_jit
@@ -93,20 +98,21 @@ def _render(scene: Scene, lights, fragments: Fragments | None, model: str, shadi
                                   **options)
         image = fragments.apply(colours.reshape(-1, 3),
                                 jnp.asarray(scene.background, colours.dtype))
-        return expose(image, scene.raster.samples, scene.raster.psf_sigma_px)
+        return expose(image, scene.raster.samples, scene.raster.psf_sigma_px,
+                      scene.raster.pixel_area)
     if fragments is None:
         fragments = rasterize(scene.mesh.vertices, scene.mesh.faces, scene.camera, scene.raster,
                               partners=scene.mesh.partners)
     colours = shade_fragments(fragments, scene.mesh, lights, shading=shading, **options)
     return expose(blend(fragments, colours, scene.background), scene.raster.samples,
-                  scene.raster.psf_sigma_px)
+                  scene.raster.psf_sigma_px, scene.raster.pixel_area)
 
 
 def render(scene: Scene, lights=None, *, model: str | None = None, shading: str | None = None,
            fragments: Fragments | VertexMap | SlotMap | None = None, saturate: bool | None = None,
            specular: bool | None = None, check_domain: bool = True,
-           samples: int | None = None, psf_sigma_px: float | None = None
-           ) -> Float[Array, "H W 3"]:
+           samples: int | None = None, psf_sigma_px: float | None = None,
+           pixel_area: bool | None = None) -> Float[Array, "H W 3"]:
     """Render ``scene`` to an (H, W, 3) linear-radiance image (row 0 at the top).
 
     Arguments:
@@ -121,7 +127,9 @@ def render(scene: Scene, lights=None, *, model: str | None = None, shading: str 
             inside the call (differentiable in vertex positions).
         samples: N x N sub-pixel samples per pixel, default ``scene.raster.samples``;
             ``psf_sigma_px``: Gaussian optical blur in pixels, default
-            ``scene.raster.psf_sigma_px`` (see :mod:`difflight._sensor`). Fragments passed
+            ``scene.raster.psf_sigma_px``; ``pixel_area``: the second-order pixel-area
+            correction, default ``scene.raster.pixel_area`` (see :mod:`difflight._sensor`).
+            Fragments passed
             in must have been made with the same ``samples``.
 
     ``jit`` compiled; new light *values* reuse the compiled code.
@@ -141,7 +149,7 @@ def render(scene: Scene, lights=None, *, model: str | None = None, shading: str 
     if isinstance(fragments, SlotMap) and shading != "pixel":
         raise ValueError("render: a SlotMap serves pixel shading only; pass the Fragments "
                          "or a VertexMap for shading='vertex'")
-    scene = with_sensor(scene, samples, psf_sigma_px, plan=False)
+    scene = with_sensor(scene, samples, psf_sigma_px, pixel_area, plan=False)
     if fragments is not None:
         n, cam = scene.raster.samples, scene.camera
         if isinstance(fragments, VertexMap):

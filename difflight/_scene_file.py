@@ -71,10 +71,10 @@ _RENDER: dict[str, Kind] = {"model": MODELS, "shading": SHADINGS, "background": 
                             "saturate": "bool", "specular": "bool", "sigma": "number",
                             "gamma": "number", "eps": "number", "hard": "bool",
                             "faces_per_pixel": "posint", "tile_size": "posint",
-                            "samples": "posint", "psf_sigma_px": "number",
+                            "samples": "posint", "psf_sigma_px": "number", "pixel_area": "bool",
                             "normalize_normals": "bool", "local_viewer": "bool"}
 _RASTER_KEYS = ("sigma", "gamma", "eps", "hard", "faces_per_pixel", "tile_size", "samples",
-                "psf_sigma_px")
+                "psf_sigma_px", "pixel_area")
 
 
 def _show(value: Any) -> str:

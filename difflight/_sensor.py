@@ -8,8 +8,14 @@
   standard deviation in output pixels, applied to the resolved linear image (:func:`blur`).
   The kernel is truncated at 4 sigma and normalised; the image is extended by its edge values
   beyond the border.
+* ``pixel_area`` (``RasterSettings.pixel_area``): the midpoint rule's error corrected to second
+  order (:func:`area`). For a smooth image f the N x N average misses the pixel's area integral
+  by (Laplacian f) / (24 N^2) (pixel units); the separable 3-tap stencil [w, 1 - 2 w, w] with
+  w = 1 / (24 N^2) adds it back from the neighbouring pixels. It is exact for any quadratic
+  image away from the border, costs one stencil per image (not N^2 more shading), and takes
+  most of the pixel-centre bias off a fit of an area-integrated photo.
 
-Both are linear maps of the image, so they apply unchanged to tangents (the fitter's
+All three are linear maps of the image, so they apply unchanged to tangents (the fitter's
 Jacobian) and to images with extra trailing axes.
 """
 
@@ -21,7 +27,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-__all__ = ["resolve", "blur", "expose"]
+__all__ = ["resolve", "area", "blur", "optics", "expose"]
 
 
 def resolve(image: Float[Array, "HN WN ..."], samples: int) -> Float[Array, "H W ..."]:
@@ -32,6 +38,26 @@ def resolve(image: Float[Array, "HN WN ..."], samples: int) -> Float[Array, "H W
     h, w = hn // samples, wn // samples
     blocks = image.reshape((h, samples, w, samples) + image.shape[2:])
     return blocks.mean(axis=(1, 3))
+
+
+def _stencil(image: Array, taps: list[float]) -> Array:
+    """Separable, symmetric filter of odd length over the first two axes, edge-extended."""
+    radius = len(taps) // 2
+    for axis in (0, 1):
+        pad = [(0, 0)] * image.ndim
+        pad[axis] = (radius, radius)
+        padded = jnp.pad(image, pad, mode="edge")
+        n = image.shape[axis]
+        image = sum(t * jax.lax.slice_in_dim(padded, k, k + n, axis=axis)
+                    for k, t in enumerate(taps))
+    return image
+
+
+def area(image: Float[Array, "H W ..."], samples: int) -> Float[Array, "H W ..."]:
+    """Second-order pixel-area correction of an image resolved from ``samples`` x ``samples``
+    midpoint sub-pixels: the 3-tap stencil [w, 1 - 2 w, w], w = 1 / (24 samples^2)."""
+    w = 1.0 / (24.0 * samples * samples)
+    return _stencil(image, [w, 1.0 - 2.0 * w, w])
 
 
 def _kernel(sigma: float) -> list[float]:
@@ -45,19 +71,17 @@ def blur(image: Float[Array, "H W ..."], sigma_px: float) -> Float[Array, "H W .
     """Separable Gaussian blur of standard deviation ``sigma_px`` pixels (0: none)."""
     if sigma_px == 0:
         return image
-    taps = _kernel(float(sigma_px))
-    radius = len(taps) // 2
-    for axis in (0, 1):
-        pad = [(0, 0)] * image.ndim
-        pad[axis] = (radius, radius)
-        padded = jnp.pad(image, pad, mode="edge")
-        n = image.shape[axis]
-        image = sum(t * jax.lax.slice_in_dim(padded, k, k + n, axis=axis)
-                    for k, t in enumerate(taps))
-    return image
+    return _stencil(image, _kernel(float(sigma_px)))
 
 
-def expose(image: Float[Array, "HN WN ..."], samples: int, psf_sigma_px: float
-           ) -> Float[Array, "H W ..."]:
-    """Sub-pixel average, then optical blur: the rendered image as the sensor records it."""
-    return blur(resolve(image, samples), psf_sigma_px)
+def optics(image: Float[Array, "H W ..."], samples: int, psf_sigma_px: float,
+           pixel_area: bool = False) -> Float[Array, "H W ..."]:
+    """A resolved image's pixel-area correction (if ``pixel_area``), then optical blur."""
+    return blur(area(image, samples) if pixel_area else image, psf_sigma_px)
+
+
+def expose(image: Float[Array, "HN WN ..."], samples: int, psf_sigma_px: float,
+           pixel_area: bool = False) -> Float[Array, "H W ..."]:
+    """Sub-pixel average, pixel-area correction, optical blur: the rendered image as the
+    sensor records it."""
+    return optics(resolve(image, samples), samples, psf_sigma_px, pixel_area)

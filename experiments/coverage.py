@@ -31,7 +31,7 @@ and 95%. Silent: fits that ended ``converged`` (exit 0) with phi more than 1 deg
 more than 2 degrees off, or a parameter more than 4 reported sd off.
 
     python experiments/coverage.py [--quick] [--draws 50] [--targets numpy,mitsuba,cycles]
-                                   [--samples 4]
+                                   [--samples 4] [--pixel-area]
 """
 
 from __future__ import annotations
@@ -251,6 +251,9 @@ def main(argv=None) -> int:
                    help="sub-pixel samples per side of the fits (the scene's sensor; the numpy "
                         "target integrates 4 x 4 rays); results go to coverage-samplesN.md "
                         "when not 1")
+    p.add_argument("--pixel-area", action="store_true",
+                   help="fit with the sensor's pixel-area correction (docs/fitting.md#photos); "
+                        "results go to coverage-pixelarea.md")
     p.add_argument("--out-dir", default=RESULTS)
     p.add_argument("--from-rows", metavar="JSONL",
                    help="make the tables from the rows a run wrote (coverage-rows.jsonl, or "
@@ -263,7 +266,8 @@ def main(argv=None) -> int:
     rows: list[dict] = []
     t0 = time.perf_counter()
     os.makedirs(args.out_dir, exist_ok=True)
-    stem = "coverage" if args.samples == 1 else f"coverage-samples{args.samples}"
+    stem = "coverage" + ("" if args.samples == 1 else f"-samples{args.samples}") + (
+        "-pixelarea" if args.pixel_area else "")
     log = os.path.join(args.out_dir, f"{stem}-rows.jsonl")
     if args.from_rows:
         with open(args.from_rows) as f:
@@ -272,7 +276,7 @@ def main(argv=None) -> int:
         dl.enable_persistent_cache()
         with tempfile.TemporaryDirectory() as tmp, open(log + ".part", "w") as rows_file:
             for tg in targets(names, args.quick, tmp):
-                tg["scene"] = dl.with_sensor(tg["scene"], args.samples)
+                tg["scene"] = dl.with_sensor(tg["scene"], args.samples, None, args.pixel_area)
                 tg["pseudo"] = pseudo_truth(tg, tmp)
                 for enc in encodings:
                     for k in range(draws):
@@ -286,7 +290,8 @@ def main(argv=None) -> int:
     cmd = "python experiments/coverage.py" + (" --quick" if args.quick else "") + (
         f" --draws {args.draws}" if args.draws != 50 and not args.quick else "") + (
         f" --targets {args.targets}" if args.targets != "numpy,mitsuba,cycles" else "") + (
-        f" --samples {args.samples}" if args.samples != 1 else "")
+        f" --samples {args.samples}" if args.samples != 1 else "") + (
+        " --pixel-area" if args.pixel_area else "")
     tiles = sorted({(r["covariance"].get("method"), r["covariance"].get("tile_px"))
                     for r in rows}, key=str)
     md = ["# Coverage of the reported uncertainties", "",

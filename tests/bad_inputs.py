@@ -274,6 +274,8 @@ CASES = [
                                          "-1"], 2, "psf_sigma_px must be in [0, 64]"),
     ("samples in the scene file out of range", lambda d: ["t.png", "--scene", _scene(
         d, "ss.toml", "[render]", "[render]\nsamples = 40")], 2, "samples must be"),
+    ("pixel_area in the scene file not a bool", lambda d: ["t.png", "--scene", _scene(
+        d, "pa.toml", "[render]", "[render]\npixel_area = \"yes\"")], 2, "pixel_area"),
     ("JPEG with an ICC profile of an unknown colour space", lambda d: [
         _mystery_icc_jpg(d, "mystery.jpg"), "--scene", "s.toml"], 2,
      "'Mystery RGB' matches none of the colour spaces"),

@@ -1,4 +1,5 @@
-"""The sensor stage: N x N stratified sub-pixel samples and the Gaussian optical blur.
+"""The sensor stage: N x N stratified sub-pixel samples, the pixel-area correction and the
+Gaussian optical blur.
 
 Checked against the exact image of ``test_exact_shading`` (float64 ray casts of the D3D9
 formula), averaged over the same sub-pixel rays and blurred with scipy's Gaussian filter;
@@ -14,6 +15,7 @@ from scipy.ndimage import gaussian_filter
 from test_exact_shading import GLOBAL, LIGHT, _d3d9, _float32, _room_case
 
 import difflight as dl
+from difflight._sensor import area, resolve
 
 
 def _exact_room(samples: int):
@@ -45,9 +47,44 @@ def test_supersampled_render_matches_the_exact_average(samples, psf):
     assert np.abs(one - got).max() > 0.02
 
 
+@pytest.mark.parametrize("samples", [1, 2, 3])
+def test_pixel_area_is_the_area_integral_of_a_quadratic(samples):
+    """The midpoint average plus the stencil is exact for any quadratic, away from the border."""
+    h, w = 9, 11
+    coef = (0.3, -0.7, 0.05, 0.02, -0.04, 0.03)  # 1, x, y, x^2, y^2, x y
+
+    def f(x, y):
+        return (coef[0] + coef[1] * x + coef[2] * y + coef[3] * x * x + coef[4] * y * y
+                + coef[5] * x * y)
+
+    sub = (np.arange(samples * w) + 0.5) / samples
+    x, y = np.meshgrid(sub, (np.arange(samples * h) + 0.5) / samples, indexing="xy")
+    midpoint = resolve(jnp.asarray(f(x, y)), samples)
+    # The exact integral over pixel [j, j+1] x [i, i+1]: f at the centre plus (f_xx + f_yy)/24.
+    cx, cy = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5, indexing="xy")
+    exact = f(cx, cy) + (2 * coef[3] + 2 * coef[4]) / 24
+    got = np.asarray(area(midpoint, samples))
+    np.testing.assert_allclose(got[1:-1, 1:-1], exact[1:-1, 1:-1], rtol=0, atol=1e-12)
+    # And the midpoint rule alone is not: the correction is what closes the gap.
+    assert np.abs(np.asarray(midpoint) - exact)[1:-1, 1:-1].min() > 1e-4 / samples**2
+
+
+def test_pixel_area_brings_one_sample_toward_the_area_integral():
+    """On the exact room (a cone edge, a kink at Theta), one sample with the correction is
+    nearer the 8 x 8-sample integral than one sample alone."""
+    scene, fine = _exact_room(8)
+    lit = fine.max(-1) > 0.05
+    errors = {}
+    for pixel_area in (False, True):
+        got = np.asarray(dl.render(_float32(scene), shading="pixel", samples=1,
+                                   pixel_area=pixel_area), np.float64)
+        errors[pixel_area] = np.sqrt(np.mean((got - fine)[1:-1, 1:-1][lit[1:-1, 1:-1]] ** 2))
+    assert errors[True] < 0.6 * errors[False], errors
+
+
 def test_cached_paths_match_the_direct_render():
     scene, _ = _exact_room(1)
-    raster = dataclasses.replace(scene.raster, samples=2, psf_sigma_px=0.8)
+    raster = dataclasses.replace(scene.raster, samples=2, psf_sigma_px=0.8, pixel_area=True)
     scene = dl.plan_scene(dataclasses.replace(scene, raster=raster))
     direct = dl.render(scene)
     frags = dl.rasterize_scene(scene)
@@ -64,15 +101,19 @@ def test_sensor_settings_are_checked():
         dl.RasterSettings(samples=0)
     with pytest.raises(ValueError, match="psf_sigma_px"):
         dl.RasterSettings(psf_sigma_px=-1.0)
+    with pytest.raises(ValueError, match="pixel_area must be true or false"):
+        dl.RasterSettings(pixel_area=1)
 
 
 def test_scene_file_sets_samples_and_blur(tmp_path):
     text = open("data/demo_scene.toml").read().replace("width = 256", "width = 16").replace(
         "height = 256", "height = 16").replace("subdivisions = 64", "subdivisions = 4")
     path = tmp_path / "s.toml"
-    path.write_text(text.replace("[render]", "[render]\nsamples = 3\npsf_sigma_px = 0.5"))
+    path.write_text(text.replace("[render]", "[render]\nsamples = 3\npsf_sigma_px = 0.5\n"
+                                 "pixel_area = true"))
     scene = dl.load_scene(str(path))
-    assert (scene.raster.samples, scene.raster.psf_sigma_px) == (3, 0.5)
+    assert (scene.raster.samples, scene.raster.psf_sigma_px, scene.raster.pixel_area) == (
+        3, 0.5, True)
     assert dl.render(scene).shape == (16, 16, 3)
 
 
@@ -87,7 +128,7 @@ def test_fit_with_samples_and_blur(shading):
     scene = dl.plan_scene(dl.Scene(
         camera=cam, mesh=wall, lights=(guess,), global_ambient=jnp.zeros(3),
         background=jnp.zeros(3), shading=shading,
-        raster=dl.RasterSettings(samples=2, psf_sigma_px=0.8)))
+        raster=dl.RasterSettings(samples=2, psf_sigma_px=0.8, pixel_area=True)))
     target = np.asarray(dl.render(scene, truth))
     result = dl.fit(target, scene, free="theta,phi")
     assert result.status.value == "converged", result.message
