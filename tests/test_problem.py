@@ -24,7 +24,7 @@ def test_fast_jacobian_matches_jacfwd(tobit, sensor):
     scene = dataclasses.replace(scene, mesh=dataclasses.replace(scene.mesh, material=mat))
     other = dataclasses.replace(scene, camera=dl.Camera.look_at(
         (0.4, -3, 0.3), (0, 0, 0), (0, 0, 1), 39.6, "x", 24, 24), raster=dl.RasterSettings(
-        samples=2 if sensor else 1, psf_sigma_px=0.7 if sensor else 0.0))
+        samples=2 if sensor else 1, psf_sigma_px=0.7 if sensor else 0.0, pixel_area=sensor))
     other = dl.plan_scene(other)
     imgs = [np.asarray(dl.render(s, TRUE)) for s in (scene, other)]
     setup = _problem.build_problem(

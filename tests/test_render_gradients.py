@@ -188,7 +188,7 @@ def test_slot_map_with_silhouettes_and_a_sensor():
     scene = dl.Scene(camera=camera, mesh=dl.box((0, 0, 0), (1.2, 1.0, 0.8), 3, material),
                      lights=(light_from(P0),), global_ambient=jnp.asarray([0.02] * 3),
                      background=jnp.asarray([0.05, 0.1, 0.02]),
-                     raster=dl.RasterSettings(samples=2, psf_sigma_px=0.6))
+                     raster=dl.RasterSettings(samples=2, psf_sigma_px=0.6, pixel_area=True))
     scene = dl.plan_scene(scene)
     frags = dl.rasterize_scene(scene)
     live = (np.asarray(frags.weights) > 0).sum(-1)
