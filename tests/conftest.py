@@ -5,15 +5,25 @@
 * one persistent compilation cache for the whole run (a fresh temporary folder, shared with
   the CLI subprocesses the tests start through ``DIFFLIGHT_CACHE_DIR``): a program compiled
   once is loaded, not compiled again, by later modules and subprocesses;
-* each test module's compiled programs freed from memory when it ends.
+* each test module's compiled programs freed from memory when it ends;
+* XLA's CPU backend compiles without LLVM's optimisation passes
+  (``--xla_backend_optimization_level=0``, also in the CLI subprocesses through the
+  environment). The suite is bound by compile time, not run time: measured on the 2-core
+  session machine, tests/test_sensor.py took 38 s instead of 46 s and
+  tests/test_bench_quick.py with tests/test_fit.py 128 s instead of 154 s, with the same
+  results (the passes do not reorder floating-point arithmetic). Users' programs and the
+  benchmarks keep the default level.
 """
 
 import os
 import shutil
 import tempfile
 
-import jax
-import pytest
+os.environ["XLA_FLAGS"] = " ".join(
+    filter(None, (os.environ.get("XLA_FLAGS"), "--xla_backend_optimization_level=0")))
+
+import jax  # noqa: E402
+import pytest  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 
