@@ -23,6 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import _covariance
 from ._arrays import device_array
 from ._init import auto_guess, scene_pixels
 from ._options import FitOptions
@@ -54,6 +55,8 @@ class _Problem(eqx.Module):
     model: str = eqx.field(static=True)
     shading: str = eqx.field(static=True)
     saturate: bool = eqx.field(static=True)
+    # the tile side of the solve's sandwich stationarity test (0: none; _solve_loop.StopRule)
+    stop_tile: int = eqx.field(static=True)
     # () 1.0 in the censored stage, else 0.0: traced, so both stages run one compiled solve
     tobit: jax.Array
 
@@ -243,6 +246,8 @@ class Setup:
     shading: str
     saturate: bool
     init: str = "scene"  # how the first guess was made (difflight._init)
+    covariance: str = _covariance.ROBUST  # FitOptions.covariance and covariance_tile
+    covariance_tile: int | None = None
     _caches: dict = dataclasses.field(default_factory=dict, repr=False)
 
     @property
@@ -284,9 +289,25 @@ class Setup:
             black=tuple(device_array(t.black, np.float32) for t in group),
             sigma=device_array(1.0, jnp.result_type(float)),
             tobit=device_array(0.0, jnp.result_type(float)), base=tuple(self.base),
-            layout=self.layout,
-            model=self.model, shading=self.shading, saturate=bool(self.saturate))
+            layout=self.layout, model=self.model, shading=self.shading,
+            saturate=bool(self.saturate), stop_tile=self._stop_tile(group))
         return precondition(problem, [t.source for t in group])
+
+    def _stop_tile(self, group: Sequence[Target]) -> int:
+        """The tile side the reported sandwich would use for ``group`` (the first of
+        :func:`difflight._covariance.tile_candidates` with enough tiles holding fitted rows
+        for every free coordinate); 0 where none has, or the Gauss-Newton covariance is
+        asked for."""
+        if self.covariance != _covariance.ROBUST:
+            return 0
+        keep = np.concatenate([np.broadcast_to(t.mask[..., None] | t.censored,
+                                               t.image.shape).reshape(-1) for t in group])
+        p = self.layout.size
+        for side, rows in _covariance.tile_candidates([t.image.shape for t in group], keep,
+                                                      self.covariance_tile):
+            if _covariance.enough_tiles(np.unique(rows).size, p):
+                return int(side)
+        return 0
 
 
 def reference_distances(group: Sequence[Target], maps: Sequence[VertexMap], lights
@@ -343,7 +364,8 @@ def build_problem(targets, scene, options: FitOptions, *, free, lights=None) -> 
             init = "scene (auto reads one light only)"
     saturate = first_scene.saturate if options.saturate is None else options.saturate
     return Setup(targets=prepared, layout=layout, base=base, free=free_per,
-                 model=options.model, shading=shading, saturate=bool(saturate), init=init)
+                 model=options.model, shading=shading, saturate=bool(saturate), init=init,
+                 covariance=options.covariance, covariance_tile=options.covariance_tile)
 
 
 def precondition(problem: _Problem, sources, check: bool = True) -> _Problem:

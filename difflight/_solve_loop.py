@@ -83,7 +83,15 @@ class StopRule(eqx.Module):
       faces). Tested at every accepted point and at the start (the solvers' first step only
       evaluates there), so a stage that starts at its optimum ends after one evaluation. A
       bounded coordinate run out to its bound that the step would push further is left
-      out of the test (an optimum on a bound, such as inverse-square attenuation);
+      out of the test (an optimum on a bound, such as inverse-square attenuation). Or the
+      same step is shorter than ``sqrt(chi2_tol)`` standard errors of the tile sandwich (the
+      robust covariance the fit reports, :mod:`difflight._covariance`): ``g^T B^-1 g <=
+      chi2_tol`` with ``g = J^T r`` and ``B = sum_t g_t g_t^T`` over image tiles of
+      ``_Problem.stop_tile`` pixels (0: not tested), which is ``x^T C^-1 x`` for the step
+      ``x = (J^T J)^-1 g`` and the sandwich ``C = (J^T J)^-1 B (J^T J)^-1``. Where the
+      residuals are coherent over many pixels (model mismatch) the independent-pixel test
+      asks for precision the data do not have: OpenGL's hard-edged spot on Cycles' facing
+      wall crawled 60 steps along an attenuation valley, the loss falling by 0.3%;
     * warm (a stage that holds coordinates, the solve's first): the step left would lower
       the loss by under ``warm_rtol`` (relative);
     * Adam: the loss changed by less than ``rtol`` (relative) plus ``atol`` over 10 steps;
@@ -124,10 +132,11 @@ class StopRule(eqx.Module):
                                                    lambda: jnp.asarray(False)))
         return flat | stuck | ~jnp.isfinite(loss), (acc, n_acc, n_rej)
 
-    def is_stationary(self, pred, x, loss, n, ulp):
-        """The Gauss-Newton step ``x`` (predicted reduction ``pred``) left at a point of
-        ``loss`` over ``n`` residuals, against the coordinates' float resolution ``ulp``."""
-        return ((pred * n <= self.chi2_tol * loss)
+    def is_stationary(self, pred, x, loss, n, ulp, robust):
+        """The Gauss-Newton step ``x`` (predicted reduction ``pred``, tile-sandwich length
+        ``robust``) left at a point of ``loss`` over ``n`` residuals, against the
+        coordinates' float resolution ``ulp``."""
+        return ((pred * n <= self.chi2_tol * loss) | (robust <= self.chi2_tol)
                 | jnp.all(jnp.abs(x) <= self.stationary_ulps * ulp))
 
     def adam_done(self, i, hist, new_loss):
@@ -235,8 +244,9 @@ def _loop(problem: _Problem, z_like, cfg: _Config):
         # The Gauss-Newton step left at the accepted point z, against what the data can tell
         # (standard errors) and what float arithmetic can tell (ulps): see StopRule.
         u = problem.to_u(z)
-        pred, x = _gauss_newton_step(f_info, jnp.asarray(bounded) & (jnp.abs(u) > SATURATED),
-                                     jnp.sign(u))
+        pred, x, robust = _gauss_newton_step(
+            f_info, jnp.asarray(bounded) & (jnp.abs(u) > SATURATED), jnp.sign(u),
+            _tile_rows(problem))
         # Float resolution of u = u0 + z / scale, in z units. The transforms make every
         # coordinate of u order one (angles through sigmoids, log intensities, metres,
         # direction offsets), so a step below eps max(|u|, 1) moves the image by rounding.
@@ -245,7 +255,8 @@ def _loop(problem: _Problem, z_like, cfg: _Config):
         # A stage holding coordinates (the attenuation shape, stage 1) is a warm start for
         # the next: it ends once the step left would lower the loss by under warm_rtol.
         warm = jnp.any(problem.keep == 0) & (pred <= cfg.stop.warm_rtol * loss)
-        return cfg.stop.is_stationary(pred, x, loss, f_info.residual.size, ulp) | warm
+        return cfg.stop.is_stationary(pred, x, loss, f_info.residual.size, ulp,
+                                      robust) | warm
 
     use_stationary = cfg.solver in ("lm", "gn", "dogleg")
 
@@ -266,8 +277,28 @@ def _loop(problem: _Problem, z_like, cfg: _Config):
     return loss_of, start, step
 
 
-def _gauss_newton_step(f_info, saturated, side) -> tuple[jax.Array, jax.Array]:
-    """``(0.5 g^T (J^T J)^-1 g, (J^T J)^-1 g)`` with ``g = J^T r``: the reduction of the loss
+def _tile_rows(problem) -> tuple[jax.Array, int] | None:
+    """``(tile of every residual row, number of tiles)`` for the sandwich length of the
+    stationarity test, built in the program from the targets' static shapes (rows in the
+    order of :meth:`difflight._problem._Problem.residuals_of`: each target's (H, W, 3));
+    None where ``problem.stop_tile`` is 0."""
+    side = problem.stop_tile
+    if not side:
+        return None
+    ids, offset = [], 0
+    for m in problem.masks:
+        h, w = m.shape[:2]
+        ty, tx = -(-h // side), -(-w // side)
+        tile = (jnp.arange(h)[:, None] // side) * tx + jnp.arange(w)[None, :] // side
+        ids.append((jnp.broadcast_to(tile[..., None], (h, w, 3)) + offset).reshape(-1))
+        offset += ty * tx
+    return jnp.concatenate(ids), offset
+
+
+def _gauss_newton_step(f_info, saturated, side, tiles=None
+                       ) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """``(0.5 g^T (J^T J)^-1 g, (J^T J)^-1 g, g^T B^-1 g)`` with ``g = J^T r``: the
+    reduction of the loss
     the undamped Gauss-Newton step ``-x`` predicts at ``f_info``'s point, i.e. half the
     squared projection of the residuals onto the Jacobian's columns (a ridge of 1e-6 of each
     column's own curvature keeps directions the data does not determine from dividing by
@@ -279,23 +310,42 @@ def _gauss_newton_step(f_info, saturated, side) -> tuple[jax.Array, jax.Array]:
     again on the rest. Its optimum lies at the bound, at infinity in ``u``; without this the
     step predicted a reduction there that no finite step reaches (an attenuation at the
     inverse-square corner, which physically based renders sit at: 10-20 iterations of
-    rejected or nearly flat steps before another test stopped the solve)."""
+    rejected or nearly flat steps before another test stopped the solve).
+
+    ``tiles`` (each row's tile, number of tiles; :func:`_tile_rows`): the third value is the
+    step's squared length in the tile sandwich's metric, ``g^T B^-1 g`` with ``B`` the sum
+    over tiles of the outer products of their scores ``g_t`` (the same ridge); ``inf``
+    without tiles."""
     jac = f_info.jac.as_matrix()  # (n, p): the Jacobian the step just materialised
     g = jac.T @ f_info.residual
     a = jac.T @ jac
-    diag = jnp.diag(a)
-    ridge = 1e-6 * diag + 1e-12 * jnp.max(diag) + jnp.finfo(a.dtype).tiny
+    if tiles is None:
+        b = None
+    else:
+        scores = jax.ops.segment_sum(jac * f_info.residual[:, None], tiles[0],
+                                     num_segments=tiles[1])
+        b = scores.T @ scores
+
+    def ridged(m):
+        diag = jnp.diag(m)
+        return m + jnp.diag(1e-6 * diag + 1e-12 * jnp.max(diag) + jnp.finfo(m.dtype).tiny)
 
     def solve(active):
-        aa = jnp.where(active[:, None] & active[None, :], a + jnp.diag(ridge),
-                       jnp.eye(a.shape[0], dtype=a.dtype))
+        both = active[:, None] & active[None, :]
+        eye = jnp.eye(a.shape[0], dtype=a.dtype)
         ga = jnp.where(active, g, 0.0)
-        x = jax.scipy.linalg.solve(aa, ga, assume_a="pos")
-        return 0.5 * jnp.dot(ga, x), x
+        x = jax.scipy.linalg.solve(jnp.where(both, ridged(a), eye), ga, assume_a="pos")
+        if b is None:
+            robust = jnp.asarray(jnp.inf, a.dtype)
+        else:
+            robust = jnp.dot(ga, jax.scipy.linalg.solve(jnp.where(both, ridged(b), eye), ga,
+                                                        assume_a="pos"))
+        return 0.5 * jnp.dot(ga, x), x, robust
 
-    pred, x = solve(jnp.ones(g.shape, bool))
+    pred, x, robust = solve(jnp.ones(g.shape, bool))
     outward = saturated & (-x * side > 0)  # the step -x moves u away from 0
-    return jax.lax.cond(jnp.any(outward), lambda: solve(~outward), lambda: (pred, x))
+    return jax.lax.cond(jnp.any(outward), lambda: solve(~outward),
+                        lambda: (pred, x, robust))
 
 
 def _start_impl(problem: _Problem, z0, cfg: _Config):

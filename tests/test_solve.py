@@ -117,16 +117,42 @@ def test_gauss_newton_test_leaves_out_a_coordinate_pushed_past_its_bound():
     jac = rng.normal(size=(50, 2)).astype(np.float32)
     # residual along column 0 only: the whole predicted reduction comes from coordinate 0
     r = (2.0 * jac[:, 0]).astype(np.float32)
-    full, x = _gauss_newton_step(_Info(jac, r), jnp.array([False, False]), jnp.ones(2))
+    full, x, _ = _gauss_newton_step(_Info(jac, r), jnp.array([False, False]), jnp.ones(2))
     assert float(full) > 0 and float(x[0]) > 0  # the step -x lowers u[0]
     # u[0] saturated on the negative side: the step -x (< 0) pushes it further out
-    out, x_out = _gauss_newton_step(_Info(jac, r), jnp.array([True, False]),
-                                    jnp.array([-1.0, 1.0]))
+    out, x_out, _ = _gauss_newton_step(_Info(jac, r), jnp.array([True, False]),
+                                       jnp.array([-1.0, 1.0]))
     assert float(x_out[0]) == 0.0
     j1 = jac[:, 1].astype(np.float64)
     only_1 = 0.5 * float(j1 @ r) ** 2 / float(j1 @ j1)  # what column 1 alone explains
     np.testing.assert_allclose(float(out), only_1, rtol=1e-4)
     assert only_1 < 0.1 * float(full)
     # saturated on the positive side: the step moves it back inside, so it counts
-    back, _ = _gauss_newton_step(_Info(jac, r), jnp.array([True, False]), jnp.ones(2))
+    back, _, _ = _gauss_newton_step(_Info(jac, r), jnp.array([True, False]), jnp.ones(2))
     np.testing.assert_allclose(float(back), float(full), rtol=1e-6)
+
+
+def test_sandwich_length_of_the_step_matches_the_reported_sandwich():
+    """The stationarity test's robust length g^T B^-1 g is the Gauss-Newton step's squared
+    length x^T C^-1 x in the tile sandwich C of difflight._covariance (float64 reference)."""
+    from difflight import _covariance
+    from difflight._solve_loop import _gauss_newton_step
+
+    rng = np.random.default_rng(3)
+    n, p, tiles = 600, 3, 40
+    ids = rng.integers(0, tiles, size=n)
+    # Jacobian rows and residuals both coherent within a tile, as an image's smooth columns
+    # and a model mismatch make them, plus pixel noise
+    jac = rng.normal(size=(tiles, p))[ids] + 0.1 * rng.normal(size=(n, p))
+    r = rng.normal(size=tiles)[ids] + 0.1 * rng.normal(size=n) + jac @ [0.02, -0.01, 0.03]
+    pred, x, robust = _gauss_newton_step(_Info(jac, r), jnp.zeros(p, bool), jnp.ones(p),
+                                         (jnp.asarray(ids), tiles))
+    a = jac.T @ jac
+    cov, count = _covariance.sandwich(jac, r, ids, np.linalg.inv(a), 0)
+    x_ref = np.linalg.solve(a, jac.T @ r)
+    np.testing.assert_allclose(np.asarray(x), x_ref, rtol=1e-5)
+    # _covariance.sandwich scales the meat by T / (T - rank); rank 0 leaves it as is
+    np.testing.assert_allclose(float(robust), x_ref @ np.linalg.solve(cov, x_ref), rtol=1e-5)
+    # coherent residuals: the sandwich's length is far shorter than the independent-pixel one
+    sigma2 = float(r @ r) / n
+    assert float(robust) < 0.2 * (2 * float(pred) / sigma2)
