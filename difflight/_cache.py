@@ -27,9 +27,10 @@ MAPS_HIGH_WATER = 40_000
 
 def _registry() -> dict:
     """The caches difflight itself keeps, by what they hold (each a dict with ``clear``)."""
-    from . import _raster_plan, _solve_loop, _targets
+    from . import _export, _raster_plan, _solve_loop, _targets
 
     return {"compiled solves": _solve_loop._COMPILED,
+            "exported programs": _export._PROGRAMS,
             "scene fragments": _targets._FRAGMENTS,
             "memory checks": _raster_plan._FITS_IN_MEMORY}
 

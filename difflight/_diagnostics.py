@@ -29,6 +29,7 @@ import equinox as eqx
 import numpy as np
 
 from . import _covariance
+from ._export import exportable
 from ._lights import SpotLight
 from ._metrics import finish, single_threaded_blas
 from ._problem import Setup, _Problem, noise_rows
@@ -272,7 +273,7 @@ def _lights_at(problem: _Problem, u):
     return problem.lights(u)
 
 
-@eqx.filter_jit
+@exportable
 def _at_solution(problem: _Problem, u):
     """Renders, natural values, residuals and Jacobian in natural coordinates at ``u``."""
     layout = problem.layout

@@ -15,6 +15,10 @@ JAX, equinox, optimistix and lineax, the backend and the float width. A structur
 written form could hide a difference (numpy's shortened ``...`` or an object shown by
 address) is never saved. Unbatched solves only; :func:`difflight.clear_caches` does not
 touch the files (delete the folder to drop them).
+
+:func:`exportable` does the same for the other programs a fresh fit traces (the first look
+at the guess, the rasterizer and its planning, the diagnostics' Jacobian): about 0.2 s of
+tracing and lowering each.
 """
 
 from __future__ import annotations
@@ -30,11 +34,16 @@ import tempfile
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 
-__all__ = ["ExportedSolve", "load_or_export", "set_folder"]
+from ._arrays import device_array
+
+__all__ = ["ExportedSolve", "exportable", "load_or_export", "set_folder"]
 
 _FOLDER: list[str | None] = [None]
-_MAGIC = b"difflight-exported-solve-1\n"
+_MAGIC = b"difflight-exported-solve-2\n"
+_PROGRAM_MAGIC = b"difflight-exported-program-1\n"
+_PROGRAMS: dict[str, object] = {}  # this process's compiled programs, by full key
 
 
 def set_folder(path: str | None) -> None:
@@ -132,36 +141,42 @@ def _flat_programs(problem, z0, cfg, start_impl, steps_impl):
     return start, steps
 
 
-def _write(path: str, key: str, start: bytes, steps: bytes) -> None:
+def _write(path: str, magic: bytes, key: str, blobs: tuple[bytes, ...]) -> None:
+    """``magic``, the key and the programs' bytes into ``path``, whole or not at all."""
     folder = os.path.dirname(path)
     os.makedirs(folder, exist_ok=True)
     k = key.encode()
+    sizes = struct.pack(f"<{1 + len(blobs)}Q", len(k), *(len(b) for b in blobs))
     fd, tmp = tempfile.mkstemp(dir=folder, suffix=".part")
     try:
         with os.fdopen(fd, "wb") as f:
-            f.write(_MAGIC + struct.pack("<QQQ", len(k), len(start), len(steps)))
-            f.write(k + start + steps)
-        os.replace(tmp, path)  # whole or not at all
+            f.write(magic + sizes + k + b"".join(blobs))
+        os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
 
 
-def _read(path: str, key: str) -> tuple[bytes, bytes] | None:
+def _read(path: str, magic: bytes, key: str, count: int) -> tuple[bytes, ...] | None:
+    """The ``count`` programs saved under exactly ``key``, or None (no file, another key
+    behind the same hash, or a damaged file: the caller traces)."""
     try:
         with open(path, "rb") as f:
             data = f.read()
     except OSError:
         return None
-    head = len(_MAGIC) + 24
-    if not data.startswith(_MAGIC) or len(data) < head:
+    head = len(magic) + 8 * (1 + count)
+    if not data.startswith(magic) or len(data) < head:
         return None
-    nk, na, nb = struct.unpack("<QQQ", data[len(_MAGIC):head])
-    if len(data) != head + nk + na + nb or data[head:head + nk] != key.encode():
-        return None  # another structure behind the same hash, or a damaged file: trace
-    a = head + nk
-    return data[a:a + na], data[a + na:]
+    nk, *sizes = struct.unpack(f"<{1 + count}Q", data[len(magic):head])
+    if len(data) != head + nk + sum(sizes) or data[head:head + nk] != key.encode():
+        return None
+    out, at = [], head + nk
+    for n in sizes:
+        out.append(data[at:at + n])
+        at += n
+    return tuple(out)
 
 
 def load_or_export(problem, z0, cfg, until, start_impl, steps_impl) -> ExportedSolve | None:
@@ -176,7 +191,7 @@ def load_or_export(problem, z0, cfg, until, start_impl, steps_impl) -> ExportedS
         return None
     path = os.path.join(folder, hashlib.sha256(key.encode()).hexdigest() + ".bin")
     arrays = _arrays(problem)
-    saved = _read(path, key)
+    saved = _read(path, _MAGIC, key, 2)
     try:
         if saved is not None:
             exp_start, exp_steps = (jax.export.deserialize(bytearray(b)) for b in saved)
@@ -193,7 +208,74 @@ def load_or_export(problem, z0, cfg, until, start_impl, steps_impl) -> ExportedS
     c_steps = jax.jit(exp_steps.call).lower(_spec(arrays), carry, _spec(until)).compile()
     if saved is None:
         try:
-            _write(path, key, bytes(exp_start.serialize()), bytes(exp_steps.serialize()))
+            _write(path, _MAGIC, key, (bytes(exp_start.serialize()),
+                                       bytes(exp_steps.serialize())))
         except (OSError, ImportError):
             pass  # a read-only cache, or no flatbuffers: this process still has the programs
     return ExportedSolve(start_c=c_start, steps_c=c_steps)
+
+
+def exportable(fn):
+    """``eqx.filter_jit(fn)`` whose traced program is kept next to the exported solves, so
+    a fresh process compiles it (a persistent-cache hit) without tracing it. ``fn``'s
+    arguments are pytrees: their array leaves are the program's inputs, every other leaf is
+    baked in (and written into the key); its outputs are arrays in tuples and lists. Used
+    eagerly (not under a trace), with a folder set (:func:`set_folder`) and a faithful key;
+    otherwise, or where JAX cannot export it, it is the plain jitted function."""
+    jitted = eqx.filter_jit(fn)
+    name = f"{fn.__module__}.{fn.__qualname__}"
+
+    @functools.wraps(fn)
+    def call(*args):
+        if _FOLDER[0] is None:
+            return jitted(*args)
+        leaves, treedef = jax.tree.flatten(args)
+        if any(isinstance(x, jax.core.Tracer) for x in leaves):
+            return jitted(*args)
+        slots = [i for i, x in enumerate(leaves) if eqx.is_array(x)]
+        inputs = [device_array(leaves[i]) if isinstance(leaves[i], np.ndarray) else leaves[i]
+                  for i in slots]
+        spec = [f"{x.dtype}{list(x.shape)}" for x in inputs]
+        static = [repr(x) for x in leaves if not eqx.is_array(x)]
+        key = "\n".join([_PROGRAM_MAGIC.decode().strip(), name, _versions(),
+                         jax.default_backend(), str(jnp.result_type(float)), repr(treedef),
+                         " ".join(static), " ".join(spec)])
+        if "..." in key or " at 0x" in key:
+            return jitted(*args)
+        program = _PROGRAMS.get(key)
+        if program is None:
+            program = _load_or_export_program(key, fn, leaves, treedef, slots, inputs)
+            if program is None:
+                return jitted(*args)
+            _PROGRAMS[key] = program
+        return program(*inputs)
+
+    return call
+
+
+def _load_or_export_program(key, fn, leaves, treedef, slots, inputs):
+    """The compiled program of ``key``, from its file or exported (and written) now; None
+    where JAX cannot export it."""
+    path = os.path.join(_FOLDER[0], "p-" + hashlib.sha256(key.encode()).hexdigest() + ".bin")
+    specs = [jax.ShapeDtypeStruct(x.shape, x.dtype) for x in inputs]
+    saved = _read(path, _PROGRAM_MAGIC, key, 1)
+    try:
+        if saved is not None:
+            exported = jax.export.deserialize(bytearray(saved[0]))
+        else:
+            def flat(*arrays):
+                full = list(leaves)
+                for i, a in zip(slots, arrays):
+                    full[i] = a
+                return fn(*jax.tree.unflatten(treedef, full))
+
+            exported = jax.export.export(jax.jit(flat))(*specs)
+    except Exception:  # noqa: BLE001 - a program JAX cannot export is traced as usual
+        return None
+    program = jax.jit(exported.call).lower(*specs).compile()
+    if saved is None:
+        try:
+            _write(path, _PROGRAM_MAGIC, key, (bytes(exported.serialize()),))
+        except (OSError, ImportError):
+            pass  # a read-only cache, or no flatbuffers: this process still has it
+    return program

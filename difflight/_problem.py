@@ -25,6 +25,7 @@ import numpy as np
 
 from . import _covariance
 from ._arrays import device_array
+from ._export import exportable
 from ._init import auto_guess, scene_pixels
 from ._options import FitOptions
 from ._params import ParamLayout, parse_free
@@ -213,7 +214,7 @@ def evaluate(problem: _Problem, u):
     return problem.residuals_of(imgs), imgs
 
 
-@eqx.filter_jit
+@exportable
 def _first_look(problem: _Problem, u0):
     """At the first guess: the brightest fitted pixel of each target's render, and the
     Jacobian's column norms (one compiled call; cacheable)."""

@@ -29,6 +29,7 @@ from jaxtyping import Array, Float, Int
 
 from ._arrays import device_array
 from ._camera import Camera
+from ._export import exportable
 
 __all__ = ["RasterSettings", "Fragments", "plan_raster", "RasterOverflowWarning",
            "check_memory", "raster_work"]
@@ -205,13 +206,13 @@ def _pairs(tri, tri_depth, alive, camera, settings, max_pairs: int):
     return tile_s, face_s, total, n_tiles
 
 
-@eqx.filter_jit
+@exportable
 def _pair_total(verts, faces, camera, settings):
     tri, _, alive = _face_screen(verts, faces, camera)
     return jnp.sum(_tile_ranges(tri, alive, camera, settings)[3])
 
 
-@eqx.filter_jit
+@exportable
 def _bin_stats(verts, faces, camera, settings, max_pairs: int):
     tri, tri_depth, alive = _face_screen(verts, faces, camera)
     _, _, _, count = _tile_ranges(tri, alive, camera, settings)

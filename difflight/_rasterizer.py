@@ -41,14 +41,15 @@ culled. Both sides of a triangle are rasterized (no back-face culling).
 
 from __future__ import annotations
 
+import dataclasses
 import warnings
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float, Int
 
 from ._camera import Camera
+from ._export import exportable
 from ._meshes import edge_partners
 from ._raster_plan import (
     _CHECK_PIXELS,
@@ -311,7 +312,20 @@ def _rasterize_impl(verts, faces, camera: Camera, settings: RasterSettings, part
                      dists=to_image(jnp.where(chosen >= 0, dist, -jnp.inf)), overflow=overflow)
 
 
-_rasterize = eqx.filter_jit(_rasterize_impl)
+@exportable
+def _rasterize_fields(verts, faces, camera: Camera, settings: RasterSettings, partners=None
+                      ) -> tuple:
+    """:func:`_rasterize_impl`'s Fragments as a tuple of its fields (what an exported program
+    can return)."""
+    frags = _rasterize_impl(verts, faces, camera, settings, partners)
+    return tuple(getattr(frags, f.name) for f in dataclasses.fields(Fragments))
+
+
+def _rasterize(verts, faces, camera: Camera, settings: RasterSettings, partners=None
+               ) -> Fragments:
+    """:func:`_rasterize_impl`, compiled (and kept on disk where exports are on)."""
+    fields = _rasterize_fields(verts, faces, camera, settings, partners)
+    return Fragments(**{f.name: x for f, x in zip(dataclasses.fields(Fragments), fields)})
 
 
 def _check_memory(verts, faces, camera: Camera, settings: RasterSettings, partners) -> None:
