@@ -220,8 +220,9 @@ def exportable(fn):
     a fresh process compiles it (a persistent-cache hit) without tracing it. ``fn``'s
     arguments are pytrees: their array leaves are the program's inputs, every other leaf is
     baked in (and written into the key); its outputs are arrays in tuples and lists. Used
-    eagerly (not under a trace), with a folder set (:func:`set_folder`) and a faithful key;
-    otherwise, or where JAX cannot export it, it is the plain jitted function."""
+    eagerly (not under a trace) on arrays of the default device, with a folder set
+    (:func:`set_folder`) and a faithful key; otherwise (a sharded batch's arrays, say), or
+    where JAX cannot export it, it is the plain jitted function."""
     jitted = eqx.filter_jit(fn)
     name = f"{fn.__module__}.{fn.__qualname__}"
 
@@ -235,6 +236,8 @@ def exportable(fn):
         slots = [i for i, x in enumerate(leaves) if eqx.is_array(x)]
         inputs = [device_array(leaves[i]) if isinstance(leaves[i], np.ndarray) else leaves[i]
                   for i in slots]
+        if not all(_on_default_device(x) for x in inputs):
+            return jitted(*args)  # sharded or elsewhere: the program is the default device's
         spec = [f"{x.dtype}{list(x.shape)}" for x in inputs]
         static = [repr(x) for x in leaves if not eqx.is_array(x)]
         key = "\n".join([_PROGRAM_MAGIC.decode().strip(), name, _versions(),
@@ -251,6 +254,14 @@ def exportable(fn):
         return program(*inputs)
 
     return call
+
+
+def _on_default_device(x) -> bool:
+    """Whether the array ``x`` lives whole on the default device (what an exported program
+    is compiled for); a sharded batch's arrays do not."""
+    sharding = getattr(x, "sharding", None)
+    return (isinstance(sharding, jax.sharding.SingleDeviceSharding)
+            and sharding.device_set == {jax.devices()[0]})
 
 
 def _load_or_export_program(key, fn, leaves, treedef, slots, inputs):
