@@ -28,7 +28,7 @@ import math
 
 import numpy as np
 
-__all__ = ["GAUSS_NEWTON", "ROBUST", "auto_tile", "combine", "sandwich", "tile_ids"]
+__all__ = ["GAUSS_NEWTON", "ROBUST", "auto_tile", "combine", "sandwich", "tile_count", "tile_ids"]
 
 ROBUST = "robust"
 GAUSS_NEWTON = "gauss-newton"
@@ -43,17 +43,23 @@ def auto_tile(shape: tuple[int, int]) -> int:
     return max(_MIN_TILE, round(math.sqrt(shape[0] * shape[1]) / _TILES_PER_SIDE))
 
 
-def tile_ids(shapes, tile: int) -> np.ndarray:
+def tile_ids(shapes, tile: int, xp=np):
     """The tile of every residual row before masking: each target's (H, W, 3) rows in order
     (one per channel, as :meth:`difflight._problem._Problem.residuals` orders them); tiles
-    are numbered apart across targets."""
+    are numbered apart across targets (:func:`tile_count` of them). ``xp``: numpy, or
+    ``jax.numpy`` to build them inside a traced program."""
     per_target, offset = [], 0
     for h, w in shapes:
         ty, tx = -(-h // tile), -(-w // tile)
-        ids = ((np.arange(h)[:, None] // tile) * tx + np.arange(w)[None, :] // tile)
-        per_target.append(np.repeat(ids.reshape(-1), 3) + offset)
+        ids = ((xp.arange(h)[:, None] // tile) * tx + xp.arange(w)[None, :] // tile)
+        per_target.append(xp.repeat(ids.reshape(-1), 3) + offset)
         offset += ty * tx
-    return np.concatenate(per_target)
+    return xp.concatenate(per_target)
+
+
+def tile_count(shapes, tile: int) -> int:
+    """How many tile numbers :func:`tile_ids` uses for ``shapes``."""
+    return sum(-(-h // tile) * -(-w // tile) for h, w in shapes)
 
 
 def _occupied(tiles: np.ndarray) -> tuple[np.ndarray, int]:

@@ -19,6 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import _covariance
 from ._arrays import device_array
 from ._export import load_or_export
 from ._options import FitOptions
@@ -279,20 +280,13 @@ def _loop(problem: _Problem, z_like, cfg: _Config):
 
 def _tile_rows(problem) -> tuple[jax.Array, int] | None:
     """``(tile of every residual row, number of tiles)`` for the sandwich length of the
-    stationarity test, built in the program from the targets' static shapes (rows in the
-    order of :meth:`difflight._problem._Problem.residuals_of`: each target's (H, W, 3));
-    None where ``problem.stop_tile`` is 0."""
+    stationarity test (:func:`difflight._covariance.tile_ids`, built in the program from the
+    targets' static shapes); None where ``problem.stop_tile`` is 0."""
     side = problem.stop_tile
     if not side:
         return None
-    ids, offset = [], 0
-    for m in problem.masks:
-        h, w = m.shape[:2]
-        ty, tx = -(-h // side), -(-w // side)
-        tile = (jnp.arange(h)[:, None] // side) * tx + jnp.arange(w)[None, :] // side
-        ids.append((jnp.broadcast_to(tile[..., None], (h, w, 3)) + offset).reshape(-1))
-        offset += ty * tx
-    return jnp.concatenate(ids), offset
+    shapes = [m.shape[:2] for m in problem.masks]
+    return _covariance.tile_ids(shapes, side, jnp), _covariance.tile_count(shapes, side)
 
 
 def _gauss_newton_step(f_info, saturated, side, tiles=None
