@@ -17,8 +17,9 @@ at its solution: uncertainties, identifiability, image metrics and goodness, ass
 * The rank ``k`` (identifiable parameters) is what model selection's BIC counts
   (:func:`difflight._select.floored_bic`).
 * Loose parameters (:func:`_loose`): a cone angle with an sd beyond a quarter of its range,
-  a falloff with an sd beyond its value, the pair that an extreme falloff ties, and theta
-  when both phi and falloff are so, are reported undetermined, with a sentence each.
+  a falloff with an sd beyond its value, the pair that an extreme falloff ties, and either
+  cone angle when the other and falloff are so, are reported undetermined, with a sentence
+  each.
 """
 
 from __future__ import annotations
@@ -212,13 +213,17 @@ def _loose(lights, free_per, names: list[str], std, undetermined: set[int]) -> l
             undetermined.add(j)
             out.append(f"{n}: its sd ({float(std[j]):.3g}) exceeds its value "
                        f"({float(light.falloff):.3g}): not even its scale is determined")
-    for i in range(len(lights)):  # theta, read against a penumbra the image does not fix
+    for i in range(len(lights)):  # a cone angle read against a penumbra the image does not fix
         js = {k: index.get(f"light{i}.{k}") for k in ("theta_deg", "phi_deg", "falloff")}
-        if None not in js.values() and js["theta_deg"] not in undetermined \
-                and {js["phi_deg"], js["falloff"]} <= undetermined - paired:
-            undetermined.add(js["theta_deg"])
-            out.append(f"light{i}.theta_deg: placed against a penumbra (phi, falloff) that the "
-                       "image does not determine, so not determined either")
+        if None in js.values():
+            continue
+        for angle, other in (("theta_deg", "phi_deg"), ("phi_deg", "theta_deg")):
+            if js[angle] not in undetermined \
+                    and {js[other], js["falloff"]} <= undetermined - paired:
+                undetermined.add(js[angle])
+                out.append(f"light{i}.{angle}: placed against a penumbra ({other[:-4]}, "
+                           "falloff) that the image does not determine, so not determined "
+                           "either")
     return out
 
 

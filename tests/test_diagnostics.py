@@ -150,8 +150,10 @@ def _spot(theta=25.0, phi=50.0, falloff=1.0):
 def test_loose_parameters_are_reported_undetermined():
     """The rules of _diagnostics._loose, each alone: a cone angle with an sd beyond 45
     degrees; a falloff with an sd beyond its value, and then theta too (its penumbra is not
-    fixed); an extreme falloff ties phi to it (only F / (ct - cp) shows) but leaves theta; a
-    near-zero falloff drops theta. Well-determined values are left alone."""
+    fixed), or phi where theta is the loose angle (a coarse vertex grid: phi's sd is only
+    its local curvature); an extreme falloff ties phi to it (only F / (ct - cp) shows) but
+    leaves theta; a near-zero falloff drops theta and keeps phi (the hard edge fixes it).
+    Well-determined values are left alone."""
     from difflight._diagnostics import _loose
 
     names = ["light0.theta_deg", "light0.phi_deg", "light0.falloff"]
@@ -172,3 +174,6 @@ def test_loose_parameters_are_reported_undetermined():
     assert got == ["falloff", "phi_deg"] and "falloff / (cos(theta/2) - cos(phi/2))" in msgs[0]
     got, _ = run(_spot(falloff=0.005), [3.0, 0.5, 0.001])
     assert got == ["falloff", "theta_deg"]
+    got, msgs = run(_spot(), [50.0, 1.0, 2.0])
+    assert got == ["falloff", "phi_deg", "theta_deg"]
+    assert "placed against a penumbra (theta, falloff)" in msgs[2]
