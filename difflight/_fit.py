@@ -207,75 +207,7 @@ def _fit_once(targets, scene, options: FitOptions, free, lights, monitor,
                      "total": time.perf_counter() - t_start}
     if again:
         result = _leave_bounds(result, problem.refs, targets, scene, options, free, monitor)
-    if leave_bounds and result.status is not FitStatus.INTERRUPTED \
-            and math.isfinite(result.rss) and _cornered(result, problem.refs):
-        result = _other_corners(result, problem.refs, targets, scene, options, free, monitor)
     return result
-
-
-# An attenuation whose one term carries all but _CORNER of its value at the reference
-# distance sits at a corner of its simplex (constant, linear or inverse square). On 8-bit
-# 64^2 photos of a frontal vertex-shaded wall (inverse-square truth) a fit ended at the
-# constant corner, theta 3.2 degrees (3.4 sd) off; from the inverse-square corner the same
-# solve reached the truth's theta, chi-square 1,206 lower.
-_CORNER = 1e-3
-_NAMES = ("constant", "linear", "inverse-square")
-
-
-def _terms(lt, ref) -> np.ndarray:
-    """The attenuation's three terms at the reference distance (non-negative)."""
-    return np.maximum(np.asarray(lt.attenuation, np.float64), 0.0) * float(ref) ** np.arange(3)
-
-
-def _cornered(result: FitResult, refs) -> dict[int, int]:
-    """Lights whose free attenuation ended at a corner of its simplex: index -> the term."""
-    out = {}
-    for i, (lt, names) in enumerate(zip(result.lights, result.free)):
-        if "attenuation" in names and getattr(lt, "attenuation", None) is not None:
-            terms = _terms(lt, refs[i])
-            if terms.sum() > 0 and terms.max() >= (1 - _CORNER) * terms.sum():
-                out[i] = int(terms.argmax())
-    return out
-
-
-def _other_corners(first: FitResult, refs, targets, scene, options: FitOptions, free,
-                   monitor) -> FitResult:
-    """``first`` ended with an attenuation at a corner of its simplex (:func:`_cornered`),
-    where the loss along the attenuation valley can have another, lower basin. Solved again
-    from each other corner (every cornered light moved there, :data:`_INSIDE` of the value
-    left on each other term, the value at the reference distance kept); the lowest is kept,
-    and its message says so."""
-    corner = _cornered(first, refs)
-    best, iterations, time_s, tried = first, first.iterations, dict(first.time_s), []
-    for k in range(3):
-        if all(c == k for c in corner.values()):
-            continue
-        lights = list(first.lights)
-        for i in corner:
-            lt, powers = lights[i], float(refs[i]) ** np.arange(3)
-            terms = _terms(lt, refs[i]).sum() * np.where(np.arange(3) == k, 1 - 2 * _INSIDE,
-                                                         _INSIDE)
-            lights[i] = dataclasses.replace(lt, attenuation=jax.numpy.asarray(
-                terms / powers, np.asarray(lt.attenuation).dtype))
-        monitor.stage(f"attenuation at its {_NAMES[max(corner.values())]} corner: solved "
-                      f"again from the {_NAMES[k]} one")
-        again = _fit_once(targets, scene, options.replace(init="scene", multistart=1), free,
-                          lights, monitor, leave_bounds=False)
-        tried.append(_NAMES[k])
-        iterations += again.iterations
-        time_s = {key: time_s.get(key, 0.0) + again.time_s.get(key, 0.0)
-                  for key in set(time_s) | set(again.time_s)}
-        if again.status is FitStatus.INTERRUPTED:
-            break
-        if math.isfinite(again.rss) and again.rss < best.rss \
-                and again.status in (FitStatus.CONVERGED, FitStatus.POOR_FIT):
-            best = again
-    how = ("; attenuation ended at a corner (" + ", ".join(
-        f"light{i} {_NAMES[c]}" for i, c in corner.items()) + "): solved again from the "
-        + " and ".join(tried) + (" corner" if len(tried) == 1 else " corners")
-        + (" (no lower)" if best is first else ", the lower kept"))
-    return dataclasses.replace(best, message=best.message + how, time_s=time_s,
-                               iterations=iterations)
 
 
 # Share of the attenuation at its reference distance given to a left bound. Measured on the
