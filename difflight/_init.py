@@ -148,27 +148,6 @@ def _score(light, seen: _Seen, lum) -> float:
     return float(np.sum((_model(light, seen) - lum) ** 2))
 
 
-_CORNER = 1e-3  # a term under this share of the attenuation's value: on the simplex's edge
-
-
-def _inside_corner(light, seen: _Seen, prof, ok, done: list):
-    """``light`` with a free attenuation shape that sits on a corner of its simplex (one term
-    carries all but :data:`_CORNER` of the value at the lit pixels' typical distance, as the
-    scene default ``(1, 0, 0)`` does) moved to its middle, equal terms there, the value kept.
-    From the constant corner, 8-bit 64^2 photos of a frontal wall ended at that corner with
-    theta 3.2 degrees off and chi-square 1,206 above the inverse-square truth's basin."""
-    lit = ok & (prof > 0.05)
-    if not lit.any():
-        return light
-    d = float(np.median(seen.d[lit]))
-    powers = d ** np.arange(3)
-    terms = np.maximum(np.asarray(light.attenuation, np.float64), 0.0) * powers
-    if not (terms.sum() > 0 and terms.max() >= (1 - _CORNER) * terms.sum()):
-        return light
-    done.append("attenuation shape (middle of its simplex)")
-    return _replace(light, {"attenuation": terms.sum() / 3 / powers})
-
-
 def auto_guess(light, targets: Sequence, maps: Sequence, free: Sequence[str], *,
                brightness: str | None) -> tuple[object, str]:
     """(first guess, what was done) for one ``light`` fitted to ``targets`` (``maps`` their
@@ -219,8 +198,6 @@ def auto_guess(light, targets: Sequence, maps: Sequence, free: Sequence[str], *,
                 vals["falloff"] = falloff
                 done.append("falloff")
         guess = _replace(light, {k: np.asarray(x, np.float64) for k, x in vals.items()})
-    if "attenuation" in free:
-        guess = _inside_corner(guess, seen, prof, ok, done)
     score = None
     if brightness in ("attenuation", "diffuse"):  # an exposure gain stays at 1
         m = _model(guess, seen)
