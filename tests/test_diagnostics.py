@@ -177,3 +177,24 @@ def test_loose_parameters_are_reported_undetermined():
     got, msgs = run(_spot(), [50.0, 1.0, 2.0])
     assert got == ["falloff", "phi_deg", "theta_deg"]
     assert "placed against a penumbra (theta, falloff)" in msgs[2]
+
+
+def test_a_coarse_vertex_grid_photo_is_not_silently_wrong(tmp_path):
+    """bench's streaming photo 1 at 32^2 (8-bit, 1% noise, a frontal 8x8 vertex-shaded wall,
+    the rough guess): the fit lands phi 9 degrees off (64.3 against 55.0) with theta,
+    falloff and the attenuation undetermined; phi's sd (2.3 degrees, its local curvature at
+    a vertex ring) once made it a silent failure. Right, or phi named undetermined."""
+    import os
+
+    from bench_fits import _photo_targets
+
+    truths: dict = {}
+    paths, guess = _photo_targets(str(tmp_path), 32, 8, 2, truths)
+    theta, phi = truths[os.path.normpath(paths[1])]
+    res = dl.fit(dl.read_image(paths[1]), dl.load_scene(guess))
+    lt = res.light_dicts()[0]
+    if abs(lt["phi_deg"] - phi) > 1.0:
+        assert "light0.phi_deg" in res.identifiability.undetermined, res.message
+        assert res.std[0]["phi_deg"] is None
+    if abs(lt["theta_deg"] - theta) > 2.0:
+        assert "light0.theta_deg" in res.identifiability.undetermined, res.message
