@@ -207,7 +207,84 @@ def _fit_once(targets, scene, options: FitOptions, free, lights, monitor,
                      "total": time.perf_counter() - t_start}
     if again:
         result = _leave_bounds(result, problem.refs, targets, scene, options, free, monitor)
+    corner = (_cornered(result, problem.refs, setup.base) if leave_bounds and math.isfinite(
+        result.rss) and result.status is not FitStatus.INTERRUPTED else {})
+    if corner:
+        result = _other_corners(result, corner, problem.refs, targets, scene, options, free,
+                                monitor)
     return result
+
+
+# A term under _CORNER of the attenuation's value at the reference distance: on a corner
+# (an edge's end) of its simplex. On an 8-bit 64^2 frontal vertex-shaded wall a fit started
+# and ended at the constant corner (the scene default), theta 3.4 sd off; from the inverse-
+# square corner: the truth's theta, chi-square 1,206 lower. Realistic renders leave (1, 0, 0).
+_CORNER = 1e-3
+_NAMES = ("constant", "linear", "inverse-square")
+
+
+def _terms(lt, ref) -> np.ndarray:
+    """The attenuation's three terms at the reference distance (non-negative)."""
+    return np.maximum(np.asarray(lt.attenuation, np.float64), 0.0) * float(ref) ** np.arange(3)
+
+
+def _corner(lt, ref) -> int | None:
+    """The term of the attenuation's simplex corner ``lt`` sits at, or None."""
+    terms = _terms(lt, ref)
+    if terms.sum() > 0 and terms.max() >= (1 - _CORNER) * terms.sum():
+        return int(terms.argmax())
+    return None
+
+
+def _cornered(result: FitResult, refs, start) -> dict[int, int]:
+    """Lights whose free attenuation ended at the corner of its simplex that its ``start``
+    light sits at (it never left it): index -> the corner's term."""
+    out = {}
+    for i, (lt, names) in enumerate(zip(result.lights, result.free)):
+        if "attenuation" in names and getattr(lt, "attenuation", None) is not None:
+            k = _corner(lt, refs[i])
+            if k is not None and _corner(start[i], refs[i]) == k:
+                out[i] = k
+    return out
+
+
+def _summed(a: dict, b: dict) -> dict:
+    return {k: a.get(k, 0.0) + b.get(k, 0.0) for k in set(a) | set(b)}
+
+
+def _other_corners(first: FitResult, corner: dict[int, int], refs, targets, scene,
+                   options: FitOptions, free, monitor) -> FitResult:
+    """``first`` ended with an attenuation at the corner of its simplex it started from
+    (``corner``, :func:`_cornered`), where the attenuation's valley can hold another,
+    lower basin. Solved again from each other corner (those lights moved there, with
+    :data:`_INSIDE` of the value at the reference distance on each other term); the lowest
+    is kept, and its message says so."""
+    best, iterations, time_s, tried = first, first.iterations, dict(first.time_s), []
+    for k in sorted({0, 1, 2} - set(corner.values())):
+        lights = list(first.lights)
+        for i in corner:
+            lt, powers = lights[i], float(refs[i]) ** np.arange(3)
+            terms = _terms(lt, refs[i]).sum() * np.where(np.arange(3) == k, 1 - 2 * _INSIDE,
+                                                         _INSIDE)
+            lights[i] = dataclasses.replace(lt, attenuation=jax.numpy.asarray(
+                terms / powers, np.asarray(lt.attenuation).dtype))
+        monitor.stage(f"attenuation still at its starting corner: solved again from the "
+                      f"{_NAMES[k]} one")
+        again = _fit_once(targets, scene, options.replace(init="scene", multistart=1), free,
+                          lights, monitor, leave_bounds=False)
+        tried.append(_NAMES[k])
+        iterations, time_s = iterations + again.iterations, _summed(time_s, again.time_s)
+        if again.status is FitStatus.INTERRUPTED:
+            break
+        if math.isfinite(again.rss) and again.rss < best.rss \
+                and again.status in (FitStatus.CONVERGED, FitStatus.POOR_FIT):
+            best = again
+    how = ("; attenuation ended at its starting corner (" + ", ".join(
+        f"light{i} {_NAMES[c]}" for i, c in corner.items()) + "): solved again from the "
+        + " and ".join(tried) + (" corner" if len(tried) == 1 else " corners")
+        + (" (no lower)" if best is first else ", the lower kept"))
+    return dataclasses.replace(best, message=best.message + how, time_s=time_s,
+                               iterations=iterations)
 
 
 # Share of the attenuation at its reference distance given to a left bound. Measured on the
@@ -250,9 +327,7 @@ def _leave_bounds(first: FitResult, refs, targets, scene, options: FitOptions, f
             best.identifiability.inward) + " solved again from inside")
         again = _fit_once(targets, scene, options.replace(init="scene"), free,
                           _inside(best, refs), monitor, leave_bounds=False)
-        iterations += again.iterations
-        time_s = {k: time_s.get(k, 0.0) + again.time_s.get(k, 0.0)
-                  for k in set(time_s) | set(again.time_s)}
+        iterations, time_s = iterations + again.iterations, _summed(time_s, again.time_s)
         if not (math.isfinite(again.rss) and again.rss < best.rss
                 and again.status is not FitStatus.INTERRUPTED):
             break
