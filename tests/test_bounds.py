@@ -96,3 +96,21 @@ def test_first_solve_kept_gets_its_metrics(tmp_path, monkeypatch):
     assert res.identifiability.inward != ()
     assert res.metrics is not None and res.goodness is not None
     assert res.metrics.rmse > 0 and res.time_s["diagnostics"] > 0
+
+
+def test_an_attenuation_left_at_its_starting_corner_is_tried_from_the_others(tmp_path):
+    """bench's streaming photo 3 (8-bit, 1% noise, 64^2 of a frontal 16x16 vertex-shaded
+    wall, truth theta 20.25 / phi 51.69, inverse-square attenuation): from the rough guess's
+    (1, 0, 0) the solve ended at that constant corner with theta 17.10 (3.4 reported sd off,
+    converged: silent). Solved again from the other corners it reaches the truth's basin."""
+    from bench_fits import _photo_targets
+
+    truths: dict = {}
+    paths, guess = _photo_targets(str(tmp_path), 64, 16, 4, truths)
+    theta, phi = truths[os.path.normpath(paths[3])]
+    res = dl.fit(dl.read_image(paths[3]), dl.load_scene(guess))
+    assert res.converged, res.message
+    assert "attenuation ended at its starting corner (light0 constant)" in res.message
+    assert "the lower kept" in res.message
+    lt = res.light_dicts()[0]
+    assert abs(lt["theta_deg"] - theta) < 0.5 and abs(lt["phi_deg"] - phi) < 0.5, lt
