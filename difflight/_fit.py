@@ -302,7 +302,7 @@ def _inside(result: FitResult, refs) -> list:
         i, k = int(name[5:].split(".")[0]), int(name.split("[")[1][0])
         lt = lights[i]
         powers = float(refs[i]) ** np.arange(3)
-        terms = np.maximum(np.asarray(lt.attenuation, np.float64), 0.0) * powers
+        terms = _terms(lt, refs[i])
         terms = (1 - _INSIDE) * terms + _INSIDE * terms.sum() * (np.arange(3) == k)
         lights[i] = dataclasses.replace(lt, attenuation=jax.numpy.asarray(
             terms / powers, np.asarray(lt.attenuation).dtype))
