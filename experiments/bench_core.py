@@ -246,8 +246,15 @@ class Bench:
         row = self.renders.get(key) or {"res": res, "pixels": res * res, "faces": c["faces"],
                                         "K": c["K"], "U": c["U"], "V": c["V"]}
         reps = self.cfg["repeats"]
+        # --quick (the test suite's smoke run) times the variant columns (other map,
+        # unchecked, empty call) on the first case only: each compile is seconds on the
+        # 2-core CI machine, and the scaling, memory and peers sections do not read them.
+        variants = not self.cfg.get("quick") or key == tuple(self.cfg["cases"][0])
         for name in ("cached_fwd", "cached_bwd", "cached_bwd_other", "cached_bwd_unchecked",
                      "recompute_fwd", "recompute_bwd"):
+            if not variants and name in ("cached_bwd_other", "cached_bwd_unchecked"):
+                row.setdefault(name, None)
+                continue
             if row.get(name) is not None or (name.startswith("recompute") and not recompute):
                 row.setdefault(name, None)
                 continue
@@ -258,7 +265,7 @@ class Bench:
             row[name]["compile_s"] = t_c
             row[name]["memory"] = mem
             del compiled
-        if row.get("empty_call") is None:
+        if row.get("empty_call") is None and variants:
             # The same arguments into a function that returns one scalar: what a call costs
             # before any rendering (argument flattening, dispatch, synchronisation).
             compiled, _, _ = compile_fn(lambda p, s, v: p[2], p0, scene, vmap_)

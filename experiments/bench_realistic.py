@@ -208,9 +208,9 @@ def section_realistic(b: Bench, md: list[str]) -> dict:
 
 def _select_vs_one(tg: dict, md: list[str], quick: bool) -> dict:
     """``dl.select_model`` (every model, one and two lights: the CLI's --model all; --quick:
-    d3d9 and paper, one light) against one default fit of the same target, both the second
-    call in this process."""
-    kw = dict(models=("d3d9", "paper"), max_lights=1) if quick else {}
+    d3d9 alone, one light, so the test suite compiles no second model) against one default
+    fit of the same target, both the second call in this process."""
+    kw = dict(models=("d3d9",), max_lights=1) if quick else {}
     path = os.path.join(DATA, tg["dir"], tg["name"])
     scene = dl.load_scene(path + ".toml")
     lights = [_guess_light(scene, tg["guess"])]

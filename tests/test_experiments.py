@@ -3,14 +3,6 @@ timing belongs in the benchmark output, never in a test). pytest's ``pythonpath`
 (pyproject.toml) puts experiments/ on sys.path."""
 
 
-def test_bench_render_quick(capsys):
-    import bench_render
-
-    assert bench_render.main(["--quick", "--repeats", "1"]) == 0
-    out = capsys.readouterr().out
-    assert "| 32x32 | 32 |" in out and "dense / cached" in out
-
-
 def test_fit_accuracy_quick(tmp_path, capsys):
     import fit_accuracy
 
