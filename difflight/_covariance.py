@@ -28,7 +28,8 @@ import math
 
 import numpy as np
 
-__all__ = ["GAUSS_NEWTON", "ROBUST", "auto_tile", "combine", "sandwich", "tile_count", "tile_ids"]
+__all__ = ["GAUSS_NEWTON", "ROBUST", "auto_tile", "combine", "sandwich", "tile_count", "tile_ids",
+           "with_shift"]
 
 ROBUST = "robust"
 GAUSS_NEWTON = "gauss-newton"
@@ -104,6 +105,17 @@ def combine(cov_gn: np.ndarray, cov_sandwich: np.ndarray) -> np.ndarray:
     out[:, lone] = 0.0
     out[lone, lone] = sd_gn[lone] ** 2
     return out
+
+
+def with_shift(cov: np.ndarray, description: dict, shift: np.ndarray, names
+               ) -> tuple[np.ndarray, dict]:
+    """``cov`` plus the outer product of a systematic parameter ``shift`` (q,): the model
+    choice the image cannot settle (a pixel's centre or its area), counted as one more
+    error component in every sd and correlation; ``description`` gains the shift per
+    parameter name as ``pixel_area_shift``."""
+    shift = np.asarray(shift, np.float64)
+    return cov + np.outer(shift, shift), {
+        **description, "pixel_area_shift": {k: float(x) for k, x in zip(names, shift)}}
 
 
 def tile_candidates(shapes, keep: np.ndarray, tile: int | None):

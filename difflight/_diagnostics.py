@@ -35,6 +35,7 @@ from ._lights import SpotLight
 from ._metrics import finish, single_threaded_blas
 from ._problem import Setup, _Problem, noise_rows
 from ._result import FitResult, FitStatus, Identifiability
+from ._sensor import area
 from ._solve import Solution
 
 __all__ = ["diagnose", "identifiability"]
@@ -72,7 +73,8 @@ def _explain(names: list[str], model: str, zero: bool) -> str:
 def identifiability(J: np.ndarray, gauge: np.ndarray, residual: np.ndarray,
                     names: list[str], model: str, rtol: float,
                     noise_mask: np.ndarray | None = None, tiles=None,
-                    method: str = _covariance.ROBUST) -> dict:
+                    method: str = _covariance.ROBUST,
+                    model_error: np.ndarray | None = None) -> dict:
     """Rank, condition number, covariance and undetermined parameters, in natural units.
 
     ``J`` (n, q) residual Jacobian with respect to the natural parameters (degrees for
@@ -83,6 +85,11 @@ def identifiability(J: np.ndarray, gauge: np.ndarray, residual: np.ndarray,
     of the variance), so pooling them would understate the noise. ``tiles``: the image
     tiles of the rows (:func:`difflight._covariance.tile_candidates`) for the robust
     covariance; without them, or with ``method="gauss-newton"``, the Gauss-Newton one.
+    ``model_error`` ``(D, dJ)``: how the model's rows (n,) and Jacobian (n, q) would change
+    under a finer model of the pixel (:func:`_pixel_area_change`); the parameter shift that
+    change causes is added to
+    the robust covariance (:func:`difflight._covariance.with_shift`), never to the
+    Gauss-Newton one (the textbook formula, for comparison).
     """
     # Everything below works on the q x q Gram matrix in float64 (J is tall: n ~ 10^5 rows,
     # q ~ 5 columns; 2.4 ms against 11 ms for the SVD of J at 256^2). Its eigenvalues
@@ -126,9 +133,15 @@ def identifiability(J: np.ndarray, gauge: np.ndarray, residual: np.ndarray,
     bread = np.zeros((q, q))  # (J^T J)^+ on the identifiable directions beyond the gauges
     bread[np.ix_(live, live)] = B @ ((Vk / s[keep] ** 2) @ Vk.T / np.outer(cb, cb)) @ B.T
     cov_gn = bread * sigma2
+    method = method if tiles is not None else _covariance.GAUSS_NEWTON
     cov, covariance = _covariance.estimate(np.asarray(J), np.asarray(residual), bread,
-                                           cov_gn, rank, tiles or (),
-                                           method if tiles is not None else "gauss-newton")
+                                           cov_gn, rank, tiles or (), method)
+    if model_error is not None and method != _covariance.GAUSS_NEWTON:
+        # The Gauss-Newton step of the finer model (rows r + D, Jacobian J + dJ) less that of
+        # the fitted one, to first order in the change: -A^+ ((J + dJ)^T D + dJ^T r).
+        d, dj = model_error
+        move = Jt @ d + dj.T @ (d + np.asarray(residual, np.float64))
+        cov, covariance = _covariance.with_shift(cov, covariance, -bread @ move, names)
     # Null directions beyond the gauge: combinations the data cannot separate.
     # A null direction can be followed without bound, so every parameter it moves by a
     # visible amount is undetermined: judge "visible" by the image effect of the move
@@ -300,6 +313,36 @@ def diagnose(setup: Setup, solution: Solution, i: int, targets, *, solver: str,
         return finish(result) if metrics else result
 
 
+def _pixel_area_change(setup: Setup, images, masks, keep: np.ndarray, J: np.ndarray):
+    """``(D, dJ)``: the change of the fitted rows (``keep``) and of their Jacobian ``J``
+    (n, q) that the pixel-area correction (:func:`difflight._sensor.area`) would make at the
+    solution, on the plainly fitted rows of targets rendered without it; None where every
+    target models it. A target that difflight did not render integrates each pixel over its
+    area (a camera, or a renderer's pixel filter); the fit at pixel centres then carries a
+    bias that the residuals' scatter never shows (issue 15: the numpy target's phi 4-8 sd
+    off in 8 of 240 fits). ``J`` enters the stencil zero outside ``keep``: rows next to a
+    masked-out pixel get a slightly wrong ``dJ`` (a second-order term)."""
+    if all(t.scene.raster.pixel_area for t in setup.targets):
+        return None
+    q = J.shape[1]
+    full = np.zeros((keep.size, q))
+    full[keep] = J
+    d_rows, dj_rows, at = [], [], 0
+    for t, img, m in zip(setup.targets, images, masks):
+        shape, size = np.shape(img), int(np.size(img))
+        d, dj = np.zeros(shape), np.zeros(shape + (q,))
+        if not t.scene.raster.pixel_area:
+            n, plain = t.scene.raster.samples, np.asarray(m) > 0
+            img = np.asarray(img, np.float64)
+            d = (area(img, n, np) - img) * plain
+            jac = full[at:at + size].reshape(shape + (q,))
+            dj = (area(jac, n, np) - jac) * plain[..., None]
+        d_rows.append(d.reshape(-1))
+        dj_rows.append(dj.reshape(-1, q))
+        at += size
+    return np.concatenate(d_rows)[keep], np.concatenate(dj_rows)[keep]
+
+
 def _nonfinite_identifiability(names: list[str], gauges) -> Identifiability:
     return Identifiability(
         rank=0, n_free=len(names), condition_number=math.inf, singular_values=(),
@@ -345,7 +388,9 @@ def _diagnose(setup: Setup, solution: Solution, i: int, targets, solver: str,
         ident = identifiability(J, layout.gauge_vectors(np.asarray(nat, np.float64)), r,
                                 nat_names, setup.model, _RANK_RTOL, noise_mask=noise_mask,
                                 tiles=tiles,
-                                method=settings.get("covariance", _covariance.ROBUST))
+                                method=settings.get("covariance", _covariance.ROBUST),
+                                model_error=_pixel_area_change(setup, images,
+                                                               problem.masks, keep, J))
         at_bound = _at_bounds(lights, setup.free)
         undetermined = set(ident["undetermined"])
         ident["unidentified"] += _loose(lights, setup.free, nat_names, ident["std"],

@@ -76,7 +76,9 @@ class Identifiability:
     estimated from the residuals; ``names`` and ``correlation`` the parameters' correlation
     matrix (NaN rows for undetermined ones); ``covariance`` how the reported standard
     deviations were estimated (``method``: ``"tile sandwich"`` with its ``tile_px`` and
-    ``tiles``, or ``"gauss-newton"``, with ``why`` when the sandwich had too few tiles; see
+    ``tiles``, or ``"gauss-newton"``, with ``why`` when the sandwich had too few tiles;
+    ``pixel_area_shift``, where the scene does not model the pixel's area, the shift of each
+    parameter that modelling it would make, counted in the covariance; see
     :mod:`difflight._covariance`); ``std_gauss_newton`` the Gauss-Newton sd of each name
     (``None`` where undetermined), for comparison; ``inward`` coefficients at their bound
     where the loss falls moving inside (not a stationary point; :func:`~difflight.fit`
@@ -112,11 +114,13 @@ class Identifiability:
     def covariance_line(self) -> str:
         """How the reported standard deviations were estimated, in a few words."""
         c = self.covariance
+        shift = ("; with the shift modelling the pixel's area would make"
+                 if c.get("pixel_area_shift") else "")
         if c.get("method") == "tile sandwich":
             return (f"1 sd, tile sandwich over {c['tiles']} image tiles of {c['tile_px']} px "
-                    "(robust to correlated residuals; at least the Gauss-Newton sd)")
+                    f"(robust to correlated residuals; at least the Gauss-Newton sd){shift}")
         return "1 sd, Gauss-Newton (independent pixel noise)" + (
-            f": {c['why']}" if c.get("why") else "")
+            f": {c['why']}" if c.get("why") else "") + shift
 
     def correlation_json(self) -> dict:
         return {"names": list(self.names),

@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import math
 
-import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
@@ -40,24 +39,25 @@ def resolve(image: Float[Array, "HN WN ..."], samples: int) -> Float[Array, "H W
     return blocks.mean(axis=(1, 3))
 
 
-def _stencil(image: Array, taps: list[float]) -> Array:
-    """Separable, symmetric filter of odd length over the first two axes, edge-extended."""
+def _stencil(image: Array, taps: list[float], xp=jnp) -> Array:
+    """Separable, symmetric filter of odd length over the first two axes, edge-extended
+    (``xp``: ``jax.numpy``, or numpy on the host)."""
     radius = len(taps) // 2
     for axis in (0, 1):
         pad = [(0, 0)] * image.ndim
         pad[axis] = (radius, radius)
-        padded = jnp.pad(image, pad, mode="edge")
+        padded = xp.pad(image, pad, mode="edge")
         n = image.shape[axis]
-        image = sum(t * jax.lax.slice_in_dim(padded, k, k + n, axis=axis)
-                    for k, t in enumerate(taps))
+        lead = (slice(None),) * axis
+        image = sum(t * padded[lead + (slice(k, k + n),)] for k, t in enumerate(taps))
     return image
 
 
-def area(image: Float[Array, "H W ..."], samples: int) -> Float[Array, "H W ..."]:
+def area(image: Float[Array, "H W ..."], samples: int, xp=jnp) -> Float[Array, "H W ..."]:
     """Second-order pixel-area correction of an image resolved from ``samples`` x ``samples``
     midpoint sub-pixels: the 3-tap stencil [w, 1 - 2 w, w], w = 1 / (24 samples^2)."""
     w = 1.0 / (24.0 * samples * samples)
-    return _stencil(image, [w, 1.0 - 2.0 * w, w])
+    return _stencil(image, [w, 1.0 - 2.0 * w, w], xp)
 
 
 def _kernel(sigma: float) -> list[float]:

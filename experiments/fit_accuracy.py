@@ -159,7 +159,10 @@ def main(argv=None) -> int:
     scene = wall_scene(res, subdiv, 0.0)
     target = np.asarray(dl.render(scene))
     speed = {}
-    for free_set in ("theta,phi,falloff,direction", "theta,phi,falloff,attenuation"):
+    # --quick (the test suite's smoke run): the second free set alone (FREE, compiled for
+    # sections A-C already); each new free set is another compile of every fit program.
+    for free_set in (("theta,phi,falloff,attenuation",) if args.quick else
+                     ("theta,phi,falloff,direction", "theta,phi,falloff,attenuation")):
         times, its = [], []
         for _ in range(2 if args.quick else 7):
             r = dl.fit(target, scene, opts, free=free_set, lights=[light_of(GUESS)])
@@ -182,8 +185,8 @@ def main(argv=None) -> int:
     base = wall_scene(res_e, subdiv, 60.0)
     for t_samples, t_psf in ((4, 0.8),) if args.quick else ((4, 0.0), (4, 0.8)):
         target = np.asarray(dl.render(dl.with_sensor(base, t_samples, t_psf)))
-        for f_samples, f_psf in ((1, 0.0), (4, 0.0), (4, t_psf)) if t_psf else ((1, 0.0),
-                                                                                (4, 0.0)):
+        fits = ((1, 0.0), (4, 0.0), (4, t_psf)) if t_psf else ((1, 0.0), (4, 0.0))
+        for f_samples, f_psf in fits[-1:] if args.quick else fits:
             scene = dl.with_sensor(base, f_samples, f_psf)
             r = dl.fit(target, scene, opts, free=FREE, lights=[light_of(GUESS)])
             e = errors(r)

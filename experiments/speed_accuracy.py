@@ -65,11 +65,11 @@ def run_point(cfg: dict) -> dict:
             "dtype": str(r.lights[0].theta.dtype)}
 
 
-def noise_floor(res: int, truth_cells: int) -> float:
-    """Cone-angle std the baseline fit reports on an 8-bit + 1% photo of the truth (a std,
-    not a time: no compile warm-up needed)."""
+def noise_floor(res: int, truth_cells: int, cells: int = 64) -> float:
+    """Cone-angle std the baseline fit (``cells``: 64, the full run's baseline) reports on
+    an 8-bit + 1% photo of the truth (a std, not a time: no compile warm-up needed)."""
     truth = np.asarray(dl.render(scene(res, truth_cells), shading="pixel"))
-    r = dl.fit(photo(truth, np.random.default_rng(0)), scene(res, 64),
+    r = dl.fit(photo(truth, np.random.default_rng(0)), scene(res, cells),
                dl.FitOptions(levels=EIGHT_BIT, max_steps=400), free=FREE)
     return max(r.std[0]["theta_deg"] or 0.0, r.std[0]["phi_deg"] or 0.0)
 
@@ -78,8 +78,8 @@ def configs(quick: bool) -> list[dict]:
     base = {"res": 48 if quick else 256, "cells": 16 if quick else 64, "shading": "vertex",
             "solver": "lm", "repeats": 1 if quick else 2,
             "truth_cells": 32 if quick else 128}  # the target's own (finer) tessellation
-    if quick:
-        return [base, {**base, "cells": 8}]
+    if quick:  # the test suite's smoke run: one float32 point (and the float64 one)
+        return [base]
     out = [base]
     out += [{**base, "cells": c} for c in (8, 16, 32, 128, 256)]
     out += [{**base, "shading": "pixel", "cells": c} for c in (16, 64)]
@@ -116,7 +116,7 @@ def main(argv=None) -> int:
     p = json.loads(next(line for line in out.splitlines() if line.startswith("POINT "))[6:])
     points.append(p)
     print(label(p), f"{p['time_s']:.3f}s", flush=True)
-    floor_deg = noise_floor(cfg["res"], cfg["truth_cells"])
+    floor_deg = noise_floor(cfg["res"], cfg["truth_cells"], cfg["cells"] if args.quick else 64)
     floor_img = 0.01
     # Pareto front: no other point is at least as fast and at least as accurate (both errors).
     def dominated(a):

@@ -134,3 +134,37 @@ def test_fit_with_samples_and_blur(shading):
     assert result.status.value == "converged", result.message
     assert float(result.lights[0].theta) == pytest.approx(float(truth.theta), abs=1e-3)
     assert float(result.lights[0].phi) == pytest.approx(float(truth.phi), abs=1e-3)
+
+
+
+def test_the_reported_pixel_area_shift_is_the_one_the_refit_makes(tmp_path):
+    """An independent target integrated over each pixel (experiments/exact_photo.py's numpy
+    oblique wall, 4 x 4 exact rays per pixel, 64^2, noise-free) fitted at pixel centres
+    carries a bias that its residuals never show (issue 15: phi 4-8 sd off in 8 of 240
+    coverage fits). The robust covariance counts the shift that modelling the pixel's area
+    would make: linearised at the solution, it is the move the refit with ``pixel_area`` on
+    makes (within 35%, every parameter), each reported sd covers it, and the truth lies
+    within 2 reported sd; the refit reports no shift."""
+    from exact_photo import GUESSES, TRUTH, exact_image, scene_text
+
+    path = tmp_path / "numpy.toml"
+    path.write_text(scene_text(64, 16, GUESSES["rough"]))
+    scene = dl.load_scene(str(path))
+    target = exact_image(scene.camera, 4)
+    options = dl.FitOptions(shading="pixel")
+    centre = dl.fit(target, scene, options)
+    by_area = dl.fit(target, dl.with_sensor(scene, pixel_area=True), options)
+    assert centre.status.value == by_area.status.value == "converged"
+    shift = centre.identifiability.covariance["pixel_area_shift"]
+    a, b = centre.light_dicts()[0], by_area.light_dicts()[0]
+    truth = {"theta_deg": TRUTH["theta"], "phi_deg": TRUTH["phi"],
+             "falloff": TRUTH["falloff"], "attenuation": TRUTH["attenuation"]}
+    for key, want in truth.items():
+        for k, (x, y, t) in enumerate(zip(*(np.atleast_1d(v) for v in (a[key], b[key],
+                                                                         want)))):
+            name = f"light0.{key}" + (f"[{k}]" if key == "attenuation" else "")
+            sd = np.atleast_1d(centre.std[0][key])[k]
+            assert shift[name] == pytest.approx(y - x, rel=0.35), (name, shift[name], y - x)
+            assert sd >= abs(shift[name]) and abs(x - t) <= 2 * sd, (name, x, t, sd)
+    assert "pixel_area_shift" not in by_area.identifiability.covariance
+    assert "pixel's area" in centre.identifiability.covariance_line()
