@@ -109,13 +109,13 @@ def combine(cov_gn: np.ndarray, cov_sandwich: np.ndarray) -> np.ndarray:
 
 def with_shift(cov: np.ndarray, description: dict, shift: np.ndarray, names
                ) -> tuple[np.ndarray, dict]:
-    """``cov`` plus the outer product of a systematic parameter ``shift`` (q,): the model
-    choice the image cannot settle (a pixel's centre or its area), counted as one more
-    error component in every sd and correlation; ``description`` gains the shift per
-    parameter name as ``pixel_area_shift``."""
+    """``cov`` plus the outer product of a systematic parameter ``shift`` (q,): what the
+    image cannot settle about the model of a pixel (its centre, or its area integral), one
+    more error component in every sd and correlation; ``description`` gains the shift per
+    parameter name as ``pixel_integral_shift``."""
     shift = np.asarray(shift, np.float64)
     return cov + np.outer(shift, shift), {
-        **description, "pixel_area_shift": {k: float(x) for k, x in zip(names, shift)}}
+        **description, "pixel_integral_shift": {k: float(x) for k, x in zip(names, shift)}}
 
 
 def tile_candidates(shapes, keep: np.ndarray, tile: int | None):

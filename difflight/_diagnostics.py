@@ -35,7 +35,7 @@ from ._lights import SpotLight
 from ._metrics import finish, single_threaded_blas
 from ._problem import Setup, _Problem, noise_rows
 from ._result import FitResult, FitStatus, Identifiability
-from ._sensor import area
+from ._sensor import area, area_error
 from ._solve import Solution
 
 __all__ = ["diagnose", "identifiability"]
@@ -86,7 +86,7 @@ def identifiability(J: np.ndarray, gauge: np.ndarray, residual: np.ndarray,
     tiles of the rows (:func:`difflight._covariance.tile_candidates`) for the robust
     covariance; without them, or with ``method="gauss-newton"``, the Gauss-Newton one.
     ``model_error`` ``(D, dJ)``: how the model's rows (n,) and Jacobian (n, q) would change
-    under a finer model of the pixel (:func:`_pixel_area_change`); the parameter shift that
+    under a finer model of the pixel (:func:`_pixel_integral_change`); the parameter shift that
     change causes is added to
     the robust covariance (:func:`difflight._covariance.with_shift`), never to the
     Gauss-Newton one (the textbook formula, for comparison).
@@ -313,30 +313,31 @@ def diagnose(setup: Setup, solution: Solution, i: int, targets, *, solver: str,
         return finish(result) if metrics else result
 
 
-def _pixel_area_change(setup: Setup, images, masks, keep: np.ndarray, J: np.ndarray):
-    """``(D, dJ)``: the change of the fitted rows (``keep``) and of their Jacobian ``J``
-    (n, q) that the pixel-area correction (:func:`difflight._sensor.area`) would make at the
-    solution, on the plainly fitted rows of targets rendered without it; None where every
-    target models it. A target that difflight did not render integrates each pixel over its
-    area (a camera, or a renderer's pixel filter); the fit at pixel centres then carries a
-    bias that the residuals' scatter never shows (issue 15: the numpy target's phi 4-8 sd
-    off in 8 of 240 fits). ``J`` enters the stencil zero outside ``keep``: rows next to a
-    masked-out pixel get a slightly wrong ``dJ`` (a second-order term)."""
-    if all(t.scene.raster.pixel_area for t in setup.targets):
-        return None
+def _pixel_integral_change(setup: Setup, images, masks, keep: np.ndarray, J: np.ndarray):
+    """``(D, dJ)``: how the fitted rows (``keep``) and their Jacobian ``J`` (n, q) would
+    change at the solution if each pixel were integrated exactly over its area, estimated
+    from the model images: the pixel-area correction (:func:`difflight._sensor.area`) where
+    a target's scene does not make it, plus that correction's own error estimate
+    (:func:`difflight._sensor.area_error`), on the plainly fitted rows. A target that
+    difflight did not render integrates each pixel over its area (a camera, or a renderer's
+    pixel filter); a fit at pixel centres, or one whose stencil misses a sharp cone edge,
+    then carries a bias that the residuals' scatter never shows (issue 15: the numpy
+    target's phi 4-8 sd off in 8 of 240 fits; a theta 60 / phi 66 cone 8 sd off with the
+    pixel-area correction on). ``J`` enters the stencils zero outside ``keep``: rows next to
+    a masked-out pixel get a slightly wrong ``dJ`` (a second-order term)."""
     q = J.shape[1]
     full = np.zeros((keep.size, q))
     full[keep] = J
     d_rows, dj_rows, at = [], [], 0
     for t, img, m in zip(setup.targets, images, masks):
         shape, size = np.shape(img), int(np.size(img))
-        d, dj = np.zeros(shape), np.zeros(shape + (q,))
-        if not t.scene.raster.pixel_area:
-            n, plain = t.scene.raster.samples, np.asarray(m) > 0
-            img = np.asarray(img, np.float64)
-            d = (area(img, n, np) - img) * plain
-            jac = full[at:at + size].reshape(shape + (q,))
-            dj = (area(jac, n, np) - jac) * plain[..., None]
+        n, on, plain = t.scene.raster.samples, t.scene.raster.pixel_area, np.asarray(m) > 0
+
+        def change(x, n=n, on=on):
+            return area_error(x, n, np) + (0.0 if on else area(x, n, np) - x)
+
+        d = change(np.asarray(img, np.float64)) * plain
+        dj = change(full[at:at + size].reshape(shape + (q,))) * plain[..., None]
         d_rows.append(d.reshape(-1))
         dj_rows.append(dj.reshape(-1, q))
         at += size
@@ -389,8 +390,8 @@ def _diagnose(setup: Setup, solution: Solution, i: int, targets, solver: str,
                                 nat_names, setup.model, _RANK_RTOL, noise_mask=noise_mask,
                                 tiles=tiles,
                                 method=settings.get("covariance", _covariance.ROBUST),
-                                model_error=_pixel_area_change(setup, images,
-                                                               problem.masks, keep, J))
+                                model_error=_pixel_integral_change(setup, images,
+                                                                   problem.masks, keep, J))
         at_bound = _at_bounds(lights, setup.free)
         undetermined = set(ident["undetermined"])
         ident["unidentified"] += _loose(lights, setup.free, nat_names, ident["std"],

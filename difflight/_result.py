@@ -77,8 +77,8 @@ class Identifiability:
     matrix (NaN rows for undetermined ones); ``covariance`` how the reported standard
     deviations were estimated (``method``: ``"tile sandwich"`` with its ``tile_px`` and
     ``tiles``, or ``"gauss-newton"``, with ``why`` when the sandwich had too few tiles;
-    ``pixel_area_shift``, where the scene does not model the pixel's area, the shift of each
-    parameter that modelling it would make, counted in the covariance; see
+    ``pixel_integral_shift``, the estimated shift of each parameter that integrating every
+    pixel exactly would make, counted in the covariance; see
     :mod:`difflight._covariance`); ``std_gauss_newton`` the Gauss-Newton sd of each name
     (``None`` where undetermined), for comparison; ``inward`` coefficients at their bound
     where the loss falls moving inside (not a stationary point; :func:`~difflight.fit`
@@ -114,8 +114,8 @@ class Identifiability:
     def covariance_line(self) -> str:
         """How the reported standard deviations were estimated, in a few words."""
         c = self.covariance
-        shift = ("; with the shift modelling the pixel's area would make"
-                 if c.get("pixel_area_shift") else "")
+        shift = ("; with the shift integrating each pixel's area would make"
+                 if c.get("pixel_integral_shift") else "")
         if c.get("method") == "tile sandwich":
             return (f"1 sd, tile sandwich over {c['tiles']} image tiles of {c['tile_px']} px "
                     f"(robust to correlated residuals; at least the Gauss-Newton sd){shift}")

@@ -26,7 +26,7 @@ import math
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-__all__ = ["resolve", "area", "blur", "optics", "expose"]
+__all__ = ["resolve", "area", "area_error", "blur", "optics", "expose"]
 
 
 def resolve(image: Float[Array, "HN WN ..."], samples: int) -> Float[Array, "H W ..."]:
@@ -58,6 +58,18 @@ def area(image: Float[Array, "H W ..."], samples: int, xp=jnp) -> Float[Array, "
     midpoint sub-pixels: the 3-tap stencil [w, 1 - 2 w, w], w = 1 / (24 samples^2)."""
     w = 1.0 / (24.0 * samples * samples)
     return _stencil(image, [w, 1.0 - 2.0 * w, w], xp)
+
+
+def area_error(image: Float[Array, "H W ..."], samples: int, xp=jnp
+               ) -> Float[Array, "H W ..."]:
+    """An estimate of what :func:`area` leaves of the pixel's area integral: :func:`area`
+    less the same correction from second differences two pixels apart. For a smooth image
+    the two corrections agree to the fourth derivative (this overstates the remaining error
+    f/1920 - f/288 about 3.5 times); at a kink (a sharp cone edge) the stencil is no
+    longer exact, and they part."""
+    w = 1.0 / (24.0 * samples * samples)
+    return area(image, samples, xp) - _stencil(image, [w / 4, 0.0, 1.0 - w / 2, 0.0, w / 4],
+                                               xp)
 
 
 def _kernel(sigma: float) -> list[float]:

@@ -137,34 +137,49 @@ def test_fit_with_samples_and_blur(shading):
 
 
 
-def test_the_reported_pixel_area_shift_is_the_one_the_refit_makes(tmp_path):
-    """An independent target integrated over each pixel (experiments/exact_photo.py's numpy
-    oblique wall, 4 x 4 exact rays per pixel, 64^2, noise-free) fitted at pixel centres
-    carries a bias that its residuals never show (issue 15: phi 4-8 sd off in 8 of 240
-    coverage fits). The robust covariance counts the shift that modelling the pixel's area
-    would make: linearised at the solution, it is the move the refit with ``pixel_area`` on
-    makes (within 35%, every parameter), each reported sd covers it, and the truth lies
-    within 2 reported sd; the refit reports no shift."""
+
+def _z_scores(result, truth: dict) -> dict:
+    """(fitted - true) / reported sd of light 0, per parameter name."""
+    lt, out = result.light_dicts()[0], {}
+    for key, want in truth.items():
+        for k, (x, t, sd) in enumerate(zip(np.atleast_1d(lt[key]), np.atleast_1d(want),
+                                           np.atleast_1d(result.std[0][key]))):
+            out[key + (f"[{k}]" if np.ndim(want) else "")] = (x - t) / sd
+    return out
+
+
+def test_the_pixel_integral_shift_makes_the_sd_cover_independent_targets(tmp_path):
+    """Independent targets integrated over each pixel, noise-free, fitted with one sample
+    per pixel: their bias never shows in the residuals' scatter (issue 15: the numpy
+    target's phi 4-8 sd off in 8 of 240 coverage fits; the exact room's sharp cone edge 8 sd
+    off with the pixel-area correction on). The robust sd counts the estimated shift that
+    integrating each pixel exactly would make (``pixel_integral_shift``), and the truth lies
+    within 2 of them on the smooth wall, 3 on the sharp edge; the shift points from the fit
+    toward the truth."""
     from exact_photo import GUESSES, TRUTH, exact_image, scene_text
 
     path = tmp_path / "numpy.toml"
     path.write_text(scene_text(64, 16, GUESSES["rough"]))
-    scene = dl.load_scene(str(path))
-    target = exact_image(scene.camera, 4)
-    options = dl.FitOptions(shading="pixel")
-    centre = dl.fit(target, scene, options)
-    by_area = dl.fit(target, dl.with_sensor(scene, pixel_area=True), options)
-    assert centre.status.value == by_area.status.value == "converged"
-    shift = centre.identifiability.covariance["pixel_area_shift"]
-    a, b = centre.light_dicts()[0], by_area.light_dicts()[0]
-    truth = {"theta_deg": TRUTH["theta"], "phi_deg": TRUTH["phi"],
-             "falloff": TRUTH["falloff"], "attenuation": TRUTH["attenuation"]}
-    for key, want in truth.items():
-        for k, (x, y, t) in enumerate(zip(*(np.atleast_1d(v) for v in (a[key], b[key],
-                                                                         want)))):
-            name = f"light0.{key}" + (f"[{k}]" if key == "attenuation" else "")
-            sd = np.atleast_1d(centre.std[0][key])[k]
-            assert shift[name] == pytest.approx(y - x, rel=0.35), (name, shift[name], y - x)
-            assert sd >= abs(shift[name]) and abs(x - t) <= 2 * sd, (name, x, t, sd)
-    assert "pixel_area_shift" not in by_area.identifiability.covariance
-    assert "pixel's area" in centre.identifiability.covariance_line()
+    wall = dl.load_scene(str(path))
+    target = exact_image(wall.camera, 4)  # the mean of 4 x 4 exact rays per pixel
+    truth = {"theta_deg": TRUTH["theta"], "phi_deg": TRUTH["phi"], "falloff": TRUTH["falloff"],
+             "attenuation": TRUTH["attenuation"]}
+    for pixel_area in (False, True):
+        r = dl.fit(target, dl.with_sensor(wall, pixel_area=pixel_area),
+                   dl.FitOptions(shading="pixel"))
+        assert r.status.value == "converged", r.message
+        z = _z_scores(r, truth)
+        assert max(abs(v) for v in z.values()) <= 2.0, (pixel_area, z)
+        assert "each pixel's area" in r.identifiability.covariance_line()
+
+    room, fine = _exact_room(8)  # theta 60, phi 66: a penumbra a few pixels wide
+    room = dl.plan_scene(dataclasses.replace(room, shading="pixel"))
+    r = dl.fit(fine, dl.with_sensor(room, pixel_area=True), free="theta,phi")
+    assert r.status.value == "converged", r.message
+    light = room.lights[0]
+    z = _z_scores(r, {"theta_deg": math.degrees(float(light.theta)),
+                      "phi_deg": math.degrees(float(light.phi))})
+    assert max(abs(v) for v in z.values()) <= 3.0, z
+    shift = r.identifiability.covariance["pixel_integral_shift"]
+    for key in ("theta", "phi"):
+        assert np.sign(shift[f"light0.{key}_deg"]) == -np.sign(z[f"{key}_deg"]), (shift, z)
