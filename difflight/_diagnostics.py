@@ -35,7 +35,7 @@ from ._lights import SpotLight
 from ._metrics import finish, single_threaded_blas
 from ._problem import Setup, _Problem, noise_rows
 from ._result import FitResult, FitStatus, Identifiability
-from ._sensor import area, area_error
+from ._sensor import integral_change
 from ._solve import Solution
 
 __all__ = ["diagnose", "identifiability"]
@@ -74,7 +74,7 @@ def identifiability(J: np.ndarray, gauge: np.ndarray, residual: np.ndarray,
                     names: list[str], model: str, rtol: float,
                     noise_mask: np.ndarray | None = None, tiles=None,
                     method: str = _covariance.ROBUST,
-                    model_error: np.ndarray | None = None) -> dict:
+                    shift_move: np.ndarray | None = None) -> dict:
     """Rank, condition number, covariance and undetermined parameters, in natural units.
 
     ``J`` (n, q) residual Jacobian with respect to the natural parameters (degrees for
@@ -85,10 +85,9 @@ def identifiability(J: np.ndarray, gauge: np.ndarray, residual: np.ndarray,
     of the variance), so pooling them would understate the noise. ``tiles``: the image
     tiles of the rows (:func:`difflight._covariance.tile_candidates`) for the robust
     covariance; without them, or with ``method="gauss-newton"``, the Gauss-Newton one.
-    ``model_error`` ``(D, dJ)``: how the model's rows (n,) and Jacobian (n, q) would change
-    under a finer model of the pixel (:func:`_pixel_integral_change`); the parameter shift that
-    change causes is added to
-    the robust covariance (:func:`difflight._covariance.with_shift`), never to the
+    ``shift_move`` (q,): the change of ``J^T r`` under a finer model of the pixel
+    (:func:`_pixel_integral_move`); the parameter shift ``-A^+ shift_move`` it causes is
+    added to the robust covariance (:func:`difflight._covariance.with_shift`), never to the
     Gauss-Newton one (the textbook formula, for comparison).
     """
     # Everything below works on the q x q Gram matrix in float64 (J is tall: n ~ 10^5 rows,
@@ -136,12 +135,10 @@ def identifiability(J: np.ndarray, gauge: np.ndarray, residual: np.ndarray,
     method = method if tiles is not None else _covariance.GAUSS_NEWTON
     cov, covariance = _covariance.estimate(np.asarray(J), np.asarray(residual), bread,
                                            cov_gn, rank, tiles or (), method)
-    if model_error is not None and method != _covariance.GAUSS_NEWTON:
+    if shift_move is not None and method != _covariance.GAUSS_NEWTON:
         # The Gauss-Newton step of the finer model (rows r + D, Jacobian J + dJ) less that of
         # the fitted one, to first order in the change: -A^+ ((J + dJ)^T D + dJ^T r).
-        d, dj = model_error
-        move = Jt @ d + dj.T @ (d + np.asarray(residual, np.float64))
-        cov, covariance = _covariance.with_shift(cov, covariance, -bread @ move, names)
+        cov, covariance = _covariance.with_shift(cov, covariance, -bread @ shift_move, names)
     # Null directions beyond the gauge: combinations the data cannot separate.
     # A null direction can be followed without bound, so every parameter it moves by a
     # visible amount is undetermined: judge "visible" by the image effect of the move
@@ -313,35 +310,36 @@ def diagnose(setup: Setup, solution: Solution, i: int, targets, *, solver: str,
         return finish(result) if metrics else result
 
 
-def _pixel_integral_change(setup: Setup, images, masks, keep: np.ndarray, J: np.ndarray):
-    """``(D, dJ)``: how the fitted rows (``keep``) and their Jacobian ``J`` (n, q) would
-    change at the solution if each pixel were integrated exactly over its area, estimated
-    from the model images: the pixel-area correction (:func:`difflight._sensor.area`) where
-    a target's scene does not make it, plus that correction's own error estimate
-    (:func:`difflight._sensor.area_error`), on the plainly fitted rows. A target that
-    difflight did not render integrates each pixel over its area (a camera, or a renderer's
-    pixel filter); a fit at pixel centres, or one whose stencil misses a sharp cone edge,
-    then carries a bias that the residuals' scatter never shows (issue 15: the numpy
-    target's phi 4-8 sd off in 8 of 240 fits; a theta 60 / phi 66 cone 8 sd off with the
-    pixel-area correction on). ``J`` enters the stencils zero outside ``keep``: rows next to
-    a masked-out pixel get a slightly wrong ``dJ`` (a second-order term)."""
-    q = J.shape[1]
-    full = np.zeros((keep.size, q))
-    full[keep] = J
-    d_rows, dj_rows, at = [], [], 0
+def _pixel_integral_move(setup: Setup, images, masks, keep: np.ndarray, J: np.ndarray,
+                         residual: np.ndarray) -> np.ndarray:
+    """``(J + dJ)^T D + dJ^T r`` (q,): the Gauss-Newton step's right-hand side if each
+    pixel were integrated exactly, less the fitted model's, to first order. ``D`` and ``dJ``
+    are the change of the fitted rows (``keep``) and of their Jacobian ``J`` (n, q) that
+    :func:`difflight._sensor.integral_change` estimates from the model images, on the
+    plainly fitted rows; ``r`` the residuals (n,). A target that difflight did not render
+    integrates each pixel over its area (a camera, or a renderer's pixel filter); a fit at
+    pixel centres, or one whose pixel-area stencil misses a sharp cone edge, then carries a
+    bias that the residuals' scatter never shows (issue 15: the numpy target's phi 4-8 sd
+    off in 8 of 240 fits; a theta 60 / phi 66 cone 8 sd off with the pixel-area correction
+    on). ``dJ^T v`` is ``J^T C^T v`` with ``C`` the change's stencil: no (n, q) array is
+    made. ``J`` counts as zero outside ``keep``: rows next to a masked-out pixel get a
+    slightly wrong ``dJ`` (a second-order term)."""
+    d_rows, planes, at = [], [], 0
     for t, img, m in zip(setup.targets, images, masks):
-        shape, size = np.shape(img), int(np.size(img))
-        n, on, plain = t.scene.raster.samples, t.scene.raster.pixel_area, np.asarray(m) > 0
-
-        def change(x, n=n, on=on):
-            return area_error(x, n, np) + (0.0 if on else area(x, n, np) - x)
-
-        d = change(np.asarray(img, np.float64)) * plain
-        dj = change(full[at:at + size].reshape(shape + (q,))) * plain[..., None]
-        d_rows.append(d.reshape(-1))
-        dj_rows.append(dj.reshape(-1, q))
-        at += size
-    return np.concatenate(d_rows)[keep], np.concatenate(dj_rows)[keep]
+        plain = np.asarray(m) > 0
+        d_rows.append((integral_change(img, t.scene.raster.samples, t.scene.raster.pixel_area)
+                       * plain).reshape(-1))
+        planes.append((t.scene.raster.samples, t.scene.raster.pixel_area, plain, at))
+        at += plain.size
+    d = np.concatenate(d_rows)[keep]
+    v = np.zeros(keep.size)
+    v[keep] = d + np.asarray(residual, np.float64)
+    u = np.zeros(keep.size)
+    for samples, on, plain, at in planes:
+        vi = v[at:at + plain.size].reshape(plain.shape) * plain
+        u[at:at + plain.size] = integral_change(vi, samples, on, transpose=True).reshape(-1)
+    Jt = np.asarray(J, np.float64).T
+    return Jt @ d + Jt @ u[keep]
 
 
 def _nonfinite_identifiability(names: list[str], gauges) -> Identifiability:
@@ -390,8 +388,8 @@ def _diagnose(setup: Setup, solution: Solution, i: int, targets, solver: str,
                                 nat_names, setup.model, _RANK_RTOL, noise_mask=noise_mask,
                                 tiles=tiles,
                                 method=settings.get("covariance", _covariance.ROBUST),
-                                model_error=_pixel_integral_change(setup, images,
-                                                                   problem.masks, keep, J))
+                                shift_move=_pixel_integral_move(setup, images,
+                                                                problem.masks, keep, J, r))
         at_bound = _at_bounds(lights, setup.free)
         undetermined = set(ident["undetermined"])
         ident["unidentified"] += _loose(lights, setup.free, nat_names, ident["std"],

@@ -24,9 +24,10 @@ from __future__ import annotations
 import math
 
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float
 
-__all__ = ["resolve", "area", "area_error", "blur", "optics", "expose"]
+__all__ = ["resolve", "area", "area_error", "integral_change", "blur", "optics", "expose"]
 
 
 def resolve(image: Float[Array, "HN WN ..."], samples: int) -> Float[Array, "H W ..."]:
@@ -56,8 +57,7 @@ def _stencil(image: Array, taps: list[float], xp=jnp) -> Array:
 def area(image: Float[Array, "H W ..."], samples: int, xp=jnp) -> Float[Array, "H W ..."]:
     """Second-order pixel-area correction of an image resolved from ``samples`` x ``samples``
     midpoint sub-pixels: the 3-tap stencil [w, 1 - 2 w, w], w = 1 / (24 samples^2)."""
-    w = 1.0 / (24.0 * samples * samples)
-    return _stencil(image, [w, 1.0 - 2.0 * w, w], xp)
+    return _stencil(image, _integral_taps(samples)[0], xp)
 
 
 def area_error(image: Float[Array, "H W ..."], samples: int, xp=jnp
@@ -67,9 +67,46 @@ def area_error(image: Float[Array, "H W ..."], samples: int, xp=jnp
     the two corrections agree to the fourth derivative (this overstates the remaining error
     f/1920 - f/288 about 3.5 times); at a kink (a sharp cone edge) the stencil is no
     longer exact, and they part."""
+    return area(image, samples, xp) - _stencil(image, _integral_taps(samples)[1], xp)
+
+
+def _host_stencil(image: np.ndarray, taps: list[float], transpose: bool) -> np.ndarray:
+    """``_stencil(., taps, numpy)`` in C (scipy's ``correlate1d``, mode ``nearest`` is the
+    edge extension), or its adjoint: the same symmetric taps over a zero-extended image,
+    with what the edge extension read from each edge pixel folded back into it."""
+    from scipy.ndimage import correlate1d
+
+    radius = len(taps) // 2
+    for axis in (0, 1):
+        if not transpose:
+            image = correlate1d(image, taps, axis=axis, mode="nearest")
+            continue
+        out = correlate1d(image, taps, axis=axis, mode="constant")
+        lead = (slice(None),) * axis
+        n = image.shape[axis]
+        for i in range(radius):  # output pixel i read the edge pixel through taps k < r - i
+            w = sum(taps[: radius - i])
+            out[lead + (0,)] += w * image[lead + (i,)]
+            out[lead + (n - 1,)] += w * image[lead + (n - 1 - i,)]
+        image = out
+    return image
+
+
+def _integral_taps(samples: int) -> tuple[list[float], list[float]]:
     w = 1.0 / (24.0 * samples * samples)
-    return area(image, samples, xp) - _stencil(image, [w / 4, 0.0, 1.0 - w / 2, 0.0, w / 4],
-                                               xp)
+    return [w, 1.0 - 2.0 * w, w], [w / 4, 0.0, 1.0 - w / 2, 0.0, w / 4]
+
+
+def integral_change(image: np.ndarray, samples: int, pixel_area: bool,
+                    transpose: bool = False) -> np.ndarray:
+    """On the host, in float64: the estimated change of a resolved image (H, W, ...) if
+    each pixel were integrated exactly: :func:`area_error`, plus :func:`area`'s correction
+    where ``pixel_area`` is off. A linear map; ``transpose`` applies its adjoint."""
+    near, wide = _integral_taps(samples)
+    image = np.asarray(image, np.float64)
+    near_x = _host_stencil(image, near, transpose)
+    out = near_x - _host_stencil(image, wide, transpose)
+    return out if pixel_area else out + near_x - image
 
 
 def _kernel(sigma: float) -> list[float]:

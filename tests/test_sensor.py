@@ -183,3 +183,21 @@ def test_the_pixel_integral_shift_makes_the_sd_cover_independent_targets(tmp_pat
     shift = r.identifiability.covariance["pixel_integral_shift"]
     for key in ("theta", "phi"):
         assert np.sign(shift[f"light0.{key}_deg"]) == -np.sign(z[f"{key}_deg"]), (shift, z)
+
+
+@pytest.mark.parametrize("samples, pixel_area", [(1, False), (1, True), (2, False)])
+def test_integral_change_transpose_is_its_adjoint(samples, pixel_area):
+    """<C x, y> = <x, C^T y> for the host-side change to the exact pixel integral (the
+    covariance's shift uses C^T on the residuals instead of C on every Jacobian column),
+    and C is the stencils it names."""
+    from difflight._sensor import area_error, integral_change
+
+    rng = np.random.default_rng(samples)
+    x, y = rng.normal(size=(2, 9, 7, 3))
+    cx = integral_change(x, samples, pixel_area)
+    want = np.asarray(area_error(jnp.asarray(x), samples)) + (
+        0.0 if pixel_area else np.asarray(area(jnp.asarray(x), samples)) - x)
+    np.testing.assert_allclose(cx, want, atol=1e-12)
+    lhs = np.sum(cx * y)
+    rhs = np.sum(x * integral_change(y, samples, pixel_area, transpose=True))
+    assert lhs == pytest.approx(rhs, rel=1e-12)
