@@ -134,8 +134,14 @@ def test_tiled_matches_dense_on_random_triangles(seed, n):
     faces = faces[area > 1e-3]
     if len(faces) == 0:
         return
+    # Padded to 6 faces with triangles far outside the view (both renderers must ignore
+    # them): one face count, so one compiled program for every example (the suite is bound
+    # by compile time).
+    off = np.array([[50.0, 0.0, 0.0], [50.5, 0.0, 0.0], [50.0, 0.0, 0.5]])
+    verts = np.concatenate([verts] + [off] * (6 - len(faces)))
+    faces = np.concatenate([faces, 3 * n + np.arange(3 * (6 - len(faces))).reshape(-1, 3)])
     cam = dl.Camera.look_at((0.2, -3, 0.1), (0, 0, 0), (0, 0, 1), 50.0, "x", 14, 11)
-    colours = jnp.asarray(rng.uniform(0, 1, (3 * n, 3)))
+    colours = jnp.asarray(rng.uniform(0, 1, (len(verts), 3)))
     frags = dl.rasterize(jnp.asarray(verts), jnp.asarray(faces), cam,
                          dl.RasterSettings(sigma=1e-3, gamma=1e-2, faces_per_pixel=8,
                                            max_faces_per_tile=64, max_tile_pairs=8192))
