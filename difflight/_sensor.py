@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import math
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
@@ -40,38 +41,36 @@ def resolve(image: Float[Array, "HN WN ..."], samples: int) -> Float[Array, "H W
     return blocks.mean(axis=(1, 3))
 
 
-def _stencil(image: Array, taps: list[float], xp=jnp) -> Array:
-    """Separable, symmetric filter of odd length over the first two axes, edge-extended
-    (``xp``: ``jax.numpy``, or numpy on the host)."""
+def _stencil(image: Array, taps: list[float]) -> Array:
+    """Separable, symmetric filter of odd length over the first two axes, edge-extended."""
     radius = len(taps) // 2
     for axis in (0, 1):
         pad = [(0, 0)] * image.ndim
         pad[axis] = (radius, radius)
-        padded = xp.pad(image, pad, mode="edge")
+        padded = jnp.pad(image, pad, mode="edge")
         n = image.shape[axis]
-        lead = (slice(None),) * axis
-        image = sum(t * padded[lead + (slice(k, k + n),)] for k, t in enumerate(taps))
+        image = sum(t * jax.lax.slice_in_dim(padded, k, k + n, axis=axis)
+                    for k, t in enumerate(taps))
     return image
 
 
-def area(image: Float[Array, "H W ..."], samples: int, xp=jnp) -> Float[Array, "H W ..."]:
+def area(image: Float[Array, "H W ..."], samples: int) -> Float[Array, "H W ..."]:
     """Second-order pixel-area correction of an image resolved from ``samples`` x ``samples``
     midpoint sub-pixels: the 3-tap stencil [w, 1 - 2 w, w], w = 1 / (24 samples^2)."""
-    return _stencil(image, _integral_taps(samples)[0], xp)
+    return _stencil(image, _integral_taps(samples)[0])
 
 
-def area_error(image: Float[Array, "H W ..."], samples: int, xp=jnp
-               ) -> Float[Array, "H W ..."]:
+def area_error(image: Float[Array, "H W ..."], samples: int) -> Float[Array, "H W ..."]:
     """An estimate of what :func:`area` leaves of the pixel's area integral: :func:`area`
     less the same correction from second differences two pixels apart. For a smooth image
-    the two corrections agree to the fourth derivative (this overstates the remaining error
-    f/1920 - f/288 about 3.5 times); at a kink (a sharp cone edge) the stencil is no
-    longer exact, and they part."""
-    return area(image, samples, xp) - _stencil(image, _integral_taps(samples)[1], xp)
+    the two corrections agree up to the fourth derivative f4 (this overstates the remaining
+    error, f4 / 1920 - f4 / 288, about 3.5 times); at a kink (a sharp cone edge) the stencil
+    is no longer exact, and they part. :func:`integral_change` is its host twin."""
+    return area(image, samples) - _stencil(image, _integral_taps(samples)[1])
 
 
 def _host_stencil(image: np.ndarray, taps: list[float], transpose: bool) -> np.ndarray:
-    """``_stencil(., taps, numpy)`` in C (scipy's ``correlate1d``, mode ``nearest`` is the
+    """:func:`_stencil` on the host in C (scipy's ``correlate1d``, mode ``nearest`` is the
     edge extension), or its adjoint: the same symmetric taps over a zero-extended image,
     with what the edge extension read from each edge pixel folded back into it."""
     from scipy.ndimage import correlate1d
