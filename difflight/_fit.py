@@ -25,8 +25,10 @@ import numpy as np
 from ._cache import release_if_crowded
 from ._diagnostics import diagnose, finish
 from ._lights import SpotLight
+from ._metrics import single_threaded_blas
 from ._monitor import Monitor
 from ._options import DEFAULT_FREE, FitOptions
+from ._pool import host_map
 from ._problem import build_problem, stack
 from ._result import FitResult, FitStatus
 from ._scene import Scene
@@ -359,14 +361,10 @@ def fit_batch(targets: Sequence, scene: Scene, options: FitOptions = FitOptions(
     is an accelerator or more than one local device, and with ``multistart`` 1. Vectorized on
     more than one local device (``jax.local_devices()``: GPUs, or CPU devices forced with
     ``XLA_FLAGS=--xla_force_host_platform_device_count=N``), the batch is sharded over them
-    (a 1-D :class:`jax.sharding.Mesh` over a ``batch`` axis): it is padded to a multiple of
-    the device count by repeating its last image, and the padding is dropped from the
-    results. Measured (``experiments/results/bench*.md``): on an H200 the vmapped solve gave
-    1.85x the images per second at batch 8 and 2.0x at 32 (256^2); on a 2-core CPU, which
-    one fit already keeps busy, it gave 0.23-0.85x (every member waits for the slowest, and
-    XLA's batched gathers are slower there). Forced host devices share the same cores: 16
-    photos at 256^2 from a rough guess ran at 0.19 fits/s vmapped on one device, 0.30 sharded
-    over four and 1.09 one after another (``bench-batch-cpu.md``).
+    (a 1-D :class:`jax.sharding.Mesh` over a ``batch`` axis), padded to a multiple of the
+    device count by repeating its last image (the padding's results are dropped). A
+    vectorized batch's per-target setup and diagnostics run in threads over the host's cores
+    (:mod:`difflight._pool`). Measured throughputs: ``docs/performance.md``.
 
     ``errors="return"``: a target that is bad input (unreadable, wrong size, lit nowhere)
     gets the exception in its place instead of raising, so the others are still fitted; and
@@ -391,14 +389,14 @@ def fit_batch(targets: Sequence, scene: Scene, options: FitOptions = FitOptions(
     if not vectorize:
         return _fit_each(targets, scene, options, free, lights, monitor, keep)
     release_if_crowded()
-    setups: list = []
-    for t in targets:  # each its own first guess, as fit() would make it
-        try:
-            setups.append(build_problem([t], scene, options, free=free, lights=lights))
+    def setup_of(t):  # each its own first guess, as fit() would make it
+        try:  # (threads over the host's cores, as the diagnostics below)
+            return build_problem([t], scene, options, free=free, lights=lights)
         except (ValueError, OSError) as e:
             if not keep:
                 raise
-            setups.append(e)
+            return e
+    setups: list = host_map(setup_of, targets)
     good = [i for i, s in enumerate(setups) if not isinstance(s, Exception)]
     if not good:
         return setups
@@ -410,15 +408,18 @@ def fit_batch(targets: Sequence, scene: Scene, options: FitOptions = FitOptions(
     t_setup = time.perf_counter() - t_start
     censored = any(setups[i].censored for i in good)
     solution = solve(batch, options, monitor, censored=censored, batched=True, shards=shards)
-    results: list = list(setups)
-    for k, i in enumerate(good):
-        t0 = time.perf_counter()
-        setup = setups[i]
+
+    def diagnosed(k: int) -> FitResult:
+        t0, setup = time.perf_counter(), setups[good[k]]
         res = diagnose(setup, solution, k, setup.targets, solver=options.solver,
                        settings=setup.settings(options))
         res.time_s = {"setup": t_setup, "compile": solution.compile_s,
                       "solve": solution.solve_s, "diagnostics": time.perf_counter() - t0}
-        results[i] = res
+        return res
+
+    with single_threaded_blas():  # one limit for all the threads
+        done = dict(zip(good, host_map(diagnosed, range(len(good)))))
+    results: list = [done.get(i, s) for i, s in enumerate(setups)]
     total = time.perf_counter() - t_start
     for k, i in enumerate(good):
         results[i].time_s["total"] = total

@@ -12,9 +12,11 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import math
+import threading
 
 import numpy as np
 
@@ -34,15 +36,32 @@ def _blas_controller():
     return ThreadpoolController()
 
 
+_BLAS_LOCK = threading.Lock()
+_BLAS_DEPTH = [0, None]  # open contexts, and the outermost one's limiter
+
+
+@contextlib.contextmanager
 def single_threaded_blas():
     """Context: numpy's BLAS on one thread (the diagnostics' matrices are small or tall).
 
     OpenBLAS's worker threads spin for a while after each threaded call; on a 2-core
     machine they took half the cores from the XLA threads of the next solve (a 256^2 solve
     right after a fit's diagnostics took 96 ms instead of 59 ms, measured). The threads are
-    restored on exit.
+    restored when the outermost context ends: the limit is the process's, so contexts
+    nested or open at once in several threads (:func:`difflight._pool.host_map`) share it.
     """
-    return _blas_controller().limit(limits=1, user_api="blas")
+    with _BLAS_LOCK:
+        if _BLAS_DEPTH[0] == 0:
+            _BLAS_DEPTH[1] = _blas_controller().limit(limits=1, user_api="blas")
+        _BLAS_DEPTH[0] += 1
+    try:
+        yield
+    finally:
+        with _BLAS_LOCK:
+            _BLAS_DEPTH[0] -= 1
+            if _BLAS_DEPTH[0] == 0:
+                _BLAS_DEPTH[1].restore_original_limits()
+                _BLAS_DEPTH[1] = None
 
 
 def image_metrics(fit: np.ndarray, target: np.ndarray, mask: np.ndarray) -> ImageMetrics:
