@@ -396,6 +396,48 @@ def test_image_metrics_delta_e_matches_colour_science() -> None:
     assert image_metrics(b, a, m).delta_e2000 == pytest.approx(ref, rel=1e-3)
 
 
+def _skimage_metrics(fit, target, mask):
+    """The float64 reference: scikit-image's SSIM and sRGB -> CIELAB -> CIEDE2000."""
+    from skimage.color import deltaE_ciede2000, rgb2lab
+    from skimage.metrics import structural_similarity
+
+    a = linear_to_srgb(np.clip(fit, 0.0, 1.0))
+    b = linear_to_srgb(np.clip(target, 0.0, 1.0))
+    win = min(7, *[d if d % 2 else d - 1 for d in a.shape[:2]])
+    ssim = structural_similarity(a, b, data_range=1.0, channel_axis=-1, win_size=win)
+    de = deltaE_ciede2000(rgb2lab(a[mask]), rgb2lab(b[mask]))
+    diff = (fit - target)[mask]
+    return ssim, float(np.mean(de)), float(np.sqrt(np.mean(diff**2))), float(np.max(target[mask]))
+
+
+@pytest.mark.parametrize("shape", [(24, 20), (5, 9), (40, 33)])
+def test_image_metrics_program_matches_scikit_image(shape) -> None:
+    """The compiled metrics against scikit-image in float64: values beyond [0, 1] (clipped),
+    dark and grey pixels (hue undefined: chroma 0), hue wrapping, odd and tiny windows."""
+    from difflight._metrics import image_metrics
+
+    rng = np.random.default_rng(len(shape) + shape[0])
+    target = rng.random(shape + (3,)) ** 2
+    target[0, :3] = 0.0
+    target[1, :3] = 0.3  # grey
+    fit = target * rng.uniform(0.8, 1.25, target.shape) + rng.normal(0, 0.03, target.shape)
+    fit[1, 1] = (0.3, 0.3, 0.3)  # both grey: CC = 0
+    fit[2, :2] = (1.4, -0.1, 0.5)  # clipped
+    mask = rng.random(shape) > 0.25
+    ssim, de, rmse, peak = _skimage_metrics(fit, target, mask)
+    for compiled, rel in ((True, 1e-10), (False, 1e-5)):  # the host path works in float32
+        got = image_metrics(fit, target, mask, compiled=compiled)
+        assert got.ssim == pytest.approx(ssim, rel=rel, abs=rel)
+        assert got.delta_e2000 == pytest.approx(de, rel=rel)
+        assert got.rmse == pytest.approx(rmse, rel=rel)
+        assert got.psnr == pytest.approx(20 * np.log10(peak / rmse), rel=rel)
+        none = image_metrics(fit, target, np.zeros(shape, bool), compiled=compiled)
+        assert np.isnan(none.rmse) and np.isnan(none.delta_e2000)
+        same = image_metrics(target, target, mask, compiled=compiled)
+        assert same.ssim == pytest.approx(1.0) and same.delta_e2000 == 0
+        assert same.psnr == np.inf
+
+
 def _png_with(path, codes, *, gamma=None, icc=None, srgb=False):
     import struct
 

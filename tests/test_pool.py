@@ -54,7 +54,7 @@ def test_host_workers(monkeypatch):
         host_workers(4)
 
 
-def test_blas_limit_shared_by_threads_is_restored_by_the_last_one():
+def test_blas_limit_open_in_several_threads_is_restored_by_the_last_one():
     blas = [i for i in _blas_controller().info() if i["user_api"] == "blas"]
     if not blas:
         pytest.skip("no BLAS library loaded")
@@ -64,20 +64,18 @@ def test_blas_limit_shared_by_threads_is_restored_by_the_last_one():
         return [i["num_threads"] for i in _blas_controller().info()
                 if i["user_api"] == "blas"]
 
-    inside = []
-
     def work(delay):
         with single_threaded_blas():
             time.sleep(delay)  # the contexts overlap, ending in another order than begun
-            inside.append(threads_now())
 
+    # (what a thread other than the one that set the limit reads depends on the OpenBLAS
+    # build: after a BLAS call from a pool thread, its limit became per thread here)
     ts = [threading.Thread(target=work, args=(d,)) for d in (0.15, 0.05, 0.1)]
     for t in ts:
         t.start()
     for t in ts:
         t.join()
-    assert all(n == [1] * len(before) for n in inside)
-    assert threads_now() == before
+    assert threads_now() == before  # restored once, by the last to end
     with single_threaded_blas(), single_threaded_blas():  # nested
         assert threads_now() == [1] * len(before)
     assert threads_now() == before
