@@ -25,7 +25,6 @@ import numpy as np
 from ._cache import release_if_crowded
 from ._diagnostics import diagnose, finish
 from ._lights import SpotLight
-from ._metrics import single_threaded_blas
 from ._monitor import Monitor
 from ._options import DEFAULT_FREE, FitOptions
 from ._pool import host_map
@@ -417,8 +416,7 @@ def fit_batch(targets: Sequence, scene: Scene, options: FitOptions = FitOptions(
                       "solve": solution.solve_s, "diagnostics": time.perf_counter() - t0}
         return res
 
-    with single_threaded_blas():  # one limit for all the threads
-        done = dict(zip(good, host_map(diagnosed, range(len(good)))))
+    done = dict(zip(good, host_map(diagnosed, range(len(good)))))
     results: list = [done.get(i, s) for i, s in enumerate(setups)]
     total = time.perf_counter() - t_start
     for k, i in enumerate(good):

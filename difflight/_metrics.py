@@ -52,8 +52,9 @@ def single_threaded_blas():
     OpenBLAS's worker threads spin for a while after each threaded call; on a 2-core
     machine they took half the cores from the XLA threads of the next solve (a 256^2 solve
     right after a fit's diagnostics took 96 ms instead of 59 ms, measured). The threads are
-    restored when the outermost context ends: the limit is the process's, so contexts
-    nested or open at once in several threads (:func:`difflight._pool.host_map`) share it.
+    restored when the last open context ends: contexts nested, or open at once in several
+    threads (:func:`difflight._pool.host_map`), share one limit. (Which threads it binds
+    depends on the OpenBLAS build: here a thread that had already called BLAS kept its own.)
     """
     with _BLAS_LOCK:
         if _BLAS_DEPTH[0] == 0:
