@@ -29,6 +29,7 @@ from ._monitor import Monitor
 from ._options import DEFAULT_FREE, FitOptions
 from ._pool import host_map
 from ._problem import build_problem, stack
+from ._refine import finer_pixels, pixel_shift, summed
 from ._result import FitResult, FitStatus
 from ._scene import Scene
 from ._sharding import Shards
@@ -71,13 +72,17 @@ def fit(targets, scene, options: FitOptions = FitOptions(), *, free: Free = DEFA
         A :class:`~difflight.FitResult`. A failed convergence never raises: look at
         ``status`` and ``message``. ``time_s`` splits the wall time into ``setup`` (reading,
         rasterizing, preconditioning), ``compile``, ``solve``, ``diagnostics`` and ``total``.
-        A converged fit inconsistent with the image is solved again (:func:`recheck`,
-        ``FitOptions.recheck``) and ends ``converged``, ``local_minimum`` or
-        ``model_mismatch``.
+        With ``FitOptions.recheck``, a converged fit that integrating each pixel would move
+        is solved again with finer pixels (:mod:`difflight._refine`), and one inconsistent
+        with the image is solved again (:func:`recheck`), ending ``converged``,
+        ``local_minimum`` or ``model_mismatch``.
     """
     options = _check_options(options, "fit")
     monitor = Monitor() if monitor is None else monitor
     result = _fit_once(targets, scene, options, free, lights, monitor)
+    shift = pixel_shift(result) if options.recheck else {}  # finer pixels (difflight._refine)
+    if shift:
+        result = finer_pixels(result, shift, _fit_once, targets, scene, options, free, monitor)
     if options.recheck and _inconsistent(result):
         result = recheck(result, targets, scene, options, free=free, lights=lights,
                          monitor=monitor)
@@ -249,10 +254,6 @@ def _cornered(result: FitResult, refs, start) -> dict[int, int]:
     return out
 
 
-def _summed(a: dict, b: dict) -> dict:
-    return {k: a.get(k, 0.0) + b.get(k, 0.0) for k in set(a) | set(b)}
-
-
 def _other_corners(first: FitResult, corner: dict[int, int], refs, targets, scene,
                    options: FitOptions, free, monitor) -> FitResult:
     """``first`` ended with an attenuation at the corner of its simplex it started from
@@ -274,7 +275,7 @@ def _other_corners(first: FitResult, corner: dict[int, int], refs, targets, scen
         again = _fit_once(targets, scene, options.replace(init="scene", multistart=1), free,
                           lights, monitor, leave_bounds=False)
         tried.append(_NAMES[k])
-        iterations, time_s = iterations + again.iterations, _summed(time_s, again.time_s)
+        iterations, time_s = iterations + again.iterations, summed(time_s, again.time_s)
         if again.status is FitStatus.INTERRUPTED:
             break
         if math.isfinite(again.rss) and again.rss < best.rss \
@@ -328,7 +329,7 @@ def _leave_bounds(first: FitResult, refs, targets, scene, options: FitOptions, f
             best.identifiability.inward) + " solved again from inside")
         again = _fit_once(targets, scene, options.replace(init="scene"), free,
                           _inside(best, refs), monitor, leave_bounds=False)
-        iterations, time_s = iterations + again.iterations, _summed(time_s, again.time_s)
+        iterations, time_s = iterations + again.iterations, summed(time_s, again.time_s)
         if not (math.isfinite(again.rss) and again.rss < best.rss
                 and again.status is not FitStatus.INTERRUPTED):
             break

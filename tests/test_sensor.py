@@ -7,6 +7,7 @@ the cached paths (fragments, VertexMap) against the direct render; and in the fi
 
 import dataclasses
 import math
+import re
 
 import jax.numpy as jnp
 import numpy as np
@@ -169,16 +170,35 @@ def test_the_pixel_integral_shift_makes_the_sd_cover_independent_targets(tmp_pat
                    dl.FitOptions(shading="pixel"))
         assert r.status.value == "converged", r.message
         z = _z_scores(r, truth)
-        assert max(abs(v) for v in z.values()) <= 2.0, (pixel_area, z)
         assert "each pixel's area" in r.identifiability.covariance_line()
+        if pixel_area:
+            assert "sub-pixels" not in r.message  # a shift under 0.2 degrees
+            assert max(abs(v) for v in z.values()) <= 2.0, (pixel_area, z)
+            continue
+        # at pixel centres phi ended 0.70 degrees off (shift -0.61): solved again with 2 x 2
+        # sub-pixels and the pixel-area correction, phi 0.05 off (measured; its sd 0.06, the
+        # largest z 2.45, on attenuation[0])
+        assert "solved again with 2x2 sub-pixels" in r.message
+        assert abs(r.light_dicts()[0]["phi_deg"] - TRUTH["phi"]) < 0.2
+        assert max(abs(v) for v in z.values()) <= 3.0, (pixel_area, z)
 
-    room, fine = _exact_room(8)  # theta 60, phi 66: a penumbra a few pixels wide
+    # theta 60, phi 66: a penumbra a few pixels wide. Fitted at pixel centres, phi ended 1.10
+    # degrees off (a wrong answer by issue 15's definition) with a shift of -0.48 degrees;
+    # so it is solved again with 2 x 2 sub-pixels and the pixel-area correction
+    # (difflight._refine): 0.05 / 0.08 degrees off, measured.
+    room, fine = _exact_room(8)
     room = dl.plan_scene(dataclasses.replace(room, shading="pixel"))
-    r = dl.fit(fine, dl.with_sensor(room, pixel_area=True), free="theta,phi")
+    r = dl.fit(fine, room, free="theta,phi")
     assert r.status.value == "converged", r.message
+    assert re.search(r"solved again with 2x2 sub-pixels and the pixel-area correction: "
+                     r"integrating each pixel would have moved .*light0.phi_deg -0.[3-6]", r.message)
+    assert r.settings["samples"] == 2 and r.settings["pixel_area"] is True
     light = room.lights[0]
-    z = _z_scores(r, {"theta_deg": math.degrees(float(light.theta)),
-                      "phi_deg": math.degrees(float(light.phi))})
+    truth = {"theta_deg": math.degrees(float(light.theta)),
+             "phi_deg": math.degrees(float(light.phi))}
+    for key, value in truth.items():
+        assert abs(r.light_dicts()[0][key] - value) < 0.2, (key, r.light_dicts()[0][key])
+    z = _z_scores(r, truth)
     assert max(abs(v) for v in z.values()) <= 3.0, z
     shift = r.identifiability.covariance["pixel_integral_shift"]
     for key in ("theta", "phi"):

@@ -1,0 +1,74 @@
+"""Finer pixels (after diagnose, see :mod:`difflight._fit`): a converged fit whose cone
+angles the exact pixel integral would move by more than :data:`SHIFT_DEG` is solved again,
+from its own solution, with 2 x 2 sub-pixels and the pixel-area correction.
+
+The model samples each pixel at its centre (or at N x N sub-pixels); a camera, or another
+renderer, integrates it over its area. Where the cone's edge is sharp on the pixel grid the
+two part: on the exact room of ``tests/test_sensor.py`` (theta 60, phi 66, 80 x 64 pixels,
+noise-free) a fit at pixel centres ended converged with phi 1.10 degrees off, which issue
+15 calls a wrong answer. The diagnostics estimate that shift (``pixel_integral_shift``,
+:func:`difflight._diagnostics._pixel_integral_move`): there -0.48 degrees for phi; with
+the pixel-area correction -0.24, with 2 x 2 sub-pixels and the correction -0.10, and that
+fit's phi is 0.08 degrees off. On the coverage experiment's 240 fits of independent
+Mitsuba, Cycles and numpy targets the shift never exceeded 0.09 degrees, so none would be
+solved again. The refinement runs once and only where the scene has fewer than 2 x 2
+sub-pixels or no pixel-area correction; ``FitOptions.recheck`` False turns it off.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+
+from ._renderer import with_sensor
+from ._result import FitResult, FitStatus
+from ._scene import Scene
+
+__all__ = ["SHIFT_DEG", "finer_pixels", "pixel_shift", "summed"]
+
+SHIFT_DEG = 0.2  # degrees of a cone angle: a fifth of issue 15's "wrong" for phi
+_SAMPLES = 2
+
+
+def pixel_shift(result: FitResult) -> dict[str, float]:
+    """The cone angles (name: degrees) that the exact pixel integral would move by more than
+    :data:`SHIFT_DEG`, where finer pixels are still to be tried; empty otherwise."""
+    if result.status is not FitStatus.CONVERGED or not result.targets:
+        return {}
+    raster = result.targets[0].scene.raster
+    if raster.samples >= _SAMPLES and raster.pixel_area:
+        return {}
+    shift = (result.identifiability.covariance or {}).get("pixel_integral_shift") or {}
+    return {k: float(v) for k, v in shift.items()
+            if k.endswith(("theta_deg", "phi_deg")) and abs(v) > SHIFT_DEG}
+
+
+def summed(a: dict, b: dict) -> dict:
+    """Two fits' ``time_s`` added up."""
+    return {k: a.get(k, 0.0) + b.get(k, 0.0) for k in set(a) | set(b)}
+
+
+def _finer(scene):
+    if isinstance(scene, Scene):
+        return with_sensor(scene, samples=max(_SAMPLES, scene.raster.samples), pixel_area=True)
+    return [_finer(s) for s in scene]
+
+
+def finer_pixels(first: FitResult, shift: dict[str, float], fit_once: Callable, targets,
+                 scene, options, free, monitor) -> FitResult:
+    """``first`` solved again by ``fit_once(targets, scene, options, free, lights,
+    monitor)`` with finer pixels, from its lights; the refit if it converged (its message
+    says why it ran), else ``first`` with a note."""
+    moved = ", ".join(f"{k} {v:+.2f} deg" for k, v in shift.items())
+    fine = _finer(scene)
+    again = fit_once(targets, fine, dataclasses.replace(options, init="scene"), free,
+                     list(first.lights), monitor)
+    time_s = summed(first.time_s, again.time_s)
+    samples = (fine if isinstance(fine, Scene) else fine[0]).raster.samples
+    how = (f"; solved again with {samples}x{samples} sub-pixels and the pixel-area "
+           f"correction: integrating each pixel would have moved {moved}")
+    if again.status is FitStatus.CONVERGED:
+        return dataclasses.replace(again, message=again.message + how, time_s=time_s,
+                                   iterations=first.iterations + again.iterations)
+    return dataclasses.replace(first, time_s=time_s, message=first.message + how.replace(
+        "; solved again", "; solving again") + f" did not converge ({again.status.value})")
