@@ -312,7 +312,8 @@ def _add_fit_arguments(f: argparse.ArgumentParser) -> None:
                         "against the image and of --model all's BIC")
     f.add_argument("--no-recheck", action="store_true",
                    help="report the solve as it ends: no second solve of a fit "
-                        "inconsistent with the image, no local_minimum/model_mismatch")
+                        "inconsistent with the image (no local_minimum/model_mismatch) or "
+                        "that finer pixels would move")
     f.add_argument("--covariance", choices=("robust", "gauss-newton"), default=d.covariance,
                    help="standard deviations: robust (default; image-tile sandwich, for "
                         "correlated residuals and model mismatch) or gauss-newton "

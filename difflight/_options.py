@@ -83,7 +83,9 @@ class FitOptions(eqx.Module):
         recheck: a converged fit far above the image's noise and model-error floor, with
             structured residuals, is solved again from the image's first guess and spread
             starts, and ends ``local_minimum`` or ``model_mismatch`` if still inconsistent
-            (see :func:`difflight._fit.fit`); ``False`` reports the solve as it ends.
+            (see :func:`difflight._fit.fit`), and one whose cone angles integrating each
+            pixel would move by more than 0.2 degrees is solved again with 2x2 sub-pixels
+            (:mod:`difflight._refine`); ``False`` reports the solve as it ends.
         covariance: how the reported standard deviations are estimated: ``"robust"``
             (default) the tile sandwich, robust to spatially correlated residuals and model
             mismatch, each sd at least the Gauss-Newton one; ``"gauss-newton"`` the classic
