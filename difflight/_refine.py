@@ -12,7 +12,10 @@ the pixel-area correction -0.24, with 2 x 2 sub-pixels and the correction -0.10,
 fit's phi is 0.08 degrees off. On the coverage experiment's 240 fits of independent
 Mitsuba, Cycles and numpy targets the shift never exceeded 0.09 degrees, so none would be
 solved again. The refinement runs once and only where the scene has fewer than 2 x 2
-sub-pixels or no pixel-area correction; ``FitOptions.recheck`` False turns it off.
+sub-pixels or no pixel-area correction, and the refit is kept only where it lowers the
+residuals' sum of squares: a point-sampled target (difflight's own render, a rasterizer's
+without antialiasing) fits its pixel centres better, and keeps that fit.
+``FitOptions.recheck`` False turns it off.
 """
 
 from __future__ import annotations
@@ -57,18 +60,26 @@ def _finer(scene):
 def finer_pixels(first: FitResult, shift: dict[str, float], fit_once: Callable, targets,
                  scene, options, free, monitor) -> FitResult:
     """``first`` solved again by ``fit_once(targets, scene, options, free, lights,
-    monitor)`` with finer pixels, from its lights; the refit if it converged (its message
-    says why it ran), else ``first`` with a note."""
+    monitor)`` with finer pixels, from its lights. The refit is kept where it converged and
+    explains the same pixels better (a lower residual sum of squares: the target does
+    integrate its pixels); else ``first``, with a note (a point-sampled target, such as
+    difflight's own render, fits its pixel centres better)."""
     moved = ", ".join(f"{k} {v:+.2f} deg" for k, v in shift.items())
     fine = _finer(scene)
     again = fit_once(targets, fine, dataclasses.replace(options, init="scene"), free,
                      list(first.lights), monitor)
     time_s = summed(first.time_s, again.time_s)
     samples = (fine if isinstance(fine, Scene) else fine[0]).raster.samples
-    how = (f"; solved again with {samples}x{samples} sub-pixels and the pixel-area "
-           f"correction: integrating each pixel would have moved {moved}")
-    if again.status is FitStatus.CONVERGED:
+    finer = f"{samples}x{samples} sub-pixels and the pixel-area correction"
+    if again.status is FitStatus.CONVERGED and again.rss < first.rss:
+        how = (f"; solved again with {finer}: integrating each pixel would have moved "
+               f"{moved}, and the residuals' sum of squares fell from {first.rss:.4g} to "
+               f"{again.rss:.4g}")
         return dataclasses.replace(again, message=again.message + how, time_s=time_s,
                                    iterations=first.iterations + again.iterations)
-    return dataclasses.replace(first, time_s=time_s, message=first.message + how.replace(
-        "; solved again", "; solving again") + f" did not converge ({again.status.value})")
+    outcome = (f"fitted no better (sum of squares {again.rss:.4g} against {first.rss:.4g})"
+               if again.status is FitStatus.CONVERGED else
+               f"did not converge ({again.status.value})")
+    return dataclasses.replace(first, time_s=time_s, message=(
+        f"{first.message}; integrating each pixel would move {moved}, but {finer} {outcome}:"
+        " kept the scene's sensor settings"))

@@ -191,7 +191,8 @@ def test_the_pixel_integral_shift_makes_the_sd_cover_independent_targets(tmp_pat
     r = dl.fit(fine, room, free="theta,phi")
     assert r.status.value == "converged", r.message
     assert re.search(r"solved again with 2x2 sub-pixels and the pixel-area correction: "
-                     r"integrating each pixel would have moved .*light0.phi_deg -0.[3-6]", r.message)
+                     r"integrating each pixel would have moved .*light0.phi_deg -0.[3-6]",
+                     r.message)
     assert r.settings["samples"] == 2 and r.settings["pixel_area"] is True
     light = room.lights[0]
     truth = {"theta_deg": math.degrees(float(light.theta)),
@@ -221,3 +222,19 @@ def test_integral_change_transpose_is_its_adjoint(samples, pixel_area):
     lhs = np.sum(cx * y)
     rhs = np.sum(x * integral_change(y, samples, pixel_area, transpose=True))
     assert lhs == pytest.approx(rhs, rel=1e-12)
+
+
+def test_a_point_sampled_target_keeps_its_pixel_centres():
+    """difflight's own render samples pixel centres: on its sharp cone edge the estimated
+    pixel-integral shift exceeds 0.2 degrees, so the fit is solved again with finer pixels
+    (difflight._refine), but that fits the target worse, and the first fit is kept."""
+    from fit_scenes import GUESS, TRUE, _scene
+
+    scene = _scene(TRUE)
+    r = dl.fit(np.asarray(dl.render(scene)), scene, lights=[GUESS], free="theta,phi")
+    assert r.status.value == "converged", r.message
+    assert re.search(r"integrating each pixel would move light0.theta_deg [+-]0.\d\d deg, but "
+                     r"2x2 sub-pixels and the pixel-area correction fitted no better", r.message)
+    assert r.settings["samples"] == 1 and r.settings["pixel_area"] is False
+    assert math.degrees(float(r.lights[0].theta)) == pytest.approx(25.0, abs=1e-4)
+    assert math.degrees(float(r.lights[0].phi)) == pytest.approx(50.0, abs=1e-4)
