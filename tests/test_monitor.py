@@ -29,8 +29,8 @@ def test_library_is_silent_and_leaves_signals_alone(small, capsys):
 def test_print_monitor_lines(small):
     scene, target = small
     stream = io.StringIO()
-    res = dl.fit(target, scene, lights=[GUESS], free="theta,phi",
-                 monitor=dl.PrintMonitor(stream))
+    res = dl.fit(target, scene, dl.FitOptions(recheck=False), lights=[GUESS],
+                 free="theta,phi", monitor=dl.PrintMonitor(stream))  # one solve (no refit)
     lines = [ln for ln in stream.getvalue().splitlines() if "iter" in ln]
     assert len(lines) == res.iterations + 1 and lines[0].split()[:2] == ["iter", "0"]
 
