@@ -12,9 +12,11 @@ the pixel-area correction -0.24, with 2 x 2 sub-pixels and the correction -0.10,
 fit's phi is 0.08 degrees off. On the coverage experiment's 240 fits of independent
 Mitsuba, Cycles and numpy targets the shift never exceeded 0.09 degrees, so none would be
 solved again. The refinement runs once and only where the scene has fewer than 2 x 2
-sub-pixels or no pixel-area correction, and the refit is kept only where it lowers the
-residuals' sum of squares: a point-sampled target (difflight's own render, a rasterizer's
-without antialiasing) fits its pixel centres better, and keeps that fit.
+sub-pixels or no pixel-area correction, where the residuals stand above the target's own
+noise (a fit at the noise floor has nothing finer pixels could explain: its sd carries the
+shift), and the refit is kept only where it lowers the residuals' sum of squares: a
+point-sampled target (difflight's own render, a rasterizer's without antialiasing) fits
+its pixel centres better, and keeps that fit.
 ``FitOptions.recheck`` False turns it off.
 """
 
@@ -27,20 +29,26 @@ from ._renderer import with_sensor
 from ._result import FitResult, FitStatus
 from ._scene import Scene
 
-__all__ = ["SHIFT_DEG", "finer_pixels", "pixel_shift", "summed"]
+__all__ = ["ABOVE_NOISE", "SHIFT_DEG", "finer_pixels", "pixel_shift", "summed"]
 
 SHIFT_DEG = 0.2  # degrees of a cone angle: a fifth of issue 15's "wrong" for phi
+ABOVE_NOISE = 2.0  # reduced chi-square against the target's own noise estimate
 _SAMPLES = 2
 
 
 def pixel_shift(result: FitResult) -> dict[str, float]:
     """The cone angles (name: degrees) that the exact pixel integral would move by more than
-    :data:`SHIFT_DEG`, where finer pixels are still to be tried; empty otherwise."""
+    :data:`SHIFT_DEG`, where finer pixels are still to be tried and the residuals stand
+    above the target's noise (reduced chi-square over :data:`ABOVE_NOISE`; measured: the
+    exact room 2.4e6, the 64^2 numpy wall 2,178, difflight's own noise-free render 2e-11);
+    empty otherwise."""
     if result.status is not FitStatus.CONVERGED or not result.targets:
         return {}
     raster = result.targets[0].scene.raster
     if raster.samples >= _SAMPLES and raster.pixel_area:
         return {}
+    if result.goodness is None or not result.goodness.chi2_red > ABOVE_NOISE:
+        return {}  # the residuals are at the image's noise: finer pixels cannot show better
     shift = (result.identifiability.covariance or {}).get("pixel_integral_shift") or {}
     return {k: float(v) for k, v in shift.items()
             if k.endswith(("theta_deg", "phi_deg")) and abs(v) > SHIFT_DEG}

@@ -30,8 +30,7 @@ def _solves(folder):
 
 
 def _fit(image, scene):
-    # one solve: no recheck, nor the finer-pixel refit that this point-sampled target's
-    # sharp edge asks for (and rejects: difflight._refine)
+    # one solve: no recheck and no finer-pixel refit (difflight._fit.fit's second solves)
     res = dl.fit(image, scene, dl.FitOptions(recheck=False), lights=[GUESS])
     lt = res.light_dicts()[0]
     return res, np.array([lt["theta_deg"], lt["phi_deg"], lt["falloff"], *lt["attenuation"]])

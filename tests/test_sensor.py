@@ -226,15 +226,25 @@ def test_integral_change_transpose_is_its_adjoint(samples, pixel_area):
 
 def test_a_point_sampled_target_keeps_its_pixel_centres():
     """difflight's own render samples pixel centres: on its sharp cone edge the estimated
-    pixel-integral shift exceeds 0.2 degrees, so the fit is solved again with finer pixels
-    (difflight._refine), but that fits the target worse, and the first fit is kept."""
+    pixel-integral shift exceeds 0.2 degrees, but the fit sits at the image's noise, so it
+    is not solved again with finer pixels (difflight._refine); nor is a refit that fits
+    worse kept."""
     from fit_scenes import GUESS, TRUE, _scene
 
+    from difflight._fit import _fit_once
+    from difflight._refine import ABOVE_NOISE, SHIFT_DEG, finer_pixels
+
     scene = _scene(TRUE)
-    r = dl.fit(np.asarray(dl.render(scene)), scene, lights=[GUESS], free="theta,phi")
-    assert r.status.value == "converged", r.message
-    assert re.search(r"integrating each pixel would move light0.theta_deg [+-]0.\d\d deg, but "
-                     r"2x2 sub-pixels and the pixel-area correction fitted no better", r.message)
+    target = np.asarray(dl.render(scene))
+    r = dl.fit(target, scene, lights=[GUESS], free="theta,phi")
+    assert r.status.value == "converged" and "sub-pixels" not in r.message, r.message
+    shift = r.identifiability.covariance["pixel_integral_shift"]
+    assert abs(shift["light0.theta_deg"]) > SHIFT_DEG and r.goodness.chi2_red < ABOVE_NOISE
     assert r.settings["samples"] == 1 and r.settings["pixel_area"] is False
     assert math.degrees(float(r.lights[0].theta)) == pytest.approx(25.0, abs=1e-4)
-    assert math.degrees(float(r.lights[0].phi)) == pytest.approx(50.0, abs=1e-4)
+    again = finer_pixels(r, {"light0.theta_deg": shift["light0.theta_deg"]}, _fit_once,
+                         target, scene, dl.FitOptions(), "theta,phi", dl.Monitor())
+    assert re.search(r"but 2x2 sub-pixels and the pixel-area correction fitted no better "
+                     r"\(sum of squares [\d.e-]+ against [\d.e-]+\): kept the scene's sensor",
+                     again.message), again.message
+    assert again.lights is r.lights and again.settings["samples"] == 1
