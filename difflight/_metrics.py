@@ -2,9 +2,9 @@
 :mod:`difflight._diagnostics`), added by :func:`finish`.
 
 * Metrics: RMSE and PSNR in linear radiance over the fitted pixels, SSIM on the whole
-  sRGB-encoded images, mean CIEDE2000 over the fitted pixels (scikit-image's formulas, as
-  one compiled program: :func:`image_metrics`); R^2 over the fitted pixels (a converged fit
-  with R^2 under 0.5 is ``poor_fit``).
+  sRGB-encoded images, mean CIEDE2000 over the fitted pixels (scikit-image's formulas: by
+  scikit-image on the CPU, as one compiled program on an accelerator, :func:`image_metrics`);
+  R^2 over the fitted pixels (a converged fit with R^2 under 0.5 is ``poor_fit``).
 * Goodness (:func:`difflight._goodness.goodness`): the residuals against the noise of each
   target estimated from the target alone (:mod:`difflight._noise`): reduced chi-square,
   their lag-1 spatial autocorrelation, and the largest coherent blob of them. No status is
