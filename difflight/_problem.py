@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _covariance
+from . import _covariance, _normal
 from ._arrays import device_array
 from ._export import exportable
 from ._init import auto_guess, scene_pixels
@@ -33,6 +33,10 @@ from ._renderer import apply_vertex_map, light_vertices, lighting_options, rende
 from ._scene import Scene
 from ._shading import VertexMap, slot_map, vertex_map
 from ._targets import Target, prepare_targets, scene_extra
+
+# The plain stage solves through the vertex-space normal equations (difflight._normal) when
+# every target is Gouraud-shaded; False: through the pixel residuals (tests compare them).
+VERTEX_NORMAL = True
 
 # Jacobi preconditioning: the solver coordinates' Jacobian columns have this norm at the
 # first guess (see :meth:`Setup.problem`).
@@ -60,6 +64,11 @@ class _Problem(eqx.Module):
     stop_tile: int = eqx.field(static=True)
     # () 1.0 in the censored stage, else 0.0: traced, so both stages run one compiled solve
     tobit: jax.Array
+    # per target: the vertex-space normal equations (_normal.Gram) and the values of their
+    # M per channel (E, 3); None where the solve runs on the pixel residuals (pixel shading,
+    # the censored stage)
+    grams: tuple | None = None
+    gram_vals: tuple | None = None
 
     def to_u(self, z):
         return self.u0 + z / self.scale
@@ -123,14 +132,7 @@ class _Problem(eqx.Module):
             jac, r = jax.jacfwd(res, has_aux=True)(u)
             return r, jac
 
-        def vertex_values(v):
-            lights, gain = lights_of(v)
-            return [gain * light_vertices(sc, lights, **lighting_options(
-                sc, self.model, self.saturate, bool(sc.specular), False))
-                for sc in self.scenes], gain
-
-        (dqs, dgain), (qs, gain) = jax.jacfwd(lambda v: (vertex_values(v),) * 2,
-                                              has_aux=True)(u)
+        (dqs, dgain), (qs, gain) = self._vertex_values_and_jac(u, lights_of)
         gains = jnp.concatenate([gain[None], dgain])  # (1 + p,)
         imgs, dimgs = [], []
         for sc, vm, q, dq in zip(self.scenes, self.fragments, qs, dqs):
@@ -145,9 +147,42 @@ class _Problem(eqx.Module):
         rows = [d.reshape(-1, d.shape[-1]) for d in dimgs]
         return r, dr[:, None] * jnp.concatenate(rows, 0)
 
+    def _vertex_values_and_jac(self, u, lights_of):
+        """((d colours / du per scene, d gain / du), (colours per scene (V, 3), gain)):
+        the per-vertex lighting and its p tangents in one forward pass."""
+        def vertex_values(v):
+            lights, gain = lights_of(v)
+            return [gain * light_vertices(sc, lights, **lighting_options(
+                sc, self.model, self.saturate, bool(sc.specular), False))
+                for sc in self.scenes], gain
+
+        return jax.jacfwd(lambda v: (vertex_values(v),) * 2, has_aux=True)(u)
+
+    def residual_count(self) -> int:
+        """Residual rows, masked ones included (one per channel of every pixel)."""
+        return sum(math.prod(m.shape[-3:]) for m in self.masks)
+
+    def normal_terms(self, u):
+        """``(loss, J^T r, J^T J, tile scores)`` of the plain residuals at ``u``, with the
+        Jacobian in the solver's coordinates ``z`` (held ones zero), from the vertex-space
+        normal equations (:mod:`difflight._normal`; needs :attr:`grams`)."""
+        (dqs, dgain), (qs, gain) = self._vertex_values_and_jac(u, self.lights)
+        zscale = self.keep / self.scale
+        out = []
+        for sc, vm, gram, vals, q, dq, t, m in zip(self.scenes, self.fragments, self.grams,
+                                                  self.gram_vals, qs, dqs, self.targets,
+                                                  self.masks):
+            bg = jnp.asarray(sc.background, q.dtype)
+            c = jnp.concatenate([q, (gain * bg)[None]])
+            dc = jnp.concatenate([dq, (bg[:, None] * dgain)[None]]) * zscale
+            out.append(_normal.terms(sc, vm, gram, vals, c, dc, t, m))
+        loss, g, h, scores = zip(*out)
+        return sum(loss), sum(g), sum(h), jnp.concatenate(scores)
+
 
 # Fields of _Problem that differ between the images of a batch (stacked on a leading axis).
-_BATCHED = ("targets", "masks", "censored", "black", "sigma", "refs", "scale", "keep", "u0")
+_BATCHED = ("targets", "masks", "censored", "black", "sigma", "refs", "scale", "keep", "u0",
+            "gram_vals")
 
 
 def _fields(problem: _Problem) -> tuple:
@@ -204,7 +239,8 @@ def with_censoring(problem: _Problem, u) -> _Problem:
     sigma = (math.sqrt(float(np.mean(r[used][ok] ** 2))) if ok.sum() > 10
              else math.sqrt(float(np.mean(r[used] ** 2))))
     return dataclasses.replace(problem, tobit=device_array(1.0, u.dtype), u0=u,
-                               sigma=device_array(max(sigma, 1e-6), u.dtype))
+                               sigma=device_array(max(sigma, 1e-6), u.dtype), grams=None,
+                               gram_vals=None)
 
 
 @eqx.filter_jit
@@ -292,7 +328,22 @@ class Setup:
             tobit=device_array(0.0, jnp.result_type(float)), base=tuple(self.base),
             layout=self.layout, model=self.model, shading=self.shading,
             saturate=bool(self.saturate), stop_tile=self._stop_tile(group))
+        if VERTEX_NORMAL and self.shading == "vertex":
+            grams = [self._gram_of(t, problem.stop_tile) for t in group]
+            problem = dataclasses.replace(
+                problem, grams=tuple(g for g, _ in grams),
+                gram_vals=tuple(device_array(_normal.values(host, t.mask[..., None] & ~t.censored),
+                                             u0.dtype) for (_, host), t in zip(grams, group)))
         return precondition(problem, [t.source for t in group])
+
+    def _gram_of(self, t: Target, stop_tile: int):
+        """The vertex-space normal equations' structure of ``t``'s scene (kept with its
+        fragments) for tiles of ``stop_tile`` pixels (0: one tile)."""
+        h, w = t.image.shape[:2]
+        tile = stop_tile or max(h, w)
+        scene = t.scene
+        return scene_extra(scene, f"vertex_gram_{tile}", lambda: _normal.build(
+            self._cache_of(t), scene.mesh.vertices.shape[0], scene.raster, tile))
 
     def _stop_tile(self, group: Sequence[Target]) -> int:
         """The tile side the reported sandwich would use for ``group`` (the first of

@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _covariance
+from . import _covariance, _normal
 from ._arrays import device_array
 from ._export import load_or_export
 from ._options import FitOptions
@@ -205,24 +205,34 @@ def _loop(problem: _Problem, z_like, cfg: _Config):
     # The residuals with their Jacobian materialised once per linearisation (n x p, p small):
     # optimistix linearises fn and then applies the linear map p + 1 times per step (to
     # build the damped system and to predict the reduction); with this rule each application
-    # is a small matmul instead of a pass through the renderer.
+    # is a small matmul instead of a pass through the renderer. With the vertex-space normal
+    # equations (difflight._normal) the "residuals" are p + 1 numbers of the same loss,
+    # gradient and Gauss-Newton matrix, and the tile scores ride along as the aux.
+    normal = problem.grams is not None and cfg.solver != "bfgs"
+
     @jax.custom_jvp
     def residuals_z(z):
-        return problem.residuals(problem.to_u(z))
+        if normal:
+            loss, g, h, scores = problem.normal_terms(problem.to_u(z))
+            return _normal.compressed(loss, g, h)[0], scores
+        return problem.residuals(problem.to_u(z)), None
 
     @residuals_z.defjvp
     def _residuals_z_jvp(primals, tangents):
         (z,), (dz,) = primals, tangents
-
+        if normal:
+            loss, g, h, scores = problem.normal_terms(problem.to_u(z))
+            r, jac = _normal.compressed(loss, g, h)
+            return (r, scores), (jac @ dz, jnp.zeros_like(scores))
         r, jac = problem.residuals_and_jac(problem.to_u(z))  # one pass: both
-        return r, (jac * (problem.keep / problem.scale)) @ dz  # held coordinates: no column
+        return (r, None), ((jac * (problem.keep / problem.scale)) @ dz, None)
 
     # BFGS's line search may sit on one point for several steps: no ftol test there.
     use_ftol = cfg.solver != "bfgs"
     if cfg.solver == "bfgs":
         fn = lambda z, a: (loss_of(z), None)  # noqa: E731
     else:
-        fn = lambda z, a: (residuals_z(z), None)  # noqa: E731
+        fn = lambda z, a: residuals_z(z)  # noqa: E731
     # As optimistix's own iterate loop: closure-convert fn so the solver state holds the same
     # static jaxprs on every step, and carry only the state's arrays.
     fn = eqx.filter_closure_convert(fn, z_like, None)
@@ -241,13 +251,21 @@ def _loop(problem: _Problem, z_like, cfg: _Config):
     bounded = np.zeros(z_like.shape[-1], bool)
     bounded[problem.layout.bounded_coordinates()] = True
 
-    def stationary(f_info, z, loss):
+    n_rows = problem.residual_count()
+
+    def stationary(f_info, scores, z, loss):
         # The Gauss-Newton step left at the accepted point z, against what the data can tell
         # (standard errors) and what float arithmetic can tell (ulps): see StopRule.
         u = problem.to_u(z)
-        pred, x, robust = _gauss_newton_step(
-            f_info, jnp.asarray(bounded) & (jnp.abs(u) > SATURATED), jnp.sign(u),
-            _tile_rows(problem))
+        saturated = jnp.asarray(bounded) & (jnp.abs(u) > SATURATED)
+        if normal:
+            jac = f_info.jac.as_matrix()
+            pred, x, robust = _step_left(
+                jac.T @ f_info.residual, jac.T @ jac,
+                scores.T @ scores if problem.stop_tile else None, saturated, jnp.sign(u))
+        else:
+            pred, x, robust = _gauss_newton_step(f_info, saturated, jnp.sign(u),
+                                                 _tile_rows(problem))
         # Float resolution of u = u0 + z / scale, in z units. The transforms make every
         # coordinate of u order one (angles through sigmoids, log intensities, metres,
         # direction offsets), so a step below eps max(|u|, 1) moves the image by rounding.
@@ -256,8 +274,7 @@ def _loop(problem: _Problem, z_like, cfg: _Config):
         # A stage holding coordinates (the attenuation shape, stage 1) is a warm start for
         # the next: it ends once the step left would lower the loss by under warm_rtol.
         warm = jnp.any(problem.keep == 0) & (pred <= cfg.stop.warm_rtol * loss)
-        return cfg.stop.is_stationary(pred, x, loss, f_info.residual.size, ulp,
-                                      robust) | warm
+        return cfg.stop.is_stationary(pred, x, loss, n_rows, ulp, robust) | warm
 
     use_stationary = cfg.solver in ("lm", "gn", "dogleg")
 
@@ -270,7 +287,8 @@ def _loop(problem: _Problem, z_like, cfg: _Config):
         hist = hist.at[i + 1].set(loss)
         stop, extra = cfg.stop.after_step(
             extra, i, hist, loss,
-            (lambda: stationary(state.f_info, z_new, loss)) if use_stationary else None,
+            (lambda: stationary(state.f_info, state.aux, z_new, loss)) if use_stationary
+            else None,
             use_ftol=use_ftol)
         done = done | stop | (result != _successful())
         return (i + 1, z_new, eqx.partition(state, eqx.is_array)[0], done, hist, extra)
@@ -311,14 +329,18 @@ def _gauss_newton_step(f_info, saturated, side, tiles=None
     over tiles of the outer products of their scores ``g_t`` (the same ridge); ``inf``
     without tiles."""
     jac = f_info.jac.as_matrix()  # (n, p): the Jacobian the step just materialised
-    g = jac.T @ f_info.residual
-    a = jac.T @ jac
     if tiles is None:
         b = None
     else:
         scores = jax.ops.segment_sum(jac * f_info.residual[:, None], tiles[0],
                                      num_segments=tiles[1])
         b = scores.T @ scores
+    return _step_left(jac.T @ f_info.residual, jac.T @ jac, b, saturated, side)
+
+
+def _step_left(g, a, b, saturated, side) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """:func:`_gauss_newton_step` from ``g = J^T r``, ``a = J^T J`` and the tile scores'
+    ``b = sum_t g_t g_t^T`` (None: no sandwich length)."""
 
     def ridged(m):
         diag = jnp.diag(m)
