@@ -137,7 +137,8 @@ def fit_options(args) -> FitOptions:
                       init=args.init, max_steps=args.max_steps, exposure=args.exposure,
                       multistart=args.multistart, colourspace=args.colourspace,
                       model_error=args.model_error, recheck=not args.no_recheck,
-                      covariance=args.covariance)
+                      covariance=args.covariance,
+                      normal_equations=not args.pixel_jacobian)
 
 
 def _fit_document(targets, scene, args, free, monitor) -> tuple[dict, object, str | None]:
@@ -318,6 +319,10 @@ def _add_fit_arguments(f: argparse.ArgumentParser) -> None:
                    help="standard deviations: robust (default; image-tile sandwich, for "
                         "correlated residuals and model mismatch) or gauss-newton "
                         "(independent pixel noise)")
+    f.add_argument("--pixel-jacobian", action="store_true",
+                   help="solve through the pixel residuals' Jacobian instead of the normal "
+                        "equations in vertex space (slower; the same steps to float "
+                        "rounding)")
     _sensor_arguments(f)
     f.add_argument("--out", help="result JSON")
     f.add_argument("--report", help="report figure (PNG)")

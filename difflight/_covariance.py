@@ -29,7 +29,7 @@ import math
 import numpy as np
 
 __all__ = ["GAUSS_NEWTON", "ROBUST", "auto_tile", "combine", "sandwich", "tile_count", "tile_ids",
-           "with_shift"]
+           "tile_sums", "with_shift"]
 
 ROBUST = "robust"
 GAUSS_NEWTON = "gauss-newton"
@@ -42,6 +42,26 @@ _TILES_PER_DIRECTION = 10  # the sandwich needs many more tiles than identifiabl
 def auto_tile(shape: tuple[int, int]) -> int:
     """The default tile side for an (H, W) image: side / 16, at least 8 pixels."""
     return max(_MIN_TILE, round(math.sqrt(shape[0] * shape[1]) / _TILES_PER_SIDE))
+
+
+def tile_sums(rows, shapes, tile: int):
+    """In a traced program: the sums of ``rows`` (one per residual row, in
+    :func:`tile_ids`' order; any trailing axes) over each tile, (:func:`tile_count`, ...),
+    by reshaping each target's (H, W, 3) rows into whole tiles (no scatter); ``tile`` 0:
+    one tile for all."""
+    import jax.numpy as jnp
+
+    if not tile:
+        return rows.sum(0)[None]
+    out, start = [], 0
+    for h, w in shapes:
+        block = rows[start: start + h * w * 3].reshape((h, w, 3) + rows.shape[1:])
+        start += h * w * 3
+        ty, tx = -(-h // tile), -(-w // tile)
+        pad = [(0, ty * tile - h), (0, tx * tile - w)] + [(0, 0)] * (block.ndim - 2)
+        block = jnp.pad(block, pad).reshape((ty, tile, tx, tile, 3) + rows.shape[1:])
+        out.append(block.sum((1, 3, 4)).reshape((ty * tx,) + rows.shape[1:]))
+    return jnp.concatenate(out)
 
 
 def tile_ids(shapes, tile: int, xp=np):

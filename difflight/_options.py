@@ -93,6 +93,10 @@ class FitOptions(eqx.Module):
             :mod:`difflight._covariance`).
         covariance_tile: the sandwich's tile side in pixels; ``None``: 1/16 of the image's
             side, at least 8, smaller on small images.
+        normal_equations: solve Gouraud-shaded fits through the normal equations in vertex
+            space (:mod:`difflight._normal`: no pixels x parameters Jacobian per step);
+            ``False``: through the pixel residuals' Jacobian, as the censored stage and
+            pixel shading always do. Both give the same steps up to float rounding.
     """
 
     model: str = "d3d9"
@@ -116,6 +120,7 @@ class FitOptions(eqx.Module):
     recheck: bool = True
     covariance: str = "robust"
     covariance_tile: int | None = None
+    normal_equations: bool = True
 
     def __check_init__(self):
         if self.model not in MODELS:
@@ -153,7 +158,7 @@ class FitOptions(eqx.Module):
         if self.ftol is not None:
             _number("ftol", self.ftol, 0.0, 1.0)
         _number("learning_rate", self.learning_rate, 0.0, open_lo=True)
-        for name in ("exposure",):
+        for name in ("exposure", "normal_equations"):
             if not isinstance(getattr(self, name), (bool, np.bool_)):
                 raise ValueError(f"FitOptions.{name} must be True or False")
         for name in ("saturate", "vectorize"):

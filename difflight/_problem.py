@@ -34,10 +34,6 @@ from ._scene import Scene
 from ._shading import VertexMap, slot_map, vertex_map
 from ._targets import Target, prepare_targets, scene_extra
 
-# The plain stage solves through the vertex-space normal equations (difflight._normal) when
-# every target is Gouraud-shaded; False: through the pixel residuals (tests compare them).
-VERTEX_NORMAL = True
-
 # Jacobi preconditioning: the solver coordinates' Jacobian columns have this norm at the
 # first guess (see :meth:`Setup.problem`).
 COLUMN_NORM = 30.0
@@ -162,6 +158,15 @@ class _Problem(eqx.Module):
         """Residual rows, masked ones included (one per channel of every pixel)."""
         return sum(math.prod(m.shape[-3:]) for m in self.masks)
 
+    def pixel_terms(self, u):
+        """:meth:`normal_terms` from the pixel residuals and their Jacobian (one pass):
+        any shading, either stage."""
+        r, jac = self.residuals_and_jac(u)
+        jac = jac * (self.keep / self.scale)
+        scores = _covariance.tile_sums(jac * r[:, None], [m.shape[-3:-1] for m in self.masks],
+                                       self.stop_tile)
+        return 0.5 * jnp.dot(r, r), jac.T @ r, jac.T @ jac, scores
+
     def normal_terms(self, u):
         """``(loss, J^T r, J^T J, tile scores)`` of the plain residuals at ``u``, with the
         Jacobian in the solver's coordinates ``z`` (held ones zero), from the vertex-space
@@ -177,7 +182,8 @@ class _Problem(eqx.Module):
             dc = jnp.concatenate([dq, (bg[:, None] * dgain)[None]]) * zscale
             out.append(_normal.terms(sc, vm, gram, vals, c, dc, t, m))
         loss, g, h, scores = zip(*out)
-        return sum(loss), sum(g), sum(h), jnp.concatenate(scores)
+        g = sum(g)
+        return sum(loss), g, sum(h), jnp.concatenate(scores) if self.stop_tile else g[None]
 
 
 # Fields of _Problem that differ between the images of a batch (stacked on a leading axis).
@@ -285,6 +291,7 @@ class Setup:
     init: str = "scene"  # how the first guess was made (difflight._init)
     covariance: str = _covariance.ROBUST  # FitOptions.covariance and covariance_tile
     covariance_tile: int | None = None
+    normal_equations: bool = True  # FitOptions.normal_equations
     _caches: dict = dataclasses.field(default_factory=dict, repr=False)
 
     @property
@@ -328,7 +335,7 @@ class Setup:
             tobit=device_array(0.0, jnp.result_type(float)), base=tuple(self.base),
             layout=self.layout, model=self.model, shading=self.shading,
             saturate=bool(self.saturate), stop_tile=self._stop_tile(group))
-        if VERTEX_NORMAL and self.shading == "vertex":
+        if self.normal_equations and self.shading == "vertex":
             grams = [self._gram_of(t, problem.stop_tile) for t in group]
             problem = dataclasses.replace(
                 problem, grams=tuple(g for g, _ in grams),
@@ -417,7 +424,8 @@ def build_problem(targets, scene, options: FitOptions, *, free, lights=None) -> 
     saturate = first_scene.saturate if options.saturate is None else options.saturate
     return Setup(targets=prepared, layout=layout, base=base, free=free_per,
                  model=options.model, shading=shading, saturate=bool(saturate), init=init,
-                 covariance=options.covariance, covariance_tile=options.covariance_tile)
+                 covariance=options.covariance, covariance_tile=options.covariance_tile,
+                 normal_equations=options.normal_equations)
 
 
 def precondition(problem: _Problem, sources, check: bool = True) -> _Problem:

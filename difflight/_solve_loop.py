@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _covariance, _normal
+from . import _normal
 from ._arrays import device_array
 from ._export import load_or_export
 from ._options import FitOptions
@@ -28,9 +28,10 @@ from ._problem import COLUMN_NORM, _fields, _merge, _Problem
 
 
 # The damped Gauss-Newton system [J; sqrt(lambda) I] dz = [r; 0] is solved through its normal
-# equations (p x p, Cholesky) rather than a QR of the (n + p) x p matrix: XLA's QR of a tall
-# matrix costs ~8 ms at n = 196608, p = 6 on 2 CPU cores, the normal equations well under 1.
-# The Jacobi scaling of the coordinates keeps J^T J well conditioned.
+# equations (p x p, Cholesky) rather than a QR of the (n + p) x p matrix (the solver sees the
+# compressed (p + 1) x p Jacobian, see _loop, so either is cheap now; a QR of the full one
+# cost ~8 ms at n = 196608, p = 6 on 2 CPU cores). The Jacobi scaling of the coordinates
+# keeps J^T J well conditioned.
 def _make_solver(name: str, rtol: float, atol: float):
     import lineax as lx  # imported where a solve is traced: a fresh process whose solve
     import optimistix as optx  # comes from its exported programs never needs them (0.2 s)
@@ -202,30 +203,29 @@ def _loop(problem: _Problem, z_like, cfg: _Config):
     options: dict = {}
     tags = frozenset()
 
-    # The residuals with their Jacobian materialised once per linearisation (n x p, p small):
-    # optimistix linearises fn and then applies the linear map p + 1 times per step (to
-    # build the damped system and to predict the reduction); with this rule each application
-    # is a small matmul instead of a pass through the renderer. With the vertex-space normal
-    # equations (difflight._normal) the "residuals" are p + 1 numbers of the same loss,
-    # gradient and Gauss-Newton matrix, and the tile scores ride along as the aux.
-    normal = problem.grams is not None and cfg.solver != "bfgs"
+    # optimistix linearises fn and applies the linear map p + 1 times per step (to build the
+    # damped system and to predict the reduction), and each pass over an n x p Jacobian
+    # costs more than the renderer's own pass (9 ms of a 16 ms step at 256^2 on 2 cores).
+    # So fn hands it p + 1 compressed residuals with the same loss, gradient J^T r and
+    # Gauss-Newton matrix J^T J (difflight._normal.compressed): every step, trust-region
+    # ratio and predicted reduction is the one the full residuals give. The terms come
+    # from the vertex-space normal equations where the problem has them, else from the
+    # pixel residuals' Jacobian in one pass; the tile scores ride along as the aux.
+    def terms(z):
+        u = problem.to_u(z)
+        return problem.normal_terms(u) if problem.grams is not None else problem.pixel_terms(u)
 
     @jax.custom_jvp
     def residuals_z(z):
-        if normal:
-            loss, g, h, scores = problem.normal_terms(problem.to_u(z))
-            return _normal.compressed(loss, g, h)[0], scores
-        return problem.residuals(problem.to_u(z)), None
+        loss, g, h, scores = terms(z)
+        return _normal.compressed(loss, g, h)[0], scores
 
     @residuals_z.defjvp
     def _residuals_z_jvp(primals, tangents):
         (z,), (dz,) = primals, tangents
-        if normal:
-            loss, g, h, scores = problem.normal_terms(problem.to_u(z))
-            r, jac = _normal.compressed(loss, g, h)
-            return (r, scores), (jac @ dz, jnp.zeros_like(scores))
-        r, jac = problem.residuals_and_jac(problem.to_u(z))  # one pass: both
-        return (r, None), ((jac * (problem.keep / problem.scale)) @ dz, None)
+        loss, g, h, scores = terms(z)
+        r, jac = _normal.compressed(loss, g, h)
+        return (r, scores), (jac @ dz, jnp.zeros_like(scores))
 
     # BFGS's line search may sit on one point for several steps: no ftol test there.
     use_ftol = cfg.solver != "bfgs"
@@ -258,14 +258,10 @@ def _loop(problem: _Problem, z_like, cfg: _Config):
         # (standard errors) and what float arithmetic can tell (ulps): see StopRule.
         u = problem.to_u(z)
         saturated = jnp.asarray(bounded) & (jnp.abs(u) > SATURATED)
-        if normal:
-            jac = f_info.jac.as_matrix()
-            pred, x, robust = _step_left(
-                jac.T @ f_info.residual, jac.T @ jac,
-                scores.T @ scores if problem.stop_tile else None, saturated, jnp.sign(u))
-        else:
-            pred, x, robust = _gauss_newton_step(f_info, saturated, jnp.sign(u),
-                                                 _tile_rows(problem))
+        jac = f_info.jac.as_matrix()  # the compressed (p + 1) x p Jacobian
+        pred, x, robust = _step_left(jac.T @ f_info.residual, jac.T @ jac,
+                                     scores.T @ scores if problem.stop_tile else None,
+                                     saturated, jnp.sign(u))
         # Float resolution of u = u0 + z / scale, in z units. The transforms make every
         # coordinate of u order one (angles through sigmoids, log intensities, metres,
         # direction offsets), so a step below eps max(|u|, 1) moves the image by rounding.
@@ -296,17 +292,6 @@ def _loop(problem: _Problem, z_like, cfg: _Config):
     return loss_of, start, step
 
 
-def _tile_rows(problem) -> tuple[jax.Array, int] | None:
-    """``(tile of every residual row, number of tiles)`` for the sandwich length of the
-    stationarity test (:func:`difflight._covariance.tile_ids`, built in the program from the
-    targets' static shapes); None where ``problem.stop_tile`` is 0."""
-    side = problem.stop_tile
-    if not side:
-        return None
-    shapes = [m.shape[:2] for m in problem.masks]
-    return _covariance.tile_ids(shapes, side, jnp), _covariance.tile_count(shapes, side)
-
-
 def _gauss_newton_step(f_info, saturated, side, tiles=None
                        ) -> tuple[jax.Array, jax.Array, jax.Array]:
     """``(0.5 g^T (J^T J)^-1 g, (J^T J)^-1 g, g^T B^-1 g)`` with ``g = J^T r``: the
@@ -324,7 +309,8 @@ def _gauss_newton_step(f_info, saturated, side, tiles=None
     inverse-square corner, which physically based renders sit at: 10-20 iterations of
     rejected or nearly flat steps before another test stopped the solve).
 
-    ``tiles`` (each row's tile, number of tiles; :func:`_tile_rows`): the third value is the
+    ``tiles`` (each row's tile, number of tiles; :func:`difflight._covariance.tile_ids`):
+    the third value is the
     step's squared length in the tile sandwich's metric, ``g^T B^-1 g`` with ``B`` the sum
     over tiles of the outer products of their scores ``g_t`` (the same ridge); ``inf``
     without tiles."""
