@@ -44,10 +44,11 @@ __all__ = ["Gram", "build", "compressed", "terms", "values"]
 
 class Gram(eqx.Module):
     """What the vertex-space normal equations of one target's scene need (shared by every
-    target of that scene and tile side): the pattern of ``M = A^T A`` (``rows``, ``cols``;
-    vertex index V is the background) and each pixel reference's (tile, vertex) bin
-    (``bins`` (H, W, U) for the map's references, ``bg_bins`` (H, W) for the background),
-    with each bin's vertex and tile. ``tiles``: the target's number of tiles."""
+    target of that scene and tile side): the pattern of ``M = A^T A``'s upper triangle
+    (``rows`` <= ``cols``; vertex index V is the background; see :func:`_upper`) and each
+    pixel reference's (tile, vertex) bin (``bins`` (H, W, U) for the map's references,
+    ``bg_bins`` (H, W) for the background), with each bin's vertex and tile. ``tiles``: the
+    target's number of tiles."""
 
     rows: Int[Array, " E"]
     cols: Int[Array, " E"]
@@ -90,6 +91,19 @@ def optics_matrix(h: int, w: int, raster) -> sp.csr_matrix | None:
     return out
 
 
+def _upper(m: sp.spmatrix) -> tuple[np.ndarray, np.ndarray]:
+    """A symmetric sparse matrix's upper triangle as sorted keys ``row * n + col`` and
+    values, the diagonal halved: ``X = sum vals J_row^T J_col`` then gives ``J^T M J = X +
+    X^T`` from half the entries."""
+    m = m.tocoo()
+    up = m.row <= m.col
+    row, col = m.row[up].astype(np.int64), m.col[up]
+    data = np.where(row == col, 0.5, 1.0) * m.data[up]
+    keys = row * m.shape[1] + col
+    order = np.argsort(keys)
+    return keys[order], data[order]
+
+
 def build(vmap, n_vertices: int, raster, tile: int) -> tuple[Gram, Host]:
     """The :class:`Gram` of a scene's VertexMap (its ``raster`` settings give the optics)
     with tiles of ``tile`` pixels, and its :class:`Host` side."""
@@ -106,10 +120,7 @@ def build(vmap, n_vertices: int, raster, tile: int) -> tuple[Gram, Host]:
     if o is not None:
         a = (o @ a).tocsr()
     a.eliminate_zeros()
-    m = (a.T.tocsr() @ a).tocoo()
-    keys = m.row.astype(np.int64) * n_col + m.col
-    order = np.argsort(keys)
-    keys, full = keys[order], m.data[order]
+    keys, full = _upper(a.T.tocsr() @ a)
     tx = -(-w // tile)
     tile_of = ((np.arange(h)[:, None] // tile) * tx + np.arange(w)[None, :] // tile).reshape(-1)
     bin_keys, bins = np.unique(tile_of[:, None] * n_col + vert, return_inverse=True)
@@ -125,12 +136,12 @@ def build(vmap, n_vertices: int, raster, tile: int) -> tuple[Gram, Host]:
 
 
 def values(host: Host, mask: np.ndarray) -> np.ndarray:
-    """(E, 3) float64: ``M = A^T D A`` of each channel on the pattern, ``D`` the (H, W, 3)
-    0/1 ``mask`` of fitted channels (a channel whose mask is all ones reuses ``A^T A``)."""
+    """(E, 3) float64: ``M = A^T D A`` of each channel on the pattern (its upper triangle,
+    the diagonal halved), ``D`` the (H, W, 3) 0/1 ``mask`` of fitted channels (a channel
+    whose mask is all ones reuses ``A^T A``)."""
     d = np.asarray(mask, np.float64).reshape(-1, 3)
     out = np.empty((host.keys.size, 3))
     done: dict[bytes, np.ndarray] = {}
-    n_col = host.a.shape[1]
     for ch in range(3):
         key = d[:, ch].tobytes()
         if key not in done:
@@ -139,10 +150,9 @@ def values(host: Host, mask: np.ndarray) -> np.ndarray:
             else:
                 scaled = host.a.copy()
                 scaled.data = scaled.data * np.repeat(d[:, ch], np.diff(scaled.indptr))
-                m = (host.at @ scaled).tocoo()
+                keys, data = _upper(host.at @ scaled)
                 vals = np.zeros(host.keys.size)
-                np.add.at(vals, np.searchsorted(host.keys, m.row.astype(np.int64) * n_col
-                                                + m.col), m.data)
+                vals[np.searchsorted(host.keys, keys)] = data
                 done[key] = vals
         out[:, ch] = done[key]
     return out
@@ -170,8 +180,8 @@ def terms(scene, vmap, gram: Gram, vals: Float[Array, "E 3"], c: Float[Array, "V
                                   num_segments=gram.bin_vertex.shape[0])  # (B, 3)
     s = jnp.einsum("bc,bcp->bp", per_bin, dc[gram.bin_vertex])
     scores = jax.ops.segment_sum(s, gram.bin_tile, num_segments=gram.tiles)
-    h = jnp.einsum("ec,ecp,ecq->pq", vals, dc[gram.rows], dc[gram.cols])
-    return loss, scores.sum(0), h, scores
+    half = jnp.einsum("ec,ecp,ecq->pq", vals, dc[gram.rows], dc[gram.cols])
+    return loss, scores.sum(0), half + half.T, scores
 
 
 def compressed(loss, g, h):

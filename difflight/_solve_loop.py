@@ -120,8 +120,9 @@ class StopRule(eqx.Module):
         before it); ``stationary()`` the stationarity test (or None), evaluated only at
         accepted points (a rejected one was tested already)."""
         acc, n_acc, n_rej = state
-        # Step 0 of the Gauss-Newton family evaluates at the start and moves nowhere.
-        accepted = (loss < hist[i]) | ((i == 0) & (loss <= hist[i]))
+        # Step 0 of the Gauss-Newton family evaluates at the start and moves nowhere (its
+        # loss, from the compressed residuals, may differ from hist[0] in the last ulp).
+        accepted = (loss < hist[i]) | ((i == 0) & jnp.isfinite(loss))
         acc = jnp.where(accepted, jnp.roll(acc, 1).at[0].set(loss), acc)
         n_acc = n_acc + accepted
         oldest = acc[-1]

@@ -52,7 +52,8 @@ def main(argv=None) -> int:
              f"experiments/solve_paths.py --repeats {args.repeats}"
              f"{' --tag ' + args.tag if args.tag else ''}`.", "",
              "Realistic targets (not rendered by difflight) with Gouraud shading, from the "
-             "rough first guess, init auto, every other default. Medians over the warm calls, the two paths alternating. "
+             "rough first guess, init auto, every other default. Medians over the warm "
+             "calls, the two paths alternating. "
              "'apart': the largest difference between the two paths' fitted theta, phi "
              "(degrees) and falloff.", "",
              "| target | pixels | status (normal / pixel) | iterations (normal / pixel) | "
