@@ -95,8 +95,10 @@ class FitOptions(eqx.Module):
             side, at least 8, smaller on small images.
         normal_equations: solve Gouraud-shaded fits through the normal equations in vertex
             space (:mod:`difflight._normal`: no pixels x parameters Jacobian per step);
-            ``False``: through the pixel residuals' Jacobian, as the censored stage and
-            pixel shading always do. Both give the same steps up to float rounding.
+            ``False``: through the pixel residuals' Jacobian, as the censored stage, pixel
+            shading and meshes finer than about one vertex per two pixels always do (the
+            result's ``settings["normal_equations"]`` says which ran). Both give the same
+            steps up to float rounding.
     """
 
     model: str = "d3d9"

@@ -34,6 +34,12 @@ from ._scene import Scene
 from ._shading import VertexMap, slot_map, vertex_map
 from ._targets import Target, prepare_targets, scene_extra
 
+# The vertex-space normal equations (difflight._normal) cost about nnz(M) p^2 a step against
+# the pixel Jacobian's ~pixels p^2 plus its gathers: 3x faster at 256^2 with 64 x 64 cells
+# (0.15 entries of M's upper triangle per pixel), even at about 1, slower at 4 (2-core CPU,
+# session 16). Above this many entries per pixel the solve uses the pixel Jacobian.
+NORMAL_ENTRIES_PER_PIXEL = 2.0
+
 # Jacobi preconditioning: the solver coordinates' Jacobian columns have this norm at the
 # first guess (see :meth:`Setup.problem`).
 COLUMN_NORM = 30.0
@@ -307,7 +313,9 @@ class Setup:
             "ftol": options.ftol_for(self.layout.initial(self.base).dtype),
             "free": [list(f) for f in self.free], "first_guess": self.init,
             "samples": first.raster.samples,
-            "psf_sigma_px": first.raster.psf_sigma_px, "pixel_area": first.raster.pixel_area}
+            "psf_sigma_px": first.raster.psf_sigma_px, "pixel_area": first.raster.pixel_area,
+            "normal_equations": self._grams(self.targets, self._stop_tile(self.targets))
+            is not None}
 
     def _cache_of(self, t: Target):
         key = id(t.fragments)  # targets of one scene share its fragments: one render cache
@@ -335,13 +343,25 @@ class Setup:
             tobit=device_array(0.0, jnp.result_type(float)), base=tuple(self.base),
             layout=self.layout, model=self.model, shading=self.shading,
             saturate=bool(self.saturate), stop_tile=self._stop_tile(group))
-        if self.normal_equations and self.shading == "vertex":
-            grams = [self._gram_of(t, problem.stop_tile) for t in group]
+        grams = self._grams(group, problem.stop_tile)
+        if grams is not None:
             problem = dataclasses.replace(
                 problem, grams=tuple(g for g, _ in grams),
-                gram_vals=tuple(device_array(_normal.values(host, t.mask[..., None] & ~t.censored),
-                                             u0.dtype) for (_, host), t in zip(grams, group)))
+                gram_vals=tuple(device_array(_normal.values(host, t.mask[..., None]
+                                                            & ~t.censored), u0.dtype)
+                                for (_, host), t in zip(grams, group)))
         return precondition(problem, [t.source for t in group])
+
+    def _grams(self, group: Sequence[Target], stop_tile: int):
+        """Each target's (Gram, Host) of the vertex-space normal equations, or None where the
+        solve runs on the pixel Jacobian: not asked for, pixel shading, or a mesh so fine
+        for the image that ``M`` has more than NORMAL_ENTRIES_PER_PIXEL entries per pixel."""
+        if not (self.normal_equations and self.shading == "vertex"):
+            return None
+        grams = [self._gram_of(t, stop_tile) for t in group]
+        entries = sum(g.rows.shape[0] for g, _ in grams)
+        pixels = sum(t.image.shape[0] * t.image.shape[1] for t in group)
+        return grams if entries <= NORMAL_ENTRIES_PER_PIXEL * pixels else None
 
     def _gram_of(self, t: Target, stop_tile: int):
         """The vertex-space normal equations' structure of ``t``'s scene (kept with its

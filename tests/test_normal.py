@@ -144,3 +144,17 @@ def test_pixel_jacobian_flag():
     assert fit_options(args).normal_equations is False
     with pytest.raises(ValueError, match="normal_equations must be True or False"):
         dl.FitOptions(normal_equations="yes")
+
+
+def test_a_mesh_finer_than_the_pixels_solves_on_the_pixel_jacobian():
+    """With many more vertices than pixels M would cost more than the pixel Jacobian: the
+    problem has no normal equations and the result says so."""
+    scene = _scene(TRUE, res=16, subdiv=32)
+    target = np.asarray(dl.render(scene))
+    setup = _problem.build_problem([target], scene, dl.FitOptions(), free="theta,phi")
+    assert setup.problem(setup.targets).grams is None
+    assert setup.settings(dl.FitOptions())["normal_equations"] is False
+    coarse = _problem.build_problem([np.asarray(dl.render(_scene(TRUE)))], _scene(TRUE),
+                                    dl.FitOptions(), free="theta,phi")
+    assert coarse.problem(coarse.targets).grams is not None
+    assert coarse.settings(dl.FitOptions())["normal_equations"] is True
