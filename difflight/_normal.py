@@ -28,6 +28,8 @@ pixel residuals (:mod:`difflight._problem`).
 
 from __future__ import annotations
 
+import functools
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -38,8 +40,16 @@ from jaxtyping import Array, Float, Int
 from ._arrays import device_array
 from ._renderer import apply_vertex_map
 from ._sensor import _integral_taps, _kernel, optics
+from ._targets import scene_extra
 
-__all__ = ["Gram", "build", "compressed", "terms", "values"]
+__all__ = ["ENTRIES_PER_PIXEL", "Gram", "build", "compressed", "for_targets", "problem_terms",
+           "terms", "values"]
+
+# The normal equations cost about nnz(M) p^2 a step against the pixel Jacobian's ~pixels p^2
+# plus its gathers: 3x faster at 256^2 with 64 x 64 cells (0.15 entries of M's upper
+# triangle per pixel), 1.6x at about 1, slower at 4 (2-core CPU, session 16). Above this many
+# entries per pixel the solve uses the pixel Jacobian.
+ENTRIES_PER_PIXEL = 2.0
 
 
 class Gram(eqx.Module):
@@ -133,6 +143,42 @@ def build(vmap, n_vertices: int, raster, tile: int) -> tuple[Gram, Host]:
                 bin_tile=device_array((bin_keys // n_col).astype(np.int32)),
                 tiles=int(-(-h // tile) * tx))
     return gram, Host(a, keys, full)
+
+
+def for_targets(targets, maps, stop_tile: int) -> list[tuple[Gram, Host]] | None:
+    """Each target's :func:`build` (kept with its scene's fragments) for its VertexMap in
+    ``maps`` and tiles of ``stop_tile`` pixels (0: one tile), or None where ``M`` would
+    have more than :data:`ENTRIES_PER_PIXEL` entries per pixel (a mesh about as fine as the
+    image)."""
+    out = []
+    for t, vm in zip(targets, maps):
+        h, w = t.image.shape[:2]
+        tile = stop_tile or max(h, w)
+        out.append(scene_extra(t.scene, f"vertex_gram_{tile}", functools.partial(
+            build, vm, t.scene.mesh.vertices.shape[0], t.scene.raster, tile)))
+    entries = sum(g.rows.shape[0] for g, _ in out)
+    pixels = sum(t.image.shape[0] * t.image.shape[1] for t in targets)
+    return out if entries <= ENTRIES_PER_PIXEL * pixels else None
+
+
+def problem_terms(problem, vertex_jac):
+    """A problem's ``(loss, J^T r, J^T J, tile scores)`` (see
+    :meth:`difflight._problem._Problem.normal_terms`) from its per-vertex colours and their
+    Jacobian ``vertex_jac`` (``((dq per scene, d gain), (q per scene, gain))``), summed over
+    its targets; the scores one row, ``J^T r``, without a stop tile."""
+    (dqs, dgain), (qs, gain) = vertex_jac
+    zscale = problem.keep / problem.scale
+    out = []
+    for sc, vm, gram, vals, q, dq, t, m in zip(problem.scenes, problem.fragments,
+                                              problem.grams, problem.gram_vals, qs, dqs,
+                                              problem.targets, problem.masks):
+        bg = jnp.asarray(sc.background, q.dtype)
+        c = jnp.concatenate([q, (gain * bg)[None]])
+        dc = jnp.concatenate([dq, (bg[:, None] * dgain)[None]]) * zscale
+        out.append(terms(sc, vm, gram, vals, c, dc, t, m))
+    loss, g, h, scores = zip(*out)
+    g = sum(g)
+    return sum(loss), g, sum(h), jnp.concatenate(scores) if problem.stop_tile else g[None]
 
 
 def values(host: Host, mask: np.ndarray) -> np.ndarray:

@@ -34,12 +34,6 @@ from ._scene import Scene
 from ._shading import VertexMap, slot_map, vertex_map
 from ._targets import Target, prepare_targets, scene_extra
 
-# The vertex-space normal equations (difflight._normal) cost about nnz(M) p^2 a step against
-# the pixel Jacobian's ~pixels p^2 plus its gathers: 3x faster at 256^2 with 64 x 64 cells
-# (0.15 entries of M's upper triangle per pixel), even at about 1, slower at 4 (2-core CPU,
-# session 16). Above this many entries per pixel the solve uses the pixel Jacobian.
-NORMAL_ENTRIES_PER_PIXEL = 2.0
-
 # Jacobi preconditioning: the solver coordinates' Jacobian columns have this norm at the
 # first guess (see :meth:`Setup.problem`).
 COLUMN_NORM = 30.0
@@ -177,19 +171,7 @@ class _Problem(eqx.Module):
         """``(loss, J^T r, J^T J, tile scores)`` of the plain residuals at ``u``, with the
         Jacobian in the solver's coordinates ``z`` (held ones zero), from the vertex-space
         normal equations (:mod:`difflight._normal`; needs :attr:`grams`)."""
-        (dqs, dgain), (qs, gain) = self._vertex_values_and_jac(u, self.lights)
-        zscale = self.keep / self.scale
-        out = []
-        for sc, vm, gram, vals, q, dq, t, m in zip(self.scenes, self.fragments, self.grams,
-                                                  self.gram_vals, qs, dqs, self.targets,
-                                                  self.masks):
-            bg = jnp.asarray(sc.background, q.dtype)
-            c = jnp.concatenate([q, (gain * bg)[None]])
-            dc = jnp.concatenate([dq, (bg[:, None] * dgain)[None]]) * zscale
-            out.append(_normal.terms(sc, vm, gram, vals, c, dc, t, m))
-        loss, g, h, scores = zip(*out)
-        g = sum(g)
-        return sum(loss), g, sum(h), jnp.concatenate(scores) if self.stop_tile else g[None]
+        return _normal.problem_terms(self, self._vertex_values_and_jac(u, self.lights))
 
 
 # Fields of _Problem that differ between the images of a batch (stacked on a leading axis).
@@ -353,24 +335,11 @@ class Setup:
         return precondition(problem, [t.source for t in group])
 
     def _grams(self, group: Sequence[Target], stop_tile: int):
-        """Each target's (Gram, Host) of the vertex-space normal equations, or None where the
-        solve runs on the pixel Jacobian: not asked for, pixel shading, or a mesh so fine
-        for the image that ``M`` has more than NORMAL_ENTRIES_PER_PIXEL entries per pixel."""
+        """The normal equations' (Gram, Host) per target (:func:`difflight._normal.for_targets`),
+        or None: not asked for, or pixel shading."""
         if not (self.normal_equations and self.shading == "vertex"):
             return None
-        grams = [self._gram_of(t, stop_tile) for t in group]
-        entries = sum(g.rows.shape[0] for g, _ in grams)
-        pixels = sum(t.image.shape[0] * t.image.shape[1] for t in group)
-        return grams if entries <= NORMAL_ENTRIES_PER_PIXEL * pixels else None
-
-    def _gram_of(self, t: Target, stop_tile: int):
-        """The vertex-space normal equations' structure of ``t``'s scene (kept with its
-        fragments) for tiles of ``stop_tile`` pixels (0: one tile)."""
-        h, w = t.image.shape[:2]
-        tile = stop_tile or max(h, w)
-        scene = t.scene
-        return scene_extra(scene, f"vertex_gram_{tile}", lambda: _normal.build(
-            self._cache_of(t), scene.mesh.vertices.shape[0], scene.raster, tile))
+        return _normal.for_targets(group, [self._cache_of(t) for t in group], stop_tile)
 
     def _stop_tile(self, group: Sequence[Target]) -> int:
         """The tile side the reported sandwich would use for ``group`` (the first of
