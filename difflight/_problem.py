@@ -280,6 +280,7 @@ class Setup:
     covariance: str = _covariance.ROBUST  # FitOptions.covariance and covariance_tile
     covariance_tile: int | None = None
     normal_equations: bool = True  # FitOptions.normal_equations
+    _normal_used: bool = False  # whether the last problem built has the normal equations
     _caches: dict = dataclasses.field(default_factory=dict, repr=False)
 
     @property
@@ -296,8 +297,7 @@ class Setup:
             "free": [list(f) for f in self.free], "first_guess": self.init,
             "samples": first.raster.samples,
             "psf_sigma_px": first.raster.psf_sigma_px, "pixel_area": first.raster.pixel_area,
-            "normal_equations": self._grams(self.targets, self._stop_tile(self.targets))
-            is not None}
+            "normal_equations": self._normal_used}
 
     def _cache_of(self, t: Target):
         key = id(t.fragments)  # targets of one scene share its fragments: one render cache
@@ -326,6 +326,7 @@ class Setup:
             layout=self.layout, model=self.model, shading=self.shading,
             saturate=bool(self.saturate), stop_tile=self._stop_tile(group))
         grams = self._grams(group, problem.stop_tile)
+        self._normal_used = grams is not None
         if grams is not None:
             problem = dataclasses.replace(
                 problem, grams=tuple(g for g, _ in grams),

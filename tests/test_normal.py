@@ -154,6 +154,7 @@ def test_a_mesh_finer_than_the_pixels_solves_on_the_pixel_jacobian():
     setup = _problem.build_problem([target], scene, dl.FitOptions(), free="theta,phi")
     assert setup.problem(setup.targets).grams is None
     assert setup.settings(dl.FitOptions())["normal_equations"] is False
+    assert dl.fit(target, scene, free="theta,phi").settings["normal_equations"] is False
     coarse = _problem.build_problem([np.asarray(dl.render(_scene(TRUE)))], _scene(TRUE),
                                     dl.FitOptions(), free="theta,phi")
     assert coarse.problem(coarse.targets).grams is not None
