@@ -293,11 +293,10 @@ def _loop(problem: _Problem, z_like, cfg: _Config):
     return loss_of, start, step
 
 
-def _gauss_newton_step(f_info, saturated, side, tiles=None
-                       ) -> tuple[jax.Array, jax.Array, jax.Array]:
-    """``(0.5 g^T (J^T J)^-1 g, (J^T J)^-1 g, g^T B^-1 g)`` with ``g = J^T r``: the
-    reduction of the loss
-    the undamped Gauss-Newton step ``-x`` predicts at ``f_info``'s point, i.e. half the
+def _step_left(g, a, b, saturated, side) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """``(0.5 g^T a^-1 g, a^-1 g, g^T b^-1 g)`` from ``g = J^T r``, ``a = J^T J`` and the
+    tile scores' ``b = sum_t g_t g_t^T`` (None: no sandwich length): the reduction of the
+    loss the undamped Gauss-Newton step ``-x`` predicts at the point, i.e. half the
     squared projection of the residuals onto the Jacobian's columns (a ridge of 1e-6 of each
     column's own curvature keeps directions the data does not determine from dividing by
     rounding, in any coordinate scale). Computed from ``J^T r``, not from a difference of
@@ -310,24 +309,8 @@ def _gauss_newton_step(f_info, saturated, side, tiles=None
     inverse-square corner, which physically based renders sit at: 10-20 iterations of
     rejected or nearly flat steps before another test stopped the solve).
 
-    ``tiles`` (each row's tile, number of tiles; :func:`difflight._covariance.tile_ids`):
-    the third value is the
-    step's squared length in the tile sandwich's metric, ``g^T B^-1 g`` with ``B`` the sum
-    over tiles of the outer products of their scores ``g_t`` (the same ridge); ``inf``
-    without tiles."""
-    jac = f_info.jac.as_matrix()  # (n, p): the Jacobian the step just materialised
-    if tiles is None:
-        b = None
-    else:
-        scores = jax.ops.segment_sum(jac * f_info.residual[:, None], tiles[0],
-                                     num_segments=tiles[1])
-        b = scores.T @ scores
-    return _step_left(jac.T @ f_info.residual, jac.T @ jac, b, saturated, side)
-
-
-def _step_left(g, a, b, saturated, side) -> tuple[jax.Array, jax.Array, jax.Array]:
-    """:func:`_gauss_newton_step` from ``g = J^T r``, ``a = J^T J`` and the tile scores'
-    ``b = sum_t g_t g_t^T`` (None: no sandwich length)."""
+    The third value is the step's squared length in the tile sandwich's metric, ``g^T b^-1
+    g`` (the same ridge); ``inf`` without ``b``."""
 
     def ridged(m):
         diag = jnp.diag(m)

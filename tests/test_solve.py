@@ -103,6 +103,18 @@ class _Jac:
         return self.m
 
 
+def _gauss_newton_step(info, saturated, side, tiles=None):
+    """_solve_loop._step_left from a full Jacobian and residuals (and each row's tile)."""
+    from difflight._solve_loop import _step_left
+
+    jac, r = info.jac.as_matrix(), info.residual
+    b = None
+    if tiles is not None:
+        scores = jax.ops.segment_sum(jac * r[:, None], tiles[0], num_segments=tiles[1])
+        b = scores.T @ scores
+    return _step_left(jac.T @ r, jac.T @ jac, b, saturated, side)
+
+
 class _Info:
     def __init__(self, jac, residual):
         self.jac, self.residual = _Jac(jnp.asarray(jac)), jnp.asarray(residual)
@@ -111,8 +123,6 @@ class _Info:
 def test_gauss_newton_test_leaves_out_a_coordinate_pushed_past_its_bound():
     """KKT at a bound: a saturated coordinate whose step points further out adds nothing to
     the predicted reduction; one whose step points back inside still counts."""
-    from difflight._solve_loop import _gauss_newton_step
-
     rng = np.random.default_rng(0)
     jac = rng.normal(size=(50, 2)).astype(np.float32)
     # residual along column 0 only: the whole predicted reduction comes from coordinate 0
@@ -136,7 +146,6 @@ def test_sandwich_length_of_the_step_matches_the_reported_sandwich():
     """The stationarity test's robust length g^T B^-1 g is the Gauss-Newton step's squared
     length x^T C^-1 x in the tile sandwich C of difflight._covariance (float64 reference)."""
     from difflight import _covariance
-    from difflight._solve_loop import _gauss_newton_step
 
     rng = np.random.default_rng(3)
     n, p, tiles = 600, 3, 40
