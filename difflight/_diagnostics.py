@@ -31,6 +31,7 @@ import numpy as np
 
 from . import _covariance
 from ._export import exportable
+from ._held import held_check, held_columns
 from ._lights import SpotLight
 from ._metrics import finish, single_threaded_blas
 from ._problem import Setup, _Problem, noise_rows
@@ -289,11 +290,13 @@ def _lights_at(problem: _Problem, u):
 
 
 @exportable
-def _at_solution(problem: _Problem, u):
-    """Renders, natural values, residuals and Jacobian in natural coordinates at ``u``."""
+def _at_solution(problem: _Problem, u, full):
+    """Renders, natural values, residuals and the Jacobian in ``full``'s natural values."""
     layout = problem.layout
     nat = layout.natural(u, problem.base, problem.refs)
-    r, jac = problem.residuals_and_jac(nat, lambda v: layout.from_natural(v, problem.base))
+    lights, gain = layout.lights(u, problem.base, problem.refs)
+    r, jac = problem.residuals_and_jac(full.values(lights, gain),
+                                       lambda v: full.from_natural(v, lights))
     return problem.renders(u), nat, r, jac
 
 
@@ -357,8 +360,9 @@ def _diagnose(setup: Setup, solution: Solution, i: int, targets, solver: str,
     status = FitStatus(status.value)
     lights, gain = _lights_at(problem, u)
     finite = bool(np.all(np.isfinite(np.asarray(u))))
+    full = layout.with_held(problem.base)
     if finite:
-        imgs, nat, r, J = _at_solution(problem, u)
+        imgs, nat, r, J = _at_solution(problem, u, full)
         images = [np.asarray(x) for x in imgs]
     else:
         images = [np.full_like(t.image, np.nan) for t in targets]
@@ -369,10 +373,13 @@ def _diagnose(setup: Setup, solution: Solution, i: int, targets, solver: str,
     nat_keys = layout.natural_names()
     nat_names = [f"light{j}.{k}" + ("" if c is None else f"[{c}]") if j >= 0 else k
                  for j, k, c in nat_keys]
+    free_cols, groups = held_columns(layout, full)
     if finite:
         r = np.asarray(r)[keep]
-        J = np.asarray(J)[keep]
+        J_full = np.asarray(J)[keep]
+        J = J_full[:, free_cols]
         finite = bool(np.all(np.isfinite(J)) and np.all(np.isfinite(r)))
+    held, noise = {}, ()
     n = int(keep.sum())
     if finite:
         # Directions weaker than _RANK_RTOL of the strongest count as undetermined, in float32
@@ -397,6 +404,8 @@ def _diagnose(setup: Setup, solution: Solution, i: int, targets, solver: str,
         ident["undetermined"] = sorted(undetermined)
         inward = _inward(ident["gram"], ident["jtr"], np.asarray(nat), nat_names,
                          problem.refs, ident["noise_sigma"])
+        held, noise = held_check(J_full[plain], r[plain], plain_all, targets,
+                                 float(settings.get("model_error", 0.0)), free_cols, groups)
         record = Identifiability(
             rank=ident["rank"], n_free=ident["n_free"],
             condition_number=ident["condition_number"],
@@ -406,7 +415,7 @@ def _diagnose(setup: Setup, solution: Solution, i: int, targets, solver: str,
             gauges=tuple(layout.gauges), at_bound=tuple(at_bound),
             noise_sigma=ident["noise_sigma"], names=tuple(nat_names),
             correlation=np.asarray(ident["correlation"]), covariance=ident["covariance"],
-            inward=tuple(inward),
+            inward=tuple(inward), held=held,
             std_gauss_newton=tuple(None if j in ident["undetermined"] else float(x)
                                    for j, x in enumerate(ident["std_gauss_newton"])))
         rss, stds, undetermined = ident["rss"], ident["std"], set(ident["undetermined"])
@@ -436,4 +445,4 @@ def _diagnose(setup: Setup, solution: Solution, i: int, targets, solver: str,
         std=std_lists, identifiability=record, metrics=None, n_residuals=n,
         rss=float(rss), solver=solver, free=tuple(setup.free), goodness=None,
         settings=settings,
-        initial_lights=list(setup.base), images=images, targets=list(targets))
+        initial_lights=list(setup.base), images=images, targets=list(targets), noise=noise)

@@ -26,6 +26,7 @@ import numpy as np
 
 from ._export import exportable
 from ._goodness import goodness
+from ._held import held_mismatch
 from ._result import FitResult, FitStatus, ImageMetrics
 
 __all__ = ["finish", "image_metrics", "single_threaded_blas"]
@@ -210,8 +211,11 @@ def _scikit_image_sums(fit, target, m: np.ndarray, win: int):
 
 def finish(result: FitResult) -> FitResult:
     """``result`` (from :func:`diagnose` with ``metrics`` False) with its image metrics and
-    goodness of fit, and ``poor_fit`` where it converged with R^2 under 0.5; itself where
-    they are there already or its point is not finite."""
+    goodness of fit, ``poor_fit`` where it converged with R^2 under 0.5, and
+    ``model_mismatch`` where it converged but a held parameter scores above
+    :data:`difflight._held.HELD_GAIN_MAX` and the fit is consistent with its image (else
+    :func:`difflight._fit.recheck` solves it again first) or ``settings["recheck"]`` is
+    off; itself where they are there already or its point is not finite."""
     if result.metrics is not None or result.n_residuals == 0 or not math.isfinite(result.rss):
         return result
     targets, images, status = result.targets, result.images, result.status
@@ -227,9 +231,17 @@ def finish(result: FitResult) -> FitResult:
         with ThreadPoolExecutor(1) as pool:  # goodness beside the metrics: both on the host
             fit_quality = pool.submit(
                 goodness, images, targets, result.identifiability.rank,
+                noise=result.noise or None,
                 model_error=float(result.settings.get("model_error", 0.0)))
             per = [image_metrics(img, t.image, t.mask) for img, t in zip(images, targets)]
             fit_quality = fit_quality.result()
+        # A held parameter the image asks to move (difflight._held): a mismatch, once the
+        # recheck has had its chance at an inconsistent fit (it may end in a better minimum).
+        mismatch = held_mismatch(result.identifiability.held)
+        if status is FitStatus.CONVERGED and mismatch and (
+                fit_quality.consistent or not result.settings.get("recheck", True)):
+            status = FitStatus.MODEL_MISMATCH
+            message = mismatch + message[len(FitStatus.CONVERGED.message):]
         mean = {k: float(np.mean([getattr(p, k) for p in per]))
                 for k in ("rmse", "psnr", "ssim", "delta_e2000")}
         metrics = ImageMetrics(**mean, r2=r2, per_target=tuple(per) if len(per) > 1 else ())

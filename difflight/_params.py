@@ -47,7 +47,7 @@ import numpy as np
 from ._arrays import device_array
 from ._lights import SpotLight
 
-__all__ = ["FREE_NAMES", "ParamLayout", "attenuation_shape", "parse_free"]
+__all__ = ["FREE_NAMES", "ParamLayout", "attenuation_shape", "held_names", "parse_free"]
 
 FREE_NAMES: tuple[str, ...] = ("theta", "phi", "falloff", "attenuation", "diffuse", "position",
                                "direction")
@@ -105,6 +105,12 @@ def _attenuation(level, m, d_ref):
     c = lo + (p - lo) * jax.nn.sigmoid(m[1])
     w = jnp.stack([1 - p + c / 2, p - c, c / 2])
     return level * jnp.maximum(w, 0.0) / d_ref ** jnp.arange(3, dtype=w.dtype)
+
+
+def held_names(light, free: Sequence[str]) -> tuple[str, ...]:
+    """The parameters ``light`` has that ``free`` leaves held, in :data:`FREE_NAMES` order."""
+    return tuple(n for n in FREE_NAMES if n not in free and hasattr(light, n)
+                 and (n not in _NEEDS_SPOT or isinstance(light, SpotLight)))
 
 
 def _basis(d0):
@@ -291,7 +297,10 @@ class ParamLayout:
 
     def natural(self, u: jnp.ndarray, base: Sequence, refs=None) -> jnp.ndarray:
         """Flat vector of natural values of the free parameters (angles in degrees)."""
-        lights, gain = self.lights(u, base, refs)
+        return self.values(*self.lights(u, base, refs))
+
+    def values(self, lights: Sequence, gain) -> jnp.ndarray:
+        """:meth:`natural` of given lights (and exposure gain)."""
         parts = []
         for i, names in enumerate(self.free):
             for name in FREE_NAMES:
@@ -326,6 +335,15 @@ class ParamLayout:
                 out[i] = _replace(base[i], vals)
         gain = nat[k] if self.exposure else jnp.asarray(1.0, nat.dtype)
         return out, gain
+
+    def with_held(self, lights: Sequence) -> ParamLayout:
+        """The layout with every parameter each light has set free: the fit's free ones
+        and those it held (:func:`held_names`). For diagnostics in natural coordinates
+        (:meth:`values`, :meth:`from_natural`); the transforms from ``u`` are not meant
+        for it."""
+        free = [tuple(n for n in FREE_NAMES if n in names or n in held_names(lt, names))
+                for lt, names in zip(lights, self.free)]
+        return ParamLayout.build(lights, free, self.exposure)
 
     def gauge_vectors(self, nat: np.ndarray) -> np.ndarray:
         """(q, m) directions in natural space that leave every image unchanged: the length of

@@ -82,7 +82,9 @@ class Identifiability:
     :mod:`difflight._covariance`); ``std_gauss_newton`` the Gauss-Newton sd of each name
     (``None`` where undetermined), for comparison; ``inward`` coefficients at their bound
     where the loss falls moving inside (not a stationary point; :func:`~difflight.fit`
-    solves again from inside).
+    solves again from inside); ``held`` per group of held parameters (``light0.position``,
+    ``light0.phi_deg``, ...) the first-order drop of ``Goodness.chi2_model`` if it were set
+    free (:mod:`difflight._held`: above 0.07 a converged fit is ``model_mismatch``).
     """
 
     rank: int
@@ -99,6 +101,7 @@ class Identifiability:
     covariance: dict = dataclasses.field(default_factory=lambda: {"method": "gauss-newton"})
     std_gauss_newton: tuple = ()
     inward: tuple[str, ...] = ()
+    held: dict = dataclasses.field(default_factory=dict)
 
     def to_json(self) -> dict:
         return {"rank": self.rank, "n_free": self.n_free,
@@ -109,7 +112,7 @@ class Identifiability:
                 "gauges": list(self.gauges), "at_bound": list(self.at_bound),
                 "covariance": dict(self.covariance),
                 "std_gauss_newton": dict(zip(self.names, self.std_gauss_newton)),
-                "inward": list(self.inward)}
+                "inward": list(self.inward), "held": dict(self.held)}
 
     def covariance_line(self) -> str:
         """How the reported standard deviations were estimated, in a few words."""
@@ -287,6 +290,9 @@ class FitResult:
     initial_lights: list = dataclasses.field(default_factory=list, repr=False)
     images: list[np.ndarray] = dataclasses.field(default_factory=list, repr=False)
     targets: list = dataclasses.field(default_factory=list, repr=False)
+    # the targets' noise estimates (difflight._noise), made by diagnose for the held check
+    # and used again by the goodness check; () where none was made
+    noise: tuple = dataclasses.field(default=(), repr=False)
 
     @property
     def converged(self) -> bool:

@@ -128,11 +128,18 @@ def photo_fits():
 
 def test_goodness_tells_a_wrong_fit_from_a_right_one(photo_fits):
     """The right fit's residuals are the noise: chi2_red 1 within 10%, autocorrelation
-    within 0.05 of 0, no blob over 2% of the pixels. The wrong one converges too, with
-    R^2 above 0.99, but chi2_red > 2, autocorrelation > 0.5 and a blob over a tenth of the
-    pixels (measured: 4.0, 0.74, 0.19; the right one 1.00, 0.01, 0.003)."""
+    within 0.05 of 0, no blob over 2% of the pixels. The wrong one's solve converges too,
+    with R^2 above 0.99, but chi2_red > 2, autocorrelation > 0.5 and a blob over a tenth of
+    the pixels (measured: 4.0, 0.74, 0.19; the right one 1.00, 0.01, 0.003); and setting
+    its held phi free would explain much of that, so it ends ``model_mismatch`` naming phi
+    (difflight._held), while the right one's held groups score far below the line."""
+    from difflight._held import HELD_GAIN_MAX
+
     right, wrong = photo_fits
-    assert right.converged and wrong.converged and wrong.metrics.r2 > 0.99
+    assert right.converged and wrong.metrics.r2 > 0.99
+    assert max(right.identifiability.held.values()) < 0.2 * HELD_GAIN_MAX
+    assert wrong.status is dl.FitStatus.MODEL_MISMATCH and "light0.phi_deg" in wrong.message
+    assert wrong.identifiability.held["light0.phi_deg"] > 2 * HELD_GAIN_MAX
     g = right.goodness
     assert g.chi2_red == pytest.approx(1.0, abs=0.1), g
     assert abs(g.autocorr) < 0.05 and g.blob_fraction < 0.02, g

@@ -1,0 +1,113 @@
+"""Held parameters against the image (part of the diagnose stage,
+:mod:`difflight._diagnostics`): would freeing a parameter the fit held explain its
+residuals?
+
+A fit frees some parameters and holds the rest where the scene (or the caller's lights) put
+them: by default the light's position, direction and colour. Held at a wrong value, such a
+parameter leaves a fit that converges, with residuals only a little above the image's noise
+and the model-error floor, and answers that are wrong (a phi held 5 degrees wide moved
+theta by 0.6-2.3 degrees in ``experiments/goodness_check.py``, and its fits ended
+``converged``). The goodness check (:mod:`difflight._goodness`) cannot tell that from an
+ordinary mismatch of beam shapes, which leaves residuals of the same size.
+
+Here each held group (a light's phi, its position, ...) is scored by how much of the
+residual the Jacobian's columns of the free parameters *and that group* span beyond those of
+the free parameters alone: ``gain = (|P_{F+g} w r|^2 - |P_F w r|^2) / dof``, with ``w`` the
+residuals' weights ``1 / sqrt(sd^2 + (model_error peak)^2)`` (the noise estimated from the
+target, :func:`difflight._noise.estimate_noise`, and the model-error floor, as
+``Goodness.chi2_model``) and ``P`` the orthogonal projection. It is the first-order drop of
+``chi2_model`` if the group were set free (a score test), per degree of freedom. Scores above
+:data:`HELD_GAIN_MAX` make a converged fit ``model_mismatch``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["HELD_GAIN_MAX", "held_check", "held_columns", "held_gains", "held_mismatch"]
+
+# Calibrated on experiments/results/goodness-check.md's Cycles and Mitsuba targets (linear
+# EXR and 8-bit sRGB with 1% noise; 1% model-error floor): right fits scored at most 0.033
+# for any held group (the position of cycles_wall), fits with phi held 5 degrees wide at
+# least 0.15 for phi.
+HELD_GAIN_MAX = 0.07
+
+
+def _projected(gram: np.ndarray, b: np.ndarray, cols: list[int]) -> float:
+    """``|P_S w r|^2`` for the columns ``cols``: ``b_S^T G_SS^+ b_S`` (columns scaled to
+    unit norm first, so that the pseudo-inverse's cut is relative to each one)."""
+    if not cols:
+        return 0.0
+    g = gram[np.ix_(cols, cols)]
+    d = np.sqrt(np.maximum(np.diag(g), 0.0))
+    live = d > 1e-12 * max(float(d.max()), 1e-300)
+    if not live.any():
+        return 0.0
+    d, bs = d[live], b[cols][live]
+    g = g[np.ix_(live, live)] / np.outer(d, d)
+    return float((bs / d) @ np.linalg.pinv(g, rcond=1e-10, hermitian=True) @ (bs / d))
+
+
+def held_gains(J: np.ndarray, r: np.ndarray, weights: np.ndarray, free_cols: list[int],
+               groups: dict[str, list[int]]) -> dict[str, float]:
+    """Per held group (name -> its columns of ``J``), the first-order drop of the weighted
+    chi-square per degree of freedom if it were set free beside ``free_cols``. ``J`` (n, q)
+    and ``r`` (n,) the fitted rows' Jacobian (natural coordinates) and residuals,
+    ``weights`` (n,) ``1 / sqrt(var)``."""
+    if not groups:
+        return {}
+    w = np.asarray(weights, np.float64)
+    Jw = np.asarray(J, np.float64) * w[:, None]
+    rw = np.asarray(r, np.float64) * w
+    gram, b = Jw.T @ Jw, Jw.T @ rw
+    dof = max(rw.size - len(free_cols), 1)
+    base = _projected(gram, b, free_cols)
+    return {name: max(_projected(gram, b, free_cols + cols) - base, 0.0) / dof
+            for name, cols in groups.items()}
+
+
+def _group_name(light: int, key: str) -> str:
+    return f"light{light}.{key}" if light >= 0 else key
+
+
+def held_columns(layout, full) -> tuple[list[int], dict[str, list[int]]]:
+    """The columns of ``full``'s natural coordinates (``ParamLayout.with_held``) that
+    ``layout``'s free ones are, and those of each held group, by name
+    (``light0.phi_deg``, ``light0.position``, ...)."""
+    mine = set(layout.natural_names())
+    free_cols, groups = [], {}
+    for j, (light, key, comp) in enumerate(full.natural_names()):
+        if (light, key, comp) in mine:
+            free_cols.append(j)
+        else:
+            groups.setdefault(_group_name(light, key), []).append(j)
+    return free_cols, groups
+
+
+def held_check(J: np.ndarray, r: np.ndarray, rows: np.ndarray, targets, model_error: float,
+               free_cols: list[int], groups: dict[str, list[int]]):
+    """(gains per held group (:func:`held_gains`), the targets' noise estimates) from the
+    plainly fitted rows' Jacobian ``J`` and residuals ``r``; ``rows`` marks those rows among
+    all the residual rows (the targets' (H, W, 3) channels, in order)."""
+    from ._noise import estimate_noise
+
+    noise = tuple(estimate_noise(t.image, t.mask, t.censored) for t in targets)
+    if not groups or not np.all(np.isfinite(J)):
+        return {}, noise
+    var = np.concatenate([(np.square(np.asarray(e.sd, np.float64))
+                           + (model_error * t.peak()) ** 2).reshape(-1)
+                          for e, t in zip(noise, targets)])[rows]
+    return held_gains(J, r, 1.0 / np.sqrt(np.maximum(var, 1e-300)), free_cols, groups), noise
+
+
+def held_mismatch(gains: dict[str, float]) -> str | None:
+    """The message of a converged fit whose held groups score above :data:`HELD_GAIN_MAX`
+    (the largest first), or None where none does."""
+    wrong = sorted((k for k, v in gains.items() if v > HELD_GAIN_MAX), key=lambda k: -gains[k])
+    if not wrong:
+        return None
+    return ("the solver met its tolerance, but the image asks to move what the fit held: "
+            "setting " + ", ".join(f"{k} free would lower chi2/dof (with the model-error "
+                                   f"floor) by {gains[k]:.2g}" for k in wrong)
+            + f" (first order; above {HELD_GAIN_MAX:g} is a mismatch): free it, or correct "
+            "it in the scene")
