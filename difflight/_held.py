@@ -17,20 +17,30 @@ residuals' weights ``1 / sqrt(sd^2 + (model_error peak)^2)`` (the noise estimate
 target, :func:`difflight._noise.estimate_noise`, and the model-error floor, as
 ``Goodness.chi2_model``) and ``P`` the orthogonal projection. It is the first-order drop of
 ``chi2_model`` if the group were set free (a score test), per degree of freedom. Scores above
-:data:`HELD_GAIN_MAX` make a converged fit ``model_mismatch``.
+:func:`line` make a converged fit ``model_mismatch``.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["HELD_GAIN_MAX", "held_check", "held_columns", "held_gains", "held_mismatch"]
+__all__ = ["HELD_GAIN_MAX", "HELD_PLACEMENT_MAX", "held_check", "held_columns", "held_gains",
+           "held_mismatch", "line"]
 
-# Calibrated on experiments/results/goodness-check.md's Cycles and Mitsuba targets (linear
-# EXR and 8-bit sRGB with 1% noise; 1% model-error floor): right fits scored at most 0.033
-# for any held group (the position of cycles_wall), fits with phi held 5 degrees wide at
-# least 0.15 for phi.
+# Read off experiments/results/goodness-check.md's Cycles and Mitsuba targets (linear EXR and
+# 8-bit sRGB with 1% noise; the 1% model-error floor). A light's placement can stand in for
+# the shape of its beam (its distance rescales the cone over a frontal wall), so it gets a
+# line of its own: the right fits of cycles_wall scored 0.17-0.22 for the position (every
+# other right fit at most 0.018), fits with the position held 5 cm off 0.38 and more. Fits
+# with phi held 5 degrees wide scored 0.15-0.9 for phi.
 HELD_GAIN_MAX = 0.07
+HELD_PLACEMENT_MAX = 0.3
+
+
+def line(group: str) -> float:
+    """The score above which a held ``group`` (``light0.position``, ...) is a mismatch."""
+    return HELD_PLACEMENT_MAX if group.split(".")[-1] in ("position", "direction") \
+        else HELD_GAIN_MAX
 
 
 def _projected(gram: np.ndarray, b: np.ndarray, cols: list[int]) -> float:
@@ -101,13 +111,13 @@ def held_check(J: np.ndarray, r: np.ndarray, rows: np.ndarray, targets, model_er
 
 
 def held_mismatch(gains: dict[str, float]) -> str | None:
-    """The message of a converged fit whose held groups score above :data:`HELD_GAIN_MAX`
+    """The message of a converged fit whose held groups score above their :func:`line`
     (the largest first), or None where none does."""
-    wrong = sorted((k for k, v in gains.items() if v > HELD_GAIN_MAX), key=lambda k: -gains[k])
+    wrong = sorted((k for k, v in gains.items() if v > line(k)), key=lambda k: -gains[k])
     if not wrong:
         return None
     return ("the solver met its tolerance, but the image asks to move what the fit held: "
             "setting " + ", ".join(f"{k} free would lower chi2/dof (with the model-error "
-                                   f"floor) by {gains[k]:.2g}" for k in wrong)
-            + f" (first order; above {HELD_GAIN_MAX:g} is a mismatch): free it, or correct "
-            "it in the scene")
+                                   f"floor) by {gains[k]:.2g} (first order; the line is "
+                                   f"{line(k):g})" for k in wrong)
+            + ": free it, or correct it in the scene")

@@ -84,7 +84,8 @@ class Identifiability:
     where the loss falls moving inside (not a stationary point; :func:`~difflight.fit`
     solves again from inside); ``held`` per group of held parameters (``light0.position``,
     ``light0.phi_deg``, ...) the first-order drop of ``Goodness.chi2_model`` if it were set
-    free (:mod:`difflight._held`: above 0.07 a converged fit is ``model_mismatch``).
+    free (:mod:`difflight._held`: above 0.3 for a position or direction, 0.07 for the rest,
+    a converged fit is ``model_mismatch``).
     """
 
     rank: int

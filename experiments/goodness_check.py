@@ -36,6 +36,7 @@ from common import RESULTS, machine, write_text
 
 import difflight as dl
 from difflight import estimate_noise, goodness
+from difflight._held import line as held_line
 
 # the theta transform's smallest value: cos(theta/2) <= 1 - 1e-6 (difflight._params._C_TOP)
 THETA_FLOOR_DEG = math.degrees(2 * math.acos(1.0 - 1e-6))
@@ -62,6 +63,7 @@ def _row(tg: dict, target: str, encoding: str, fit_kind: str, res: dl.FitResult)
     th, ph = math.degrees(float(lt.theta)), math.degrees(float(lt.phi))
     best = tg["best"]
     g = res.goodness
+    held = res.identifiability.held
     code = goodness(res.images, res.targets, res.identifiability.rank,
                     noise=[estimate_noise(t.image, t.mask, t.censored, model="code",
                                           highpass="2x2") for t in res.targets])
@@ -81,6 +83,10 @@ def _row(tg: dict, target: str, encoding: str, fit_kind: str, res: dl.FitResult)
                 chi2=g.chi2_red if g else math.nan, autocorr=g.autocorr if g else math.nan,
                 blob=g.blob_fraction if g else math.nan, chi2_code=code.chi2_red,
                 chi2_model=g.chi2_model if g else math.nan,
+                held=max(held.values()) if held else math.nan,
+                held_over=any(v > held_line(k) for k, v in held.items()),
+                held_top=max(held, key=held.get).split(".")[-1] if held else "",
+                by_held=res.message.startswith("the solver met its tolerance, but"),
                 goodness_s=cost, pixels=int(res.targets[0].mask.sum()))
 
 
@@ -121,8 +127,8 @@ def _fmt(x: float, spec: str) -> str:
 def table(rows: list[dict]) -> list[str]:
     out = ["| target | file | encoding | fit | status | theta err | phi err | right | R^2 | "
            "noise sd | at floor | chi2_red | x default | autocorr | blob | "
-           "chi2_red (2x2, code sd) |",
-           "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+           "chi2_red (2x2, code sd) | held: top group, score |",
+           "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         out.append(f"| {r['target']} | {r['file']} | {r['encoding']} | {r['fit']} | "
                    f"{r['status']} | {r['dtheta']:+.2f} | {r['dphi']:+.2f} | "
@@ -130,7 +136,8 @@ def table(rows: list[dict]) -> list[str]:
                    f"{_fmt(r['noise_sd'], '.3g')} | {_fmt(r['floor'], '.2f')} | "
                    f"{_fmt(r['chi2'], '.3g')} | {_fmt(r.get('x_default'), '.2g')} | "
                    f"{_fmt(r['autocorr'], '.2f')} | "
-                   f"{_fmt(r['blob'], '.3f')} | {_fmt(r['chi2_code'], '.3g')} |")
+                   f"{_fmt(r['blob'], '.3f')} | {_fmt(r['chi2_code'], '.3g')} | "
+                   f"{r['held_top']} {_fmt(r['held'], '.2g')} |")
     return out
 
 
@@ -151,13 +158,15 @@ def separation(rows: list[dict]) -> list[str]:
                    + (f"{np.min(cm):.3g} / {np.median(cm):.3g} / {np.max(cm):.3g} |"
                       if cm.size else "- |"))
     for enc in dict.fromkeys(r["encoding"] for r in rows):
-        sub = [r for r in rows if r["encoding"] == enc and r["status"] == "converged"]
+        sub = [r for r in rows if r["encoding"] == enc
+               and (r["status"] == "converged" or r["by_held"])]
         ok = [r for r in sub if r["right"]]
         bad = [r for r in sub if not r["right"]]
-        out += ["", f"### {enc}: {len(ok)} right and {len(bad)} wrong converged fits", ""]
+        out += ["", f"### {enc}: {len(ok)} right and {len(bad)} wrong fits whose solve "
+                "converged", ""]
         out += ["| number | right fits: min / median / max | wrong fits: min / median / max |",
                 "|---|---|---|"]
-        for key in ("chi2", "autocorr", "blob", "chi2_code", "r2"):
+        for key in ("chi2", "autocorr", "blob", "chi2_code", "r2", "held"):
             def rng(rs, k=key):
                 v = np.array([r[k] for r in rs], float)
                 return ("-" if not v.size else
@@ -183,6 +192,8 @@ _RULES = [
     ("blob > 0.25", lambda r: r["blob"] > 0.25),
     ("chi2_red > 2 and autocorr > 0.5", lambda r: r["chi2"] > 2.0 and r["autocorr"] > 0.5),
     ("chi2_red > 3 or autocorr > 0.6", lambda r: r["chi2"] > 3.0 or r["autocorr"] > 0.6),
+    ("held above its line (0.3 position and direction, else 0.07; difflight._held)",
+     lambda r: r["held_over"]),
 ]
 
 
@@ -218,9 +229,13 @@ def main(argv=None) -> int:
           "quantisation/rounding floor; chi2_red, autocorr, blob = `FitResult.goodness` "
           "(`chi2_red`, `autocorr`, `blob_fraction`); chi2_red (2x2, code sd) = chi2_red "
           "against the 2x2 difference's one sd in code values; x default = chi2_red over "
-          "that of the default fit of the same file.", ""]
+          "that of the default fit of the same file; held = the held group of parameters "
+          "whose setting free would lower chi2_model most, to first order, and by how much "
+          "per degree of freedom (`identifiability.held`; above 0.3 for the position or "
+          "direction, 0.07 for the rest, a converged fit ends model_mismatch).", ""]
     md += table(rows)
-    md += ["", "## Separation (converged fits only)"] + separation(rows)
+    md += ["", "## Separation (fits whose solve converged: `converged`, or `model_mismatch` "
+           "from the held check)"] + separation(rows)
     for n_px in sorted({r["pixels"] for r in rows}):
         cost = [r["goodness_s"] for r in rows if r["pixels"] == n_px]
         md += ["", f"Cost of `goodness` (noise estimate included; CPU time, median of "
