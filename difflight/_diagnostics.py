@@ -31,7 +31,7 @@ import numpy as np
 
 from . import _covariance
 from ._export import exportable
-from ._held import held_check, held_columns
+from ._held import UNSCORED, held_check, held_columns
 from ._lights import SpotLight
 from ._metrics import finish, single_threaded_blas
 from ._problem import Setup, _Problem, noise_rows
@@ -360,7 +360,7 @@ def _diagnose(setup: Setup, solution: Solution, i: int, targets, solver: str,
     status = FitStatus(status.value)
     lights, gain = _lights_at(problem, u)
     finite = bool(np.all(np.isfinite(np.asarray(u))))
-    full = layout.with_held(problem.base)
+    full = layout.with_held(problem.base, skip=UNSCORED)
     if finite:
         imgs, nat, r, J = _at_solution(problem, u, full)
         images = [np.asarray(x) for x in imgs]

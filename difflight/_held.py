@@ -24,8 +24,8 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["HELD_GAIN_MAX", "HELD_PLACEMENT_MAX", "held_check", "held_columns", "held_gains",
-           "held_mismatch", "line"]
+__all__ = ["HELD_GAIN_MAX", "HELD_PLACEMENT_MAX", "UNSCORED", "held_check", "held_columns",
+           "held_gains", "held_mismatch", "line"]
 
 # Read off experiments/results/goodness-check.md's Cycles and Mitsuba targets (linear EXR and
 # 8-bit sRGB with 1% noise; the 1% model-error floor). A light's placement can stand in for
@@ -35,6 +35,11 @@ __all__ = ["HELD_GAIN_MAX", "HELD_PLACEMENT_MAX", "held_check", "held_columns", 
 # with phi held 5 degrees wide scored 0.15-0.9 for phi.
 HELD_GAIN_MAX = 0.07
 HELD_PLACEMENT_MAX = 0.3
+# Held groups left unscored: the position's three Jacobian columns took 75 ms at 256^2 on
+# the 2-core CPU (XLA's forward-mode code for the distance terms; the direction's 6 ms, the
+# colour's 5 ms), more than the rest of the diagnostics. A position held 5 cm off is caught
+# by the goodness check and its recheck (12 of 12 such fits in goodness-check.md).
+UNSCORED = ("position",)
 
 
 def line(group: str) -> float:

@@ -336,12 +336,13 @@ class ParamLayout:
         gain = nat[k] if self.exposure else jnp.asarray(1.0, nat.dtype)
         return out, gain
 
-    def with_held(self, lights: Sequence) -> ParamLayout:
+    def with_held(self, lights: Sequence, skip: Sequence[str] = ()) -> ParamLayout:
         """The layout with every parameter each light has set free: the fit's free ones
-        and those it held (:func:`held_names`). For diagnostics in natural coordinates
-        (:meth:`values`, :meth:`from_natural`); the transforms from ``u`` are not meant
-        for it."""
-        free = [tuple(n for n in FREE_NAMES if n in names or n in held_names(lt, names))
+        and those it held (:func:`held_names`) but ``skip``. For diagnostics in natural
+        coordinates (:meth:`values`, :meth:`from_natural`); the transforms from ``u`` are
+        not meant for it."""
+        free = [tuple(n for n in FREE_NAMES if n in names or (
+            n in held_names(lt, names) and n not in skip))
                 for lt, names in zip(lights, self.free)]
         return ParamLayout.build(lights, free, self.exposure)
 

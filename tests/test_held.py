@@ -1,7 +1,7 @@
 """The held parameters' check (difflight._held): its scores as projections, its columns, the
-names a light can hold, and its lines. Fits that it turns to model_mismatch are in
-tests/test_diagnostics.py (phi held 10 degrees wide) and tests/test_recheck.py (the position
-5 cm off, without the recheck)."""
+names a light can hold, and its lines. Fits it turns to model_mismatch are in
+tests/test_diagnostics.py (phi held 10 degrees wide) and tests/test_recheck.py (the light
+5 cm off its place, without the recheck: through its held direction)."""
 
 import math
 

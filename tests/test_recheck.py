@@ -66,12 +66,13 @@ def test_a_light_held_in_the_wrong_place_is_a_model_mismatch(photo):
     assert "free position and direction" in r.message
     doc = r.to_json()
     assert doc["status"] == "model_mismatch" and doc["goodness"]["consistent"] is False
-    # Without the second solves the held check alone names the position (difflight._held);
-    # the solve itself converged.
+    # Without the second solves the held check alone says so: it leaves the position
+    # unscored (difflight._held.UNSCORED), but the held direction would explain the misfit.
     plain = dl.fit(target, scene, OPTIONS.replace(recheck=False), lights=[off])
     assert plain.status is dl.FitStatus.MODEL_MISMATCH, plain.message
     assert plain.message.startswith("the solver met its tolerance")
-    assert "light0.position" in plain.message
+    assert "light0.direction" in plain.message
+    assert "light0.position" not in plain.identifiability.held
 
 
 def test_consistency_rule():
