@@ -104,6 +104,13 @@ class Identifiability:
     inward: tuple[str, ...] = ()
     held: dict = dataclasses.field(default_factory=dict)
 
+    @property
+    def held_above(self) -> tuple[str, ...]:
+        """The held groups scoring above their line (:func:`difflight._held.line`)."""
+        from ._held import line
+
+        return tuple(k for k, v in self.held.items() if v > line(k))
+
     def to_json(self) -> dict:
         return {"rank": self.rank, "n_free": self.n_free,
                 "condition_number": self.condition_number,

@@ -36,7 +36,6 @@ from common import RESULTS, machine, write_text
 
 import difflight as dl
 from difflight import estimate_noise, goodness
-from difflight._held import line as held_line
 
 # the theta transform's smallest value: cos(theta/2) <= 1 - 1e-6 (difflight._params._C_TOP)
 THETA_FLOOR_DEG = math.degrees(2 * math.acos(1.0 - 1e-6))
@@ -84,7 +83,7 @@ def _row(tg: dict, target: str, encoding: str, fit_kind: str, res: dl.FitResult)
                 blob=g.blob_fraction if g else math.nan, chi2_code=code.chi2_red,
                 chi2_model=g.chi2_model if g else math.nan,
                 held=max(held.values()) if held else math.nan,
-                held_over=any(v > held_line(k) for k, v in held.items()),
+                held_over=bool(res.identifiability.held_above),
                 held_top=max(held, key=held.get).split(".")[-1] if held else "",
                 by_held=res.message.startswith("the solver met its tolerance, but"),
                 goodness_s=cost, pixels=int(res.targets[0].mask.sum()))

@@ -140,6 +140,8 @@ def test_goodness_tells_a_wrong_fit_from_a_right_one(photo_fits):
     assert max(right.identifiability.held.values()) < 0.2 * HELD_GAIN_MAX
     assert wrong.status is dl.FitStatus.MODEL_MISMATCH and "light0.phi_deg" in wrong.message
     assert wrong.identifiability.held["light0.phi_deg"] > 2 * HELD_GAIN_MAX
+    assert "light0.phi_deg" in wrong.identifiability.held_above
+    assert right.identifiability.held_above == ()
     g = right.goodness
     assert g.chi2_red == pytest.approx(1.0, abs=0.1), g
     assert abs(g.autocorr) < 0.05 and g.blob_fraction < 0.02, g
