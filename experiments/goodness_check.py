@@ -191,7 +191,7 @@ _RULES = [
     ("blob > 0.25", lambda r: r["blob"] > 0.25),
     ("chi2_red > 2 and autocorr > 0.5", lambda r: r["chi2"] > 2.0 and r["autocorr"] > 0.5),
     ("chi2_red > 3 or autocorr > 0.6", lambda r: r["chi2"] > 3.0 or r["autocorr"] > 0.6),
-    ("held above its line (0.3 position and direction, else 0.07; difflight._held)",
+    ("held above its line (0.3 direction, else 0.07, position unscored; difflight._held)",
      lambda r: r["held_over"]),
 ]
 
@@ -230,8 +230,9 @@ def main(argv=None) -> int:
           "against the 2x2 difference's one sd in code values; x default = chi2_red over "
           "that of the default fit of the same file; held = the held group of parameters "
           "whose setting free would lower chi2_model most, to first order, and by how much "
-          "per degree of freedom (`identifiability.held`; above 0.3 for the position or "
-          "direction, 0.07 for the rest, a converged fit ends model_mismatch).", ""]
+          "per degree of freedom (`identifiability.held`; above 0.3 for the direction, "
+          "0.07 for the rest (the position is not scored), a converged fit ends "
+          "model_mismatch).", ""]
     md += table(rows)
     md += ["", "## Separation (fits whose solve converged: `converged`, or `model_mismatch` "
            "from the held check)"] + separation(rows)
