@@ -22,6 +22,7 @@ from collections.abc import Sequence
 import jax
 import numpy as np
 
+from . import _bounds
 from ._cache import release_if_crowded
 from ._diagnostics import diagnose, finish
 from ._lights import SpotLight
@@ -29,7 +30,7 @@ from ._monitor import Monitor
 from ._options import DEFAULT_FREE, FitOptions
 from ._pool import host_map
 from ._problem import build_problem, stack
-from ._refine import finer_pixels, pixel_shift, summed
+from ._refine import finer_pixels, moved, pixel_shift, placed_again
 from ._result import FitResult, FitStatus
 from ._scene import Scene
 from ._sharding import Shards
@@ -83,7 +84,19 @@ def fit(targets, scene, options: FitOptions = FitOptions(), *, free: Free = DEFA
     shift = pixel_shift(result) if options.recheck else {}  # finer pixels (difflight._refine)
     if shift:
         result = finer_pixels(result, shift, _fit_once, targets, scene, options, free, monitor)
-    if options.recheck and _inconsistent(result):
+    if options.recheck:
+        result = _checked(result, targets, scene, options, free, lights, monitor)
+    return result
+
+
+def _checked(result: FitResult, targets, scene, options, free, lights, monitor) -> FitResult:
+    """``result`` guessed again from the image where the fit moved the light
+    (:func:`~difflight._refine.placed_again`), then solved again where it is inconsistent
+    with its image (:func:`recheck`)."""
+    step = moved(result, options)
+    if step:
+        result = placed_again(result, step, _fit_once, targets, scene, options, free, monitor)
+    if _inconsistent(result):
         result = recheck(result, targets, scene, options, free=free, lights=lights,
                          monitor=monitor)
     return result
@@ -192,8 +205,9 @@ def _reopened(result: FitResult) -> list | None:
 def _fit_once(targets, scene, options: FitOptions, free, lights, monitor,
               leave_bounds: bool = True) -> FitResult:
     """One fit: build the problem, solve, diagnose (no recheck); then again from inside the
-    attenuation's bounds that the loss would leave (:func:`_leave_bounds`; ``leave_bounds``
-    False: such a solve from inside itself, every coordinate free from the start)."""
+    attenuation's bounds that the loss would leave, or from its other corners
+    (:mod:`difflight._bounds`; ``leave_bounds`` False: such a solve from inside itself,
+    every coordinate free from the start)."""
     t_start = time.perf_counter()
     release_if_crowded()  # a long run over many problem structures: free old programs
     setup = build_problem(targets, scene, options, free=free, lights=lights)
@@ -207,142 +221,19 @@ def _fit_once(targets, scene, options: FitOptions, free, lights, monitor,
     again = (leave_bounds and bool(result.identifiability.inward)
              and result.status is not FitStatus.INTERRUPTED)
     if not again:
-        result = finish(result)  # else only if it stays the best (_leave_bounds)
+        result = finish(result)  # else only if it stays the best (difflight._bounds)
     result.time_s = {"setup": t_setup, "compile": solution.compile_s,
                      "solve": solution.solve_s, "diagnostics": time.perf_counter() - t0,
                      "total": time.perf_counter() - t_start}
     if again:
-        result = _leave_bounds(result, problem.refs, targets, scene, options, free, monitor)
-    corner = (_cornered(result, problem.refs, setup.base) if leave_bounds and math.isfinite(
+        result = _bounds.leave_bounds(result, problem.refs, _fit_once, targets, scene, options,
+                                      free, monitor)
+    corner = (_bounds.cornered(result, problem.refs, setup.base) if leave_bounds and math.isfinite(
         result.rss) and result.status is not FitStatus.INTERRUPTED else {})
     if corner:
-        result = _other_corners(result, corner, problem.refs, targets, scene, options, free,
-                                monitor)
+        result = _bounds.other_corners(result, corner, problem.refs, _fit_once, targets, scene,
+                                       options, free, monitor)
     return result
-
-
-# A term under _CORNER of the attenuation's value at the reference distance: on a corner
-# (an edge's end) of its simplex. On an 8-bit 64^2 frontal vertex-shaded wall a fit started
-# and ended at the constant corner (the scene default), theta 3.4 sd off; from the inverse-
-# square corner: the truth's theta, chi-square 1,206 lower. Realistic renders leave (1, 0, 0).
-_CORNER = 1e-3
-_NAMES = ("constant", "linear", "inverse-square")
-
-
-def _terms(lt, ref) -> np.ndarray:
-    """The attenuation's three terms at the reference distance (non-negative)."""
-    return np.maximum(np.asarray(lt.attenuation, np.float64), 0.0) * float(ref) ** np.arange(3)
-
-
-def _corner(lt, ref) -> int | None:
-    """The term of the attenuation's simplex corner ``lt`` sits at, or None."""
-    terms = _terms(lt, ref)
-    if terms.sum() > 0 and terms.max() >= (1 - _CORNER) * terms.sum():
-        return int(terms.argmax())
-    return None
-
-
-def _cornered(result: FitResult, refs, start) -> dict[int, int]:
-    """Lights whose free attenuation ended at the corner of its simplex that its ``start``
-    light sits at (it never left it): index -> the corner's term."""
-    out = {}
-    for i, (lt, names) in enumerate(zip(result.lights, result.free)):
-        if "attenuation" in names and getattr(lt, "attenuation", None) is not None:
-            k = _corner(lt, refs[i])
-            if k is not None and _corner(start[i], refs[i]) == k:
-                out[i] = k
-    return out
-
-
-def _other_corners(first: FitResult, corner: dict[int, int], refs, targets, scene,
-                   options: FitOptions, free, monitor) -> FitResult:
-    """``first`` ended with an attenuation at the corner of its simplex it started from
-    (``corner``, :func:`_cornered`), where the attenuation's valley can hold another,
-    lower basin. Solved again from each other corner (those lights moved there, with
-    :data:`_INSIDE` of the value at the reference distance on each other term); the lowest
-    is kept, and its message says so."""
-    best, iterations, time_s, tried = first, first.iterations, dict(first.time_s), []
-    for k in sorted({0, 1, 2} - set(corner.values())):
-        lights = list(first.lights)
-        for i in corner:
-            lt, powers = lights[i], float(refs[i]) ** np.arange(3)
-            terms = _terms(lt, refs[i]).sum() * np.where(np.arange(3) == k, 1 - 2 * _INSIDE,
-                                                         _INSIDE)
-            lights[i] = dataclasses.replace(lt, attenuation=jax.numpy.asarray(
-                terms / powers, np.asarray(lt.attenuation).dtype))
-        monitor.stage(f"attenuation still at its starting corner: solved again from the "
-                      f"{_NAMES[k]} one")
-        again = _fit_once(targets, scene, options.replace(init="scene", multistart=1), free,
-                          lights, monitor, leave_bounds=False)
-        tried.append(_NAMES[k])
-        iterations, time_s = iterations + again.iterations, summed(time_s, again.time_s)
-        if again.status is FitStatus.INTERRUPTED:
-            break
-        if math.isfinite(again.rss) and again.rss < best.rss \
-                and again.status in (FitStatus.CONVERGED, FitStatus.POOR_FIT):
-            best = again
-    how = ("; attenuation ended at its starting corner (" + ", ".join(
-        f"light{i} {_NAMES[c]}" for i, c in corner.items()) + "): solved again from the "
-        + " and ".join(tried) + (" corner" if len(tried) == 1 else " corners")
-        + (" (no lower)" if best is first else ", the lower kept"))
-    return dataclasses.replace(best, message=best.message + how, time_s=time_s,
-                               iterations=iterations)
-
-
-# Share of the attenuation at its reference distance given to a left bound. Measured on the
-# Mitsuba and Cycles oblique renders (the answer 0.3-0.5% inside): from 20% inside the second
-# solve took 17-20 iterations (its start's loss 27 times the first solve's), from 1% 4-5.
-_INSIDE = 0.01
-_BOUND_ROUNDS = 3  # solves from inside at most (each from the best point so far)
-
-
-def _inside(result: FitResult, refs) -> list:
-    """``result``'s lights with each ``Identifiability.inward`` term given :data:`_INSIDE` of
-    the attenuation at the reference distance (the value there kept)."""
-    lights = list(result.lights)
-    for name in result.identifiability.inward:
-        i, k = int(name[5:].split(".")[0]), int(name.split("[")[1][0])
-        lt = lights[i]
-        powers = float(refs[i]) ** np.arange(3)
-        terms = _terms(lt, refs[i])
-        terms = (1 - _INSIDE) * terms + _INSIDE * terms.sum() * (np.arange(3) == k)
-        lights[i] = dataclasses.replace(lt, attenuation=jax.numpy.asarray(
-            terms / powers, np.asarray(lt.attenuation).dtype))
-    return lights
-
-
-def _leave_bounds(first: FitResult, refs, targets, scene, options: FitOptions, free,
-                  monitor) -> FitResult:
-    """``first`` stopped with attenuation coefficients at their bound 0 where the loss falls
-    moving inside (``Identifiability.inward``: the shape's sigmoid saturated on the way and
-    its gradient vanished). Solved again from its lights moved inside (:func:`_inside`),
-    up to :data:`_BOUND_ROUNDS` times while the loss falls and some bound is still left;
-    the lowest is kept, and its message says so. These solves free every coordinate from
-    their start (no stage with the shape held: the other parameters are at their optimum
-    already; holding it cost 3-4 more iterations on those renders)."""
-    best, iterations, time_s, left = first, first.iterations, dict(first.time_s), []
-    for _ in range(_BOUND_ROUNDS):
-        if not best.identifiability.inward:
-            break
-        left += [n for n in best.identifiability.inward if n not in left]
-        monitor.stage("attenuation left its bound: " + ", ".join(
-            best.identifiability.inward) + " solved again from inside")
-        again = _fit_once(targets, scene, options.replace(init="scene"), free,
-                          _inside(best, refs), monitor, leave_bounds=False)
-        iterations, time_s = iterations + again.iterations, summed(time_s, again.time_s)
-        if not (math.isfinite(again.rss) and again.rss < best.rss
-                and again.status is not FitStatus.INTERRUPTED):
-            break
-        best = again
-    how = ("; " + ", ".join(left) + " stopped at 0 where the loss falls inside: solved "
-           "again from inside" + ("" if best is not first else " (no lower)"))
-    if best is first:
-        t0 = time.perf_counter()
-        best = finish(first)
-        time_s["diagnostics"] += time.perf_counter() - t0
-        time_s["total"] += time.perf_counter() - t0
-    return dataclasses.replace(best, message=best.message + how, time_s=time_s,
-                               iterations=iterations)
 
 
 def fit_batch(targets: Sequence, scene: Scene, options: FitOptions = FitOptions(), *,
@@ -423,12 +314,11 @@ def fit_batch(targets: Sequence, scene: Scene, options: FitOptions = FitOptions(
     for k, i in enumerate(good):
         results[i].time_s["total"] = total
         if results[i].identifiability.inward and solution.status[k].value != "interrupted":
-            results[i] = _leave_bounds(results[i], problems[k].refs, [targets[i]], scene,
-                                       options, free, monitor)
+            results[i] = _bounds.leave_bounds(results[i], problems[k].refs, _fit_once,
+                                              [targets[i]], scene, options, free, monitor)
     if options.recheck:
-        results = [recheck(r, [t], scene, options, free=free, lights=lights, monitor=monitor)
-                   if isinstance(r, FitResult) and _inconsistent(r) else r
-                   for r, t in zip(results, targets)]
+        results = [_checked(r, [t], scene, options, free, lights, monitor)
+                   if isinstance(r, FitResult) else r for r, t in zip(results, targets)]
     return results
 
 

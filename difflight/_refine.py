@@ -1,4 +1,7 @@
-"""Finer pixels (after diagnose, see :mod:`difflight._fit`): a converged fit whose cone
+"""Second looks after diagnose (see :mod:`difflight._fit`): finer pixels, and the image's
+first guess made again where the fit moved the light.
+
+Finer pixels: a converged fit whose cone
 angles the exact pixel integral would move by more than :data:`SHIFT_DEG` is solved again,
 from its own solution, with 2 x 2 sub-pixels and the pixel-area correction.
 
@@ -17,7 +20,19 @@ noise (a fit at the noise floor has nothing finer pixels could explain: its sd c
 shift), and the refit is kept only where it lowers the residuals' sum of squares: a
 point-sampled target (difflight's own render, a rasterizer's without antialiasing) fits
 its pixel centres better, and keeps that fit.
-``FitOptions.recheck`` False turns it off.
+
+The image's first guess (``init="auto"``, :mod:`difflight._init`) reads the cone from the
+target at the light position the scene gives. Where that position is free and the fit moved
+it by more than :data:`MOVED` of its distance to the geometry, with the residuals above the
+target's noise, the guess is made again at the fitted position and solved once more; the
+refit is kept where it lowers the residuals' sum of squares. On E3's maps
+(``experiments/stability.py``: position free, guessed 0.1-0.4 m off) three starts ended
+``converged`` 3.8-6.7 degrees off in phi (4-5.5 reported sd), their residuals 0.1-0.6 of
+the model-error floor, so no goodness check could name them; guessed again at the fitted
+position, all three reached the truth (phi 50.000) in one more solve (0.4-0.5 s), where
+four spread starts from the user's guess found it in one of three seeds.
+
+``FitOptions.recheck`` False turns both off.
 """
 
 from __future__ import annotations
@@ -25,15 +40,19 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Callable
 
+import numpy as np
+
 from ._renderer import with_sensor
 from ._result import FitResult, FitStatus
 from ._scene import Scene
 
-__all__ = ["ABOVE_NOISE", "SHIFT_DEG", "finer_pixels", "pixel_shift", "summed"]
+__all__ = ["ABOVE_NOISE", "MOVED", "SHIFT_DEG", "finer_pixels", "moved", "pixel_shift",
+           "placed_again", "summed"]
 
 SHIFT_DEG = 0.2  # degrees of a cone angle: a fifth of issue 15's "wrong" for phi
 ABOVE_NOISE = 2.0  # reduced chi-square against the target's own noise estimate
 _SAMPLES = 2
+MOVED = 0.01  # of the first guess's distance to the geometry's centre
 
 
 def pixel_shift(result: FitResult) -> dict[str, float]:
@@ -91,3 +110,46 @@ def finer_pixels(first: FitResult, shift: dict[str, float], fit_once: Callable, 
     return dataclasses.replace(first, time_s=time_s, message=(
         f"{first.message}; integrating each pixel would move {moved}, but {finer} {outcome}:"
         " kept the scene's sensor settings"))
+
+
+def moved(result: FitResult, options) -> float:
+    """How far (scene units) a converged fit above its target's noise moved a free light
+    position, where that is more than :data:`MOVED` of its distance to the geometry's
+    centre and the cone was guessed from the image (``init="auto"``); 0 otherwise."""
+    if (options.init != "auto" or result.status is not FitStatus.CONVERGED
+            or not result.targets or result.goodness is None
+            or not result.goodness.chi2_red > ABOVE_NOISE):
+        return 0.0
+    centre = np.asarray(result.targets[0].scene.mesh.vertices, np.float64).mean(axis=0)
+    most = 0.0
+    for lt, first, names in zip(result.lights, result.initial_lights, result.free):
+        if "position" not in names:
+            continue
+        start = np.asarray(first.position, np.float64)
+        step = float(np.linalg.norm(np.asarray(lt.position, np.float64) - start))
+        if step > MOVED * float(np.linalg.norm(centre - start)):
+            most = max(most, step)
+    return most
+
+
+def placed_again(first: FitResult, step: float, fit_once: Callable, targets, scene, options,
+                 free, monitor) -> FitResult:
+    """``first`` solved again by ``fit_once`` from its own lights with the image's first
+    guess made again there (the light moved ``step``, :func:`moved`); kept where the refit
+    lowers the residuals' sum of squares, else ``first`` with a note."""
+    monitor.stage(f"the fit moved the light {step:.3g}: guessing its cone from the image again "
+                  "at the fitted position")
+    again = fit_once(targets, scene, options, free, list(first.lights), monitor)
+    time_s = summed(first.time_s, again.time_s)
+    what = (f"the light moved {step:.3g} from its first guess, so the image's first guess was "
+            "made again at the fitted position and solved again")
+    if again.status is FitStatus.CONVERGED and again.rss < first.rss:
+        return dataclasses.replace(
+            again, time_s=time_s, iterations=first.iterations + again.iterations,
+            initial_lights=first.initial_lights,
+            message=f"{again.message}; {what}: the residuals' sum of squares fell from "
+                    f"{first.rss:.4g} to {again.rss:.4g}")
+    return dataclasses.replace(first, time_s=time_s, iterations=first.iterations
+                               + again.iterations, message=f"{first.message}; {what}, fitting "
+                               f"no better ({again.status.value}, sum of squares {again.rss:.4g}"
+                               f" against {first.rss:.4g}): kept the first solve")

@@ -1,5 +1,5 @@
 """Attenuation that stopped at a false bound (difflight._diagnostics._inward and
-difflight._fit._leave_bounds): the check against a reference written out, and issue 11's
+difflight._bounds.leave_bounds): the check against a reference written out, and issue 11's
 oblique wall, where the solve from the rough guess stopped at attenuation (0, 0, 1.3)
 (the shape's sigmoid saturated, its gradient vanished) and now reaches the truth."""
 
