@@ -16,10 +16,7 @@ at its solution: uncertainties, identifiability, image metrics and goodness, ass
 * Metrics and goodness (:mod:`difflight._metrics`, :func:`~difflight._metrics.finish`).
 * The rank ``k`` (identifiable parameters) is what model selection's BIC counts
   (:func:`difflight._select.floored_bic`).
-* Loose parameters (:func:`_loose`): a cone angle with an sd beyond a quarter of its range,
-  a falloff with an sd beyond its value, the pair that an extreme falloff ties, and either
-  cone angle when the other and falloff are so, are reported undetermined, with a sentence
-  each.
+* Loose parameters and bounds (:mod:`difflight._loose`).
 """
 
 from __future__ import annotations
@@ -32,7 +29,7 @@ import numpy as np
 from . import _covariance
 from ._export import exportable
 from ._held import UNSCORED, held_check, held_columns
-from ._lights import SpotLight
+from ._loose import at_bounds, loose
 from ._metrics import finish, single_threaded_blas
 from ._problem import Setup, _Problem, noise_rows
 from ._result import FitResult, FitStatus, Identifiability
@@ -164,78 +161,6 @@ def identifiability(J: np.ndarray, gauge: np.ndarray, residual: np.ndarray,
             "std_gauss_newton": np.sqrt(np.maximum(np.diag(cov_gn), 0.0)),
             "covariance": covariance, "gram": gram,
             "jtr": Jt @ np.asarray(residual, np.float64)}
-
-
-def _at_bounds(lights, free_per) -> list[str]:
-    """Free parameters that ended on (or numerically at) the edge of their range: a
-    stationary point there is often the data asking for a different model."""
-    out = []
-    for i, (lt, names) in enumerate(zip(lights, free_per)):
-        if not isinstance(lt, SpotLight):
-            continue
-        th, ph = math.degrees(float(lt.theta)), math.degrees(float(lt.phi))
-        if "phi" in names and ph > 179.5:
-            out.append(f"light{i}.phi_deg = {ph:.2f} (180: the beam is wider than a cone)")
-        if "theta" in names and th < 0.05:
-            out.append(f"light{i}.theta_deg = {th:.3f} (0: no inner cone)")
-        if ("theta" in names or "phi" in names) and ph - th < 0.05:
-            out.append(f"light{i}: theta = phi (a hard-edged cone)")
-        if "falloff" in names and not (0.01 < float(lt.falloff) < 50.0):
-            out.append(f"light{i}.falloff = {float(lt.falloff):.3g} (extreme)")
-    return out
-
-
-_LOOSE_DEG = 45.0  # a cone angle whose sd exceeds a quarter of its range is undetermined
-
-
-def _loose(lights, free_per, names: list[str], std, undetermined: set[int]) -> list[str]:
-    """Parameters the image fixes only in name: adds their indices to ``undetermined`` and
-    returns a sentence each. With an extreme falloff the penumbra fixes one combination of
-    the cone (as F grows, ``((rho - cp) / (ct - cp))^F -> exp(-F (ct - rho) / (ct - cp))``:
-    only ``F / (ct - cp)``; as F -> 0 the spot is flat out to phi and theta drops out); a
-    cone angle whose reported sd spans more than a quarter of its range is not determined
-    whatever the rank says."""
-    out, paired = [], set()
-    index = {n: j for j, n in enumerate(names)}
-    for i, (lt, free) in enumerate(zip(lights, free_per)):
-        if not isinstance(lt, SpotLight) or "falloff" not in free:
-            continue
-        f, pair = float(lt.falloff), None
-        if f > 50.0 and "phi" in free:
-            pair, why = "phi_deg", (f"with falloff {f:.3g} the penumbra fixes only falloff / "
-                                    "(cos(theta/2) - cos(phi/2)), not phi and falloff apart")
-        elif f < 0.01 and "theta" in free:
-            pair, why = "theta_deg", f"with falloff {f:.2g} the spot is flat out to phi"
-        if pair is not None:
-            js = [index[f"light{i}.{k}"] for k in (pair, "falloff") if f"light{i}.{k}" in index]
-            if js and not set(js) <= undetermined:
-                paired.update(set(js) - undetermined)
-                undetermined.update(js)
-                out.append(f"light{i}.{pair}, light{i}.falloff: {why}")
-    for j, n in enumerate(names):
-        if j in undetermined:
-            continue
-        if n.endswith(("theta_deg", "phi_deg")) and float(std[j]) > _LOOSE_DEG:
-            undetermined.add(j)
-            out.append(f"{n}: its sd ({float(std[j]):.3g} deg) spans more than a quarter of "
-                       "its range: the image barely constrains it")
-        light = lights[int(n[5:].split(".")[0])] if n.startswith("light") else None
-        if n.endswith(".falloff") and float(std[j]) > float(light.falloff):
-            undetermined.add(j)
-            out.append(f"{n}: its sd ({float(std[j]):.3g}) exceeds its value "
-                       f"({float(light.falloff):.3g}): not even its scale is determined")
-    for i in range(len(lights)):  # a cone angle read against a penumbra the image does not fix
-        js = {k: index.get(f"light{i}.{k}") for k in ("theta_deg", "phi_deg", "falloff")}
-        if None in js.values():
-            continue
-        for angle, other in (("theta_deg", "phi_deg"), ("phi_deg", "theta_deg")):
-            if js[angle] not in undetermined \
-                    and {js[other], js["falloff"]} <= undetermined - paired:
-                undetermined.add(js[angle])
-                out.append(f"light{i}.{angle}: placed against a penumbra ({other[:-4]}, "
-                           "falloff) that the image does not determine, so not determined "
-                           "either")
-    return out
 
 
 _INWARD_CHI2 = 25.0  # a bound the loss leaves: moving inside lowers chi-square by more
@@ -397,10 +322,10 @@ def _diagnose(setup: Setup, solution: Solution, i: int, targets, solver: str,
                                 method=settings.get("covariance", _covariance.ROBUST),
                                 shift_move=_pixel_integral_move(setup, images,
                                                                 problem.masks, keep, J, r))
-        at_bound = _at_bounds(lights, setup.free)
+        at_bound = at_bounds(lights, setup.free)
         undetermined = set(ident["undetermined"])
-        ident["unidentified"] += _loose(lights, setup.free, nat_names, ident["std"],
-                                        undetermined)
+        ident["unidentified"] += loose(lights, setup.free, nat_names, ident["std"],
+                                        undetermined, ident["correlation"])
         ident["undetermined"] = sorted(undetermined)
         inward = _inward(ident["gram"], ident["jtr"], np.asarray(nat), nat_names,
                          problem.refs, ident["noise_sigma"])

@@ -157,20 +157,22 @@ def _spot(theta=25.0, phi=50.0, falloff=1.0):
 
 
 def test_loose_parameters_are_reported_undetermined():
-    """The rules of _diagnostics._loose, each alone: a cone angle with an sd beyond 45
+    """The rules of _loose.loose, each alone: a cone angle with an sd beyond 45
     degrees; a falloff with an sd beyond its value, and then theta too (its penumbra is not
     fixed), or phi where theta is the loose angle (a coarse vertex grid: phi's sd is only
     its local curvature); an extreme falloff ties phi to it (only F / (ct - cp) shows) but
-    leaves theta; a near-zero falloff drops theta and keeps phi (the hard edge fixes it).
+    leaves theta; a near-zero falloff drops theta and keeps phi (the hard edge fixes it); a
+    cone angle with an sd over a degree tied (correlation > 0.99) to an undetermined falloff
+    goes with it, and the other angle stays.
     Well-determined values are left alone."""
-    from difflight._diagnostics import _loose
+    from difflight._loose import loose as _loose
 
     names = ["light0.theta_deg", "light0.phi_deg", "light0.falloff"]
     free = [("theta", "phi", "falloff")]
 
-    def run(light, std):
+    def run(light, std, correlation=None):
         und: set[int] = set()
-        msgs = _loose([light], free, names, np.asarray(std, float), und)
+        msgs = _loose([light], free, names, np.asarray(std, float), und, correlation)
         return sorted(names[j].split(".")[1] for j in und), msgs
 
     assert run(_spot(), [0.3, 0.5, 0.05]) == ([], [])
@@ -186,6 +188,12 @@ def test_loose_parameters_are_reported_undetermined():
     got, msgs = run(_spot(), [50.0, 1.0, 2.0])
     assert got == ["falloff", "phi_deg", "theta_deg"]
     assert "placed against a penumbra (theta, falloff)" in msgs[2]
+    tied = np.array([[1.0, 0.998, 0.999], [0.998, 1.0, 0.9999], [0.999, 0.9999, 1.0]])
+    got, msgs = run(_spot(falloff=14.4), [0.08, 14.9, 19.3], tied)  # E3's falloff 30
+    assert got == ["falloff", "phi_deg"] and "comes from the falloff" in msgs[1]
+    assert run(_spot(falloff=14.4), [0.08, 0.9, 19.3], tied)[0] == ["falloff"]
+    assert run(_spot(falloff=14.4), [0.08, 14.9, 19.3], tied * 0.98 + 0.02 * np.eye(3))[0] \
+        == ["falloff"]
 
 
 def test_a_coarse_vertex_grid_photo_is_not_silently_wrong(tmp_path):
