@@ -25,12 +25,15 @@ The image's first guess (``init="auto"``, :mod:`difflight._init`) reads the cone
 target at the light position the scene gives. Where that position is free and the fit moved
 it by more than :data:`MOVED` of its distance to the geometry, with the residuals above the
 target's noise, the guess is made again at the fitted position and solved once more; the
-refit is kept where it lowers the residuals' sum of squares. On E3's maps
+refit is kept where it lowers the residuals' sum of squares, and looked at again (up to
+:data:`LOOKS` solves) while it still moves the light by that much. On E3's maps
 (``experiments/stability.py``: position free, guessed 0.1-0.4 m off) three starts ended
 ``converged`` 3.8-6.7 degrees off in phi (4-5.5 reported sd), their residuals 0.1-0.6 of
 the model-error floor, so no goodness check could name them; guessed again at the fitted
 position, all three reached the truth (phi 50.000) in one more solve (0.4-0.5 s), where
-four spread starts from the user's guess found it in one of three seeds.
+four spread starts from the user's guess found it in one of three seeds. With the dogleg
+solver one look lowered the residuals but left five starts 1.9-11 degrees off (the light
+moved again by 0.08-0.39); a second reached the truth in each of three probed.
 
 ``FitOptions.recheck`` False turns both off.
 """
@@ -46,13 +49,14 @@ from ._renderer import with_sensor
 from ._result import FitResult, FitStatus
 from ._scene import Scene
 
-__all__ = ["ABOVE_NOISE", "MOVED", "SHIFT_DEG", "finer_pixels", "moved", "pixel_shift",
+__all__ = ["ABOVE_NOISE", "LOOKS", "MOVED", "SHIFT_DEG", "finer_pixels", "moved", "pixel_shift",
            "placed_again", "summed"]
 
 SHIFT_DEG = 0.2  # degrees of a cone angle: a fifth of issue 15's "wrong" for phi
 ABOVE_NOISE = 2.0  # reduced chi-square against the target's own noise estimate
 _SAMPLES = 2
 MOVED = 0.01  # of the first guess's distance to the geometry's centre
+LOOKS = 3  # solves from the image's guess made again, at most
 
 
 def pixel_shift(result: FitResult) -> dict[str, float]:
@@ -114,8 +118,9 @@ def finer_pixels(first: FitResult, shift: dict[str, float], fit_once: Callable, 
 
 def moved(result: FitResult, options) -> float:
     """How far (scene units) a converged fit above its target's noise moved a free light
-    position, where that is more than :data:`MOVED` of its distance to the geometry's
-    centre and the cone was guessed from the image (``init="auto"``); 0 otherwise."""
+    position from where its solve began, where that is more than :data:`MOVED` of its
+    distance to the geometry's centre and the cone was guessed from the image
+    (``init="auto"``); 0 otherwise."""
     if (options.init != "auto" or result.status is not FitStatus.CONVERGED
             or not result.targets or result.goodness is None
             or not result.goodness.chi2_red > ABOVE_NOISE):
@@ -135,21 +140,30 @@ def moved(result: FitResult, options) -> float:
 def placed_again(first: FitResult, step: float, fit_once: Callable, targets, scene, options,
                  free, monitor) -> FitResult:
     """``first`` solved again by ``fit_once`` from its own lights with the image's first
-    guess made again there (the light moved ``step``, :func:`moved`); kept where the refit
-    lowers the residuals' sum of squares, else ``first`` with a note."""
-    monitor.stage(f"the fit moved the light {step:.3g}: guessing its cone from the image again "
-                  "at the fitted position")
-    again = fit_once(targets, scene, options, free, list(first.lights), monitor)
-    time_s = summed(first.time_s, again.time_s)
-    what = (f"the light moved {step:.3g} from its first guess, so the image's first guess was "
-            "made again at the fitted position and solved again")
-    if again.status is FitStatus.CONVERGED and again.rss < first.rss:
+    guess made again there (the light moved ``step``, :func:`moved`), and again from each
+    kept refit that still moves the light (:func:`moved` since the last), up to
+    :data:`LOOKS` solves; a refit is kept where it lowers the residuals' sum of squares,
+    else the last kept one with a note."""
+    best, time_s, iterations, looks = first, first.time_s, first.iterations, 0
+    first_step = step
+    while step and looks < LOOKS:
+        monitor.stage(f"the fit moved the light {step:.3g}: guessing its cone from the image "
+                      "again at the fitted position")
+        again = fit_once(targets, scene, options, free, list(best.lights), monitor)
+        time_s, iterations = summed(time_s, again.time_s), iterations + again.iterations
+        if again.status is not FitStatus.CONVERGED or not again.rss < best.rss:
+            break
+        best, looks = again, looks + 1
+        step = moved(again, options)  # from where this solve began: the last kept fit
+    what = (f"the light moved {first_step:.3g} from its first guess, so the image's "
+            "first guess was made again at the fitted position and solved again")
+    if looks:
+        times = f" ({looks} times)" if looks > 1 else ""
         return dataclasses.replace(
-            again, time_s=time_s, iterations=first.iterations + again.iterations,
-            initial_lights=first.initial_lights,
-            message=f"{again.message}; {what}: the residuals' sum of squares fell from "
-                    f"{first.rss:.4g} to {again.rss:.4g}")
-    return dataclasses.replace(first, time_s=time_s, iterations=first.iterations
-                               + again.iterations, message=f"{first.message}; {what}, fitting "
-                               f"no better ({again.status.value}, sum of squares {again.rss:.4g}"
-                               f" against {first.rss:.4g}): kept the first solve")
+            best, time_s=time_s, iterations=iterations, initial_lights=first.initial_lights,
+            message=f"{best.message}; {what}{times}: the residuals' sum of squares fell from "
+                    f"{first.rss:.4g} to {best.rss:.4g}")
+    return dataclasses.replace(first, time_s=time_s, iterations=iterations,
+                               message=f"{first.message}; {what}, fitting no better "
+                               f"({again.status.value}, sum of squares {again.rss:.4g} "
+                               f"against {first.rss:.4g}): kept the first solve")
