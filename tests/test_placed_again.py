@@ -97,3 +97,68 @@ def test_only_a_moved_free_position_above_the_noise_is_guessed_again():
     assert _refine.moved(result(start=near), opts) == 0.0  # 0.0087: under 1% of 1.2
     nearly = dataclasses.replace(truth, position=np.asarray(truth.position) + 0.01)
     assert _refine.moved(result(start=nearly), opts) > 0  # 0.017: over it
+
+
+def test_the_look_is_repeated_while_it_moves_the_light_and_lowers_the_residuals():
+    """:func:`difflight._refine.placed_again`'s loop on stand-in results: each refit that
+    lowers the sum of squares and still moved the light is looked at again, up to LOOKS
+    solves; one that fits no better ends it and the last kept fit stands; every solve's
+    iterations are counted and the user's guess stays the start."""
+    import dataclasses
+    from types import SimpleNamespace as NS
+
+    @dataclasses.dataclass
+    class Result:  # the fields placed_again and moved read
+        status: dl.FitStatus
+        rss: float
+        lights: list
+        initial_lights: list
+        message: str = "met"
+        iterations: int = 10
+        time_s: dict = dataclasses.field(default_factory=lambda: {"solve": 1.0})
+        targets: list = ()
+        goodness: object = dataclasses.field(
+            default_factory=lambda: NS(chi2_red=10 * _refine.ABOVE_NOISE))
+        free: list = ((tuple(FREE.split(","))),)
+
+    scene, guess = _e3_start()
+
+    def at(y):
+        return dataclasses.replace(guess, position=np.array([0.0, y, 0.0]))
+
+    def first():
+        return Result(dl.FitStatus.CONVERGED, 1.0, [at(-1.0)], [guess],
+                      targets=[NS(scene=scene)])
+
+    def solves(plan):  # (rss, fitted y, status) per solve, each started where the last ended
+        calls = []
+
+        def fit_once(targets, scene_, options, free, lights, monitor):
+            rss, y, status = plan[len(calls)]
+            calls.append(lights)
+            return Result(dl.FitStatus(status), rss, [at(y)], list(lights),
+                          message=f"solve {len(calls)}", targets=[NS(scene=scene)])
+        return fit_once, calls
+
+    monitor = NS(stage=lambda text: None)
+    opts = dl.FitOptions()
+    fit_once, calls = solves([(0.5, -1.1, "converged"), (0.1, -1.2, "converged"),
+                              (0.2, -1.2, "converged")])
+    out = _refine.placed_again(first(), 0.3, fit_once, None, scene, opts, None, monitor)
+    assert len(calls) == 3 and out.rss == 0.1 and out.message.startswith("solve 2;")
+    assert "(2 times)" in out.message and out.initial_lights == [guess]
+    assert out.iterations == 40 and out.time_s["solve"] == 4.0
+    assert np.allclose(calls[1][0].position, [0.0, -1.1, 0.0])  # began at the kept fit
+    # a refit that stops moving the light ends the looks
+    fit_once, calls = solves([(0.5, -1.1, "converged"), (0.4, -1.1005, "converged")])
+    assert _refine.placed_again(first(), 0.3, fit_once, None, scene, opts, None,
+                                monitor).rss == 0.4 and len(calls) == 2
+    # at most LOOKS solves
+    plan = [(0.5 / (k + 1), -1.0 - 0.1 * (k + 1), "converged") for k in range(10)]
+    fit_once, calls = solves(plan)
+    _refine.placed_again(first(), 0.3, fit_once, None, scene, opts, None, monitor)
+    assert len(calls) == _refine.LOOKS
+    # none better: the first solve stands, with a note
+    fit_once, calls = solves([(2.0, -1.1, "converged")])
+    out = _refine.placed_again(first(), 0.3, fit_once, None, scene, opts, None, monitor)
+    assert out.rss == 1.0 and "kept the first solve" in out.message and len(calls) == 1
