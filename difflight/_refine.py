@@ -33,7 +33,8 @@ the model-error floor, so no goodness check could name them; guessed again at th
 position, all three reached the truth (phi 50.000) in one more solve (0.4-0.5 s), where
 four spread starts from the user's guess found it in one of three seeds. With the dogleg
 solver one look lowered the residuals but left five starts 1.9-11 degrees off (the light
-moved again by 0.08-0.39); a second reached the truth in each of three probed.
+moved again by 0.08-0.39); a second reached the truth in each of three probed, and a
+start guessed 0.6 m off needed four.
 
 ``FitOptions.recheck`` False turns both off.
 """
@@ -56,7 +57,7 @@ SHIFT_DEG = 0.2  # degrees of a cone angle: a fifth of issue 15's "wrong" for ph
 ABOVE_NOISE = 2.0  # reduced chi-square against the target's own noise estimate
 _SAMPLES = 2
 MOVED = 0.01  # of the first guess's distance to the geometry's centre
-LOOKS = 3  # solves from the image's guess made again, at most
+LOOKS = 5  # solves from the image's guess made again, at most
 
 
 def pixel_shift(result: FitResult) -> dict[str, float]:
