@@ -92,13 +92,18 @@ def fit(targets, scene, options: FitOptions = FitOptions(), *, free: Free = DEFA
 def _checked(result: FitResult, targets, scene, options, free, lights, monitor) -> FitResult:
     """``result`` guessed again from the image where the fit moved the light
     (:func:`~difflight._refine.placed_again`), then solved again where it is inconsistent
-    with its image (:func:`recheck`)."""
+    with its image (:func:`recheck`), and the recheck's answer guessed again where it moved
+    the light (E3's dogleg start 60 / 94: kept 1.0 / 1.9 degrees off, then the truth)."""
     step = moved(result, options)
     if step:
         result = placed_again(result, step, _fit_once, targets, scene, options, free, monitor)
     if _inconsistent(result):
         result = recheck(result, targets, scene, options, free=free, lights=lights,
                          monitor=monitor)
+        step = moved(result, options)
+        if step:
+            result = placed_again(result, step, _fit_once, targets, scene, options, free,
+                                  monitor)
     return result
 
 
