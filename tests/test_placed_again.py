@@ -162,3 +162,31 @@ def test_the_look_is_repeated_while_it_moves_the_light_and_lowers_the_residuals(
     fit_once, calls = solves([(2.0, -1.1, "converged")])
     out = _refine.placed_again(first(), 0.3, fit_once, None, scene, opts, None, monitor)
     assert out.rss == 1.0 and "kept the first solve" in out.message and len(calls) == 1
+
+
+def test_the_rechecks_answer_is_looked_at_again_where_it_moved_the_light(monkeypatch):
+    """difflight._fit._checked's order: a look, the recheck where the fit is inconsistent,
+    and a look at the recheck's answer where it moved the light; none where it did not."""
+    from difflight import _fit
+
+    calls = []
+
+    def look(result, step, *args):
+        calls.append(("look", result, step))
+        return f"looked({result})"
+
+    def recheck(result, *args, **kw):
+        calls.append(("recheck", result))
+        return "rechecked"
+
+    monkeypatch.setattr(_fit, "placed_again", look)
+    monkeypatch.setattr(_fit, "recheck", recheck)
+    monkeypatch.setattr(_fit, "_inconsistent", lambda r: r == "first")
+    for steps, want in (({"first": 0.0, "rechecked": 0.2},
+                         [("recheck", "first"), ("look", "rechecked", 0.2)]),
+                        ({"first": 0.0, "rechecked": 0.0}, [("recheck", "first")]),
+                        ({"first": 0.3, "looked(first)": 0.1}, [("look", "first", 0.3)])):
+        calls.clear()
+        monkeypatch.setattr(_fit, "moved", lambda r, options, s=steps: s[r])
+        _fit._checked("first", None, None, None, None, None, None)
+        assert calls == want
