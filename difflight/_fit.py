@@ -94,16 +94,15 @@ def _checked(result: FitResult, targets, scene, options, free, lights, monitor) 
     (:func:`~difflight._refine.placed_again`), then solved again where it is inconsistent
     with its image (:func:`recheck`), and the recheck's answer guessed again where it moved
     the light (E3's dogleg start 60 / 94: kept 1.0 / 1.9 degrees off, then the truth)."""
-    step = moved(result, options)
-    if step:
-        result = placed_again(result, step, _fit_once, targets, scene, options, free, monitor)
-    if _inconsistent(result):
-        result = recheck(result, targets, scene, options, free=free, lights=lights,
-                         monitor=monitor)
+    def look(result: FitResult) -> FitResult:
         step = moved(result, options)
-        if step:
-            result = placed_again(result, step, _fit_once, targets, scene, options, free,
-                                  monitor)
+        return placed_again(result, step, _fit_once, targets, scene, options, free,
+                            monitor) if step else result
+
+    result = look(result)
+    if _inconsistent(result):
+        result = look(recheck(result, targets, scene, options, free=free, lights=lights,
+                              monitor=monitor))
     return result
 
 
