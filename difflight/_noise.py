@@ -186,14 +186,33 @@ def _code_tables(encoding: str, top: int) -> tuple[np.ndarray, np.ndarray]:
     return lin.astype(np.float32), (slope * slope).astype(np.float32)
 
 
+def nnls_small(A: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``argmin |A x - b|`` over ``x >= 0`` for a few columns (``A`` (n, p), p <= 4): the
+    least-squares solution on each subset of the columns, the best of those that are
+    non-negative. Exact (the optimum is the unconstrained solution on its own support),
+    and it keeps ``scipy.optimize`` (0.1-0.2 s to import) out of every fit's diagnostics."""
+    n, p = A.shape
+    if p > 4:
+        raise ValueError(f"nnls_small: at most 4 columns, got {p}")
+    best, best_rss = np.zeros(p), float(b @ b)
+    for mask in range(1, 1 << p):
+        cols = [j for j in range(p) if mask >> j & 1]
+        x = np.linalg.lstsq(A[:, cols], b, rcond=None)[0]
+        if np.any(x < 0):
+            continue
+        rss = float(np.sum(np.square(A[:, cols] @ x - b)))
+        if rss < best_rss:
+            best, best_rss = np.zeros(p), rss
+            best[cols] = x
+    return best
+
+
 def _fit_terms(levels, variances, counts, slopes2, quantised: bool):
     """Non-negative (a, b, c) of ``a + b L + c slope^2`` fitted to the bins' noise
     variances beyond the rounding floor (``variances - floor``; for codes the floor is
     ``slope^2 / 12``; relative to the bins' whole variances, weighted by their blocks).
     With fewer bins than terms, the first ones of (c, a, b) for codes, (a, b) for floats;
     terms not fitted are 0 (c: NaN for floats)."""
-    from scipy.optimize import nnls
-
     excess = variances - (slopes2 / 12.0 if quantised else 0.0)
     cols = {"a": np.ones_like(levels), "b": levels, "c": slopes2}
     use = (["c", "a", "b"] if quantised else ["a", "b"])[:len(levels)]
@@ -201,7 +220,7 @@ def _fit_terms(levels, variances, counts, slopes2, quantised: bool):
     w = np.sqrt(counts) / np.maximum(variances, 1e-300)
     Aw = A * w[:, None]
     scale = np.maximum(np.abs(Aw).max(0), 1e-300)
-    x = nnls(Aw / scale, excess * w)[0] / scale
+    x = nnls_small(Aw / scale, excess * w) / scale
     out = {"a": 0.0, "b": 0.0, "c": 0.0 if quantised else math.nan}
     out.update(zip(use, (float(v) for v in x)))
     return out["a"], out["b"], out["c"]

@@ -125,7 +125,7 @@ class Identifiability:
     def covariance_line(self) -> str:
         """How the reported standard deviations were estimated, in a few words."""
         c = self.covariance
-        shift = ("; with the shift integrating each pixel's area would make"
+        shift = ("; counting the shift that integrating each pixel's area would make"
                  if c.get("pixel_integral_shift") else "")
         if c.get("method") == "tile sandwich":
             return (f"1 sd, tile sandwich over {c['tiles']} image tiles of {c['tile_px']} px "

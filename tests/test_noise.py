@@ -158,3 +158,26 @@ def test_mask_and_censored_channels():
                                                            rel=0.03)
     with pytest.raises(ValueError, match="model must be"):
         estimate_noise(img, model="wavelet")
+
+
+def test_nnls_small_matches_scipy():
+    """The subset-enumeration NNLS of the noise model's terms against scipy's active-set
+    solver: random tall problems with 1-3 columns, many with constraints active."""
+    from scipy.optimize import nnls
+
+    from difflight._noise import nnls_small
+
+    rng = np.random.default_rng(3)
+    active = 0
+    for _ in range(300):
+        p = int(rng.integers(1, 4))
+        A = rng.normal(size=(int(rng.integers(p, 12)), p))
+        b = rng.normal(size=A.shape[0])
+        want = nnls(A, b)[0]
+        got = nnls_small(A, b)
+        active += int(np.any(want == 0))
+        assert np.all(got >= 0)
+        np.testing.assert_allclose(np.linalg.norm(A @ got - b), np.linalg.norm(A @ want - b),
+                                   rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(got, want, rtol=1e-7, atol=1e-9)
+    assert active > 50  # the bounds were tested, not only interior optima
