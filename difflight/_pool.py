@@ -23,11 +23,15 @@ __all__ = ["host_map", "host_workers"]
 T = TypeVar("T")
 R = TypeVar("R")
 
-_MAX_WORKERS = 16
+# More threads than this lose to the GIL: on an H200 host with 16 cores, a batch of 128 at
+# 256^2 (experiments/batch_profile.py, session 20) made 7.9 fits/s on 1 thread, 15.0 on 4,
+# 12.8 on 8 and 9.4 on 16 (the diagnostics' time per fit, summed over threads: 81, 137,
+# 326 and 835 ms).
+_MAX_WORKERS = 4
 
 
 def host_workers(n: int) -> int:
-    """Threads for ``n`` members: the cores this process may use, at most 16 and ``n``;
+    """Threads for ``n`` members: the cores this process may use, at most 4 and ``n``;
     ``DIFFLIGHT_HOST_THREADS`` overrides (1: one after another)."""
     env = os.environ.get("DIFFLIGHT_HOST_THREADS")
     if env:

@@ -29,6 +29,12 @@ __all__ = ["Solution", "SolveStatus", "solve"]
 
 _CHUNK_SECONDS = 0.1  # target wall time of one chunk: the Ctrl-C latency
 _FIRST_CHUNK = 4  # iterations in the first chunk when nothing is known of their cost
+# Restarts (fresh solver state, preconditioned again) of a fit whose last plain stage ended
+# on StopRule's "stuck" (a run of rejected steps): a trust region shrunk below what the
+# float32 loss can resolve is not a stationary point. E3's one silent dogleg end (start
+# 60/122, offset 0.1) stalled at phi 57.1 against 50; a dogleg solve started there again
+# reached the truth. A restart at a real optimum ends after one evaluation (stationary).
+UNSTICK = 2
 
 
 class SolveStatus(enum.Enum):
@@ -95,17 +101,21 @@ def _run(compiled: _Compiled, problem, z0, cfg: _Config, monitor: Monitor, batch
                 monitor.progress(k, _best(hist[:, k]))
             shown = now
             chunk = chunk * 2 if dt < _CHUNK_SECONDS else max(chunk // 2, 1)
-        steps, z, _, done, history, _ = carry
+        steps, z, _, done, history, extra = carry
         n = int(np.max(np.asarray(steps)))
         if n > 0:
             compiled.step_s = (time.perf_counter() - t_loop) / n
-        return (lead(z), lead(steps), lead(done) | stopped, lead(history)), stopped
+        # the stop rule's rejections in a row (Adam keeps no such state)
+        stuck = (lead(extra[2]) >= cfg.stop.reject_window if len(extra) == 3
+                 else np.zeros(np.shape(lead(steps)), bool))
+        return (lead(z), lead(steps), lead(done) | stopped, lead(history), stuck), stopped
     except (RuntimeError, ValueError) as e:  # JaxRuntimeError, EquinoxRuntimeError
         monitor.note(f"solve stopped: {str(e).strip().splitlines()[0][:200]}")
         b = np.shape(z0)[0] if batched else 1
         z = np.full((b, np.shape(z0)[-1]), np.nan)
         hist = np.full((b, cfg.max_steps + 1), np.nan)
-        return (z, np.zeros(b, int), np.ones(b, bool), hist), monitor.should_stop()
+        return (z, np.zeros(b, int), np.ones(b, bool), hist, np.zeros(b, bool)), \
+            monitor.should_stop()
 
 
 def _best(losses: np.ndarray) -> float:
@@ -191,15 +201,22 @@ def solve(problem: _Problem, options: FitOptions, monitor: Monitor, *, censored:
             best = (run, final)
         if stopped:
             break
-    z, steps, done, hist = best[0]
+    z, steps, done, hist, stuck = best[0]
     n = z.shape[0]
     histories = [hist[i, : steps[i] + 1] for i in range(n)]
     current = first
-    if held and not stopped and np.all(np.isfinite(z)):
-        monitor.stage("every parameter free")
-        current = place(_restart_all(first, z, batched))
-        (z2, steps2, done2, hist2), stopped = _run(compiled, current, z0, cfg, monitor,
-                                                   batched)
+    restarts = 0
+    while not stopped and np.all(np.isfinite(z)):
+        if held and current is first:
+            monitor.stage("every parameter free")
+        elif not batched and stuck[0] and restarts < UNSTICK:  # see UNSTICK
+            monitor.stage("solved again from where the steps stalled")
+            restarts += 1
+        else:
+            break
+        current = place(_restart_all(current, z, batched))
+        (z2, steps2, done2, hist2, stuck), stopped = _run(compiled, current, z0, cfg,
+                                                          monitor, batched)
         for i in range(n):
             histories[i] = np.concatenate([histories[i], hist2[i, 1: steps2[i] + 1]])
         z, steps, done = z2, steps + steps2, done2
@@ -214,8 +231,8 @@ def solve(problem: _Problem, options: FitOptions, monitor: Monitor, *, censored:
         t1 = time.perf_counter()
         compiled2 = compile_(problem2, z0, cfg)
         t_compile += time.perf_counter() - t1
-        (z2, steps2, done2, hist2), stopped = _run(compiled2, problem2, z0, cfg, monitor,
-                                                   batched)
+        (z2, steps2, done2, hist2, _), stopped = _run(compiled2, problem2, z0, cfg, monitor,
+                                                      batched)
         for i in range(n):
             h2 = hist2[i, : steps2[i] + 1]
             if stopped and not np.isfinite(h2[-1]):

@@ -165,3 +165,44 @@ def test_sandwich_length_of_the_step_matches_the_reported_sandwich():
     # coherent residuals: the sandwich's length is far shorter than the independent-pixel one
     sigma2 = float(r @ r) / n
     assert float(robust) < 0.2 * (2 * float(pred) / sigma2)
+
+
+def test_a_stalled_end_is_solved_again_from_there(monkeypatch):
+    """A plain stage that ends on a run of rejected steps (StopRule's "stuck") is restarted
+    from its point, preconditioned again, at most _solve.UNSTICK times; a restart that ends
+    otherwise ends the loop. (E3's one silent dogleg end stalled at phi 57 against 50; a
+    solve started again there reached the truth.) Here the first plain stage is reported
+    stuck, so exactly one restart runs, from where that stage ended, and the fit still
+    converges to the truth."""
+    import difflight._solve as solve_mod
+
+    real_run, calls = solve_mod._run, []
+
+    def run(compiled, problem, z0, cfg, monitor, batched):
+        out, stopped = real_run(compiled, problem, z0, cfg, monitor, batched)
+        calls.append(problem)
+        if len(calls) == 2:  # stage 2 (every parameter free): say it stalled
+            out = out[:4] + (np.ones_like(out[4]),)
+        return out, stopped
+
+    class Stages(dl.Monitor):
+        def __init__(self):
+            super().__init__()
+            self.names = []
+
+        def stage(self, name):
+            self.names.append(name)
+
+    monkeypatch.setattr(solve_mod, "_run", run)
+    scene = _scene(TRUE)
+    target = np.asarray(dl.render(scene))
+    mon = Stages()
+    res = dl.fit(target, scene, lights=[GUESS], free="theta,phi,falloff,attenuation",
+                 monitor=mon)
+    assert res.status is dl.FitStatus.CONVERGED, res.message
+    assert mon.names.count("solved again from where the steps stalled") == 1, mon.names
+    assert mon.names.index("every parameter free") < mon.names.index(
+        "solved again from where the steps stalled")
+    assert len(calls) == 3
+    (lt,) = res.lights
+    assert abs(math.degrees(float(lt.phi)) - math.degrees(float(TRUE.phi))) < 0.01
