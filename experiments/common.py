@@ -151,12 +151,13 @@ def naive_raster():
 
 def cli(*args: str) -> list[str]:
     """The command running difflight's CLI with ``args``: the ``difflight`` console script of
-    this Python's environment (else the one on PATH)."""
+    this Python's environment, else the one on PATH, else ``python -m difflight._cli``
+    (difflight importable but not installed, e.g. through ``PYTHONPATH``)."""
     exe = os.path.join(os.path.dirname(sys.executable), "difflight")
     if not os.path.exists(exe):
         exe = shutil.which("difflight")
         if exe is None:
-            raise RuntimeError("the difflight command is not installed (pip install -e .)")
+            return [sys.executable, "-m", "difflight._cli", *args]
     return [exe, *args]
 
 
