@@ -284,7 +284,11 @@ def _stream(b: Bench, md: list[str], folder: str, paths: list[str], guess: str,
               "off, but not `converged` or the angle off undetermined; silent: the rest. "
               "Memory: the process's maps and RSS after its first chunk, the largest and "
               "the last of batch.json's `memory` samples (about 100 over the run).")
-    env = dict(os.environ, DIFFLIGHT_CACHE_DIR=os.path.join(folder, "cache"))
+    # This process already holds most of a GPU's memory (JAX preallocates 75% of it), so the
+    # child allocates as it goes. (Session 20: on an H100 the 2-entry warm-up and the
+    # 64-entry run had not finished after ~490 s, without this; the cause was not found.)
+    env = dict(os.environ, DIFFLIGHT_CACHE_DIR=os.path.join(folder, "cache"),
+               XLA_PYTHON_CLIENT_PREALLOCATE="false")
     rows = []
     sizes = list(b.cfg["stream_sizes"])
     for run, n in enumerate([2] + sizes):
