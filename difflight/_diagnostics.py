@@ -24,11 +24,13 @@ from __future__ import annotations
 import math
 
 import equinox as eqx
+import jax
 import numpy as np
 
 from . import _covariance
+from ._arrays import device_array
 from ._export import exportable
-from ._held import UNSCORED, held_check, held_columns
+from ._held import UNSCORED, held_check, held_columns, theta_trials
 from ._loose import at_bounds, loose
 from ._metrics import finish, single_threaded_blas
 from ._problem import Setup, _Problem, noise_rows
@@ -225,6 +227,40 @@ def _at_solution(problem: _Problem, u, full):
     return problem.renders(u), nat, r, jac
 
 
+@exportable
+def _residuals_at(problem: _Problem, full, nats, lights):
+    """Residuals (k, n) at each row of ``nats`` (k, q), natural values in ``full``'s layout
+    (the held parameters' trial steps, :func:`difflight._held.stepped_gains`)."""
+    return jax.vmap(lambda v: problem.residuals_of(problem.renders_of(
+        *full.from_natural(v, lights))))(nats)
+
+
+def _held_trials(problem: _Problem, full, lights, gain, groups: dict) -> dict:
+    """Per held theta (a spot's, under a wider phi), the residual rows with it moved to
+    :func:`difflight._held.theta_trials` (everything else at the fit): {group: (k, n)}."""
+    nat = np.asarray(full.values(lights, gain), np.float64)
+    where = {(j, key): c for c, (j, key, _) in enumerate(full.natural_names())}
+    rows, names = [], []
+    for name, cols in groups.items():
+        light, key = name.split(".")[0], name.split(".")[-1]
+        if key != "theta_deg" or not light.startswith("light"):
+            continue
+        j = int(light[5:])
+        phi = where.get((j, "phi_deg"))
+        if phi is None:
+            continue
+        for value in theta_trials(float(nat[cols[0]]), float(nat[phi])):
+            v = nat.copy()
+            v[cols[0]] = value
+            rows.append(v)
+            names.append(name)
+    if not rows:
+        return {}
+    res = np.asarray(_residuals_at(problem, full, device_array(
+        np.asarray(rows, np.asarray(problem.u0).dtype)), lights))
+    return {name: res[[k for k, m in enumerate(names) if m == name]] for name in set(names)}
+
+
 def diagnose(setup: Setup, solution: Solution, i: int, targets, *, solver: str,
              settings: dict, metrics: bool = True) -> FitResult:
     """The :class:`FitResult` of member ``i`` of ``solution`` (fitted to ``targets``):
@@ -329,8 +365,11 @@ def _diagnose(setup: Setup, solution: Solution, i: int, targets, solver: str,
         ident["undetermined"] = sorted(undetermined)
         inward = _inward(ident["gram"], ident["jtr"], np.asarray(nat), nat_names,
                          problem.refs, ident["noise_sigma"])
+        trials = {k: v[:, keep][:, plain] for k, v in
+                  _held_trials(problem, full, lights, gain, groups).items()}
         held, noise = held_check(J_full[plain], r[plain], plain_all, targets,
-                                 float(settings.get("model_error", 0.0)), free_cols, groups)
+                                 float(settings.get("model_error", 0.0)), free_cols, groups,
+                                 trials)
         record = Identifiability(
             rank=ident["rank"], n_free=ident["n_free"],
             condition_number=ident["condition_number"],

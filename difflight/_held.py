@@ -25,7 +25,7 @@ from __future__ import annotations
 import numpy as np
 
 __all__ = ["HELD_GAIN_MAX", "HELD_PLACEMENT_MAX", "UNSCORED", "held_check", "held_columns",
-           "held_gains", "held_mismatch", "line"]
+           "held_gains", "held_mismatch", "line", "stepped_gains", "theta_trials"]
 
 # Read off experiments/results/goodness-check.md's Cycles and Mitsuba targets (linear EXR and
 # 8-bit sRGB with 1% noise; the 1% model-error floor). A light's placement can stand in for
@@ -99,11 +99,47 @@ def held_columns(layout, full) -> tuple[list[int], dict[str, list[int]]]:
     return free_cols, groups
 
 
+# A held theta is also moved this far of the way to its light's phi (one render each): the
+# score test is blind near theta = 0, where d cos(theta / 2) / d theta vanishes and D3D9's
+# spot factor changes with cos(theta / 2) only as the brightness does (its derivative there
+# is the factor itself, times a constant). spot_oblique's fits with theta held at its floor
+# (0.16 degrees, against 17.7) scored 0 and ended converged (goodness-check.md).
+THETA_TRIALS = (0.25, 0.5, 0.75)
+
+
+def theta_trials(held: float, phi: float) -> list[float]:
+    """The trial values (degrees) of a theta held at ``held`` under a cone of ``phi``."""
+    return [held + f * (phi - held) for f in THETA_TRIALS] if phi > held else []
+
+
+def stepped_gains(J: np.ndarray, r: np.ndarray, trials: dict[str, np.ndarray],
+                  weights: np.ndarray, free_cols: list[int]) -> dict[str, float]:
+    """Per held group with trial residuals ``trials[name]`` (k, n) (the group moved to each
+    trial value, everything else at the fit), the largest drop of the weighted chi-square per
+    degree of freedom with the free parameters refitted to first order at the trial:
+    ``(|(I - P_F) w r|^2 - |(I - P_F) w r_t|^2) / dof`` (at most 0: no trial helps)."""
+    w = np.asarray(weights, np.float64)
+    Jw = np.asarray(J, np.float64)[:, free_cols] * w[:, None]
+    gram = Jw.T @ Jw
+    cols = list(range(len(free_cols)))
+    dof = max(w.size - len(free_cols), 1)
+
+    def left(res):
+        rw = np.asarray(res, np.float64) * w
+        return float(rw @ rw) - _projected(gram, Jw.T @ rw, cols)
+
+    base = left(r)
+    return {name: max([base - left(rt) for rt in rows if np.all(np.isfinite(rt))] + [0.0]) / dof
+            for name, rows in trials.items()}
+
+
 def held_check(J: np.ndarray, r: np.ndarray, rows: np.ndarray, targets, model_error: float,
-               free_cols: list[int], groups: dict[str, list[int]]):
-    """(gains per held group (:func:`held_gains`), the targets' noise estimates) from the
-    plainly fitted rows' Jacobian ``J`` and residuals ``r``; ``rows`` marks those rows among
-    all the residual rows (the targets' (H, W, 3) channels, in order)."""
+               free_cols: list[int], groups: dict[str, list[int]],
+               trials: dict[str, np.ndarray] | None = None):
+    """(gains per held group (:func:`held_gains`; for groups in ``trials``, the larger of
+    that and :func:`stepped_gains`), the targets' noise estimates) from the plainly fitted
+    rows' Jacobian ``J`` and residuals ``r``; ``rows`` marks those rows among all the
+    residual rows (the targets' (H, W, 3) channels, in order)."""
     from ._noise import estimate_noise
 
     noise = tuple(estimate_noise(t.image, t.mask, t.censored) for t in targets)
@@ -112,7 +148,11 @@ def held_check(J: np.ndarray, r: np.ndarray, rows: np.ndarray, targets, model_er
     var = np.concatenate([(np.square(np.asarray(e.sd, np.float64))
                            + (model_error * t.peak()) ** 2).reshape(-1)
                           for e, t in zip(noise, targets)])[rows]
-    return held_gains(J, r, 1.0 / np.sqrt(np.maximum(var, 1e-300)), free_cols, groups), noise
+    w = 1.0 / np.sqrt(np.maximum(var, 1e-300))
+    gains = held_gains(J, r, w, free_cols, groups)
+    for name, g in stepped_gains(J, r, trials or {}, w, free_cols).items():
+        gains[name] = max(gains[name], g)
+    return gains, noise
 
 
 def held_mismatch(gains: dict[str, float]) -> str | None:
@@ -123,6 +163,6 @@ def held_mismatch(gains: dict[str, float]) -> str | None:
         return None
     return ("the solver met its tolerance, but the image asks to move what the fit held: "
             "setting " + ", ".join(f"{k} free would lower chi2/dof (with the model-error "
-                                   f"floor) by {gains[k]:.2g} (first order; the line is "
+                                   f"floor) by {gains[k]:.2g} (a score test; the line is "
                                    f"{line(k):g})" for k in wrong)
             + ": free it, or correct it in the scene")

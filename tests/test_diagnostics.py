@@ -151,6 +151,32 @@ def test_goodness_tells_a_wrong_fit_from_a_right_one(photo_fits):
     assert w.chi2_red > 2 and w.autocorr > 0.5 and w.blob_fraction > 0.1, w
 
 
+def test_a_theta_held_near_zero_is_scored_by_trial_steps():
+    """Theta held at its floor (0.16 degrees; the truth 25) moves the image only as the
+    brightness does to first order, so its score test gives nothing; the trial steps (theta
+    moved part of the way to phi, the free parameters refitted to first order) do, and name
+    theta (here the goodness check's model_mismatch comes first). Held at the truth, the
+    trials score nothing."""
+    from difflight._held import HELD_GAIN_MAX
+
+    scene = _scene(TRUE, res=128)
+    target = photo(np.asarray(dl.render(scene)), np.random.default_rng(7))
+    opts = dl.FitOptions(levels=EIGHT_BIT)
+    free = "phi,falloff,attenuation"
+    for theta, wrong in ((math.radians(0.163), True), (TRUE.theta, False)):
+        held = dl.SpotLight(TRUE.position, TRUE.direction, theta=theta, phi=TRUE.phi,
+                            falloff=TRUE.falloff, attenuation=TRUE.attenuation)
+        r = dl.fit(target, scene, opts, lights=[held], free=free)
+        score = r.identifiability.held["light0.theta_deg"]
+        if wrong:
+            assert r.status is dl.FitStatus.MODEL_MISMATCH, r.message
+            assert "light0.theta_deg" in r.identifiability.held_above
+            assert score > 2 * HELD_GAIN_MAX
+        else:
+            assert r.converged, r.message
+            assert score < 0.2 * HELD_GAIN_MAX
+
+
 def _spot(theta=25.0, phi=50.0, falloff=1.0):
     return dl.SpotLight((0.0, -1.0, 0.0), (0.0, 1.0, 0.0), theta=math.radians(theta),
                         phi=math.radians(phi), falloff=falloff)

@@ -16,6 +16,8 @@ from difflight._held import (
     held_gains,
     held_mismatch,
     line,
+    stepped_gains,
+    theta_trials,
 )
 from difflight._params import ParamLayout, held_names
 
@@ -78,3 +80,24 @@ def test_lines_and_message():
                          "light0.diffuse": 0.01})
     assert msg.index("light0.phi_deg") < msg.index("light0.position")
     assert "light0.diffuse" not in msg and msg.startswith("the solver met its tolerance")
+
+
+def test_stepped_gains_refit_the_free_columns_to_first_order():
+    """A trial that removes c h from the residuals (h orthogonal to the free column) gains
+    (|r|^2 - |r - c h|^2) / dof; one that only moves r along the free column gains nothing
+    (the refit takes it back); one that makes things worse scores 0; non-finite trials are
+    skipped. Theta's trials lie between it and phi."""
+    rng = np.random.default_rng(1)
+    n = 300
+    f, h = rng.normal(size=n), rng.normal(size=n)
+    h -= f * (f @ h) / (f @ f)
+    r = 0.7 * h + 0.05 * rng.normal(size=n)
+    r -= f * (f @ r) / (f @ f)  # at the fit: no residual left along the free column
+    J = f[:, None]
+    got = stepped_gains(J, r, {"a": np.stack([r - 0.5 * h, r + 3.0 * f]),
+                               "b": np.stack([r + h, np.full(n, np.nan)])}, np.ones(n), [0])
+    want = (r @ r - (r - 0.5 * h) @ (r - 0.5 * h)) / (n - 1)
+    assert got["a"] == pytest.approx(want, rel=1e-9) and got["b"] == 0.0
+    along = stepped_gains(J, r, {"a": (r + 3.0 * f)[None]}, np.ones(n), [0])
+    assert along["a"] == pytest.approx(0.0, abs=1e-9)
+    assert theta_trials(0.0, 40.0) == [10.0, 20.0, 30.0] and theta_trials(40.0, 40.0) == []
