@@ -167,6 +167,33 @@ def convergence_maps(quick: bool, max_steps: int, res: int, subdiv: int, solvers
     return out
 
 
+SD_WRONG = 4.0  # issue 15: a parameter more than 4 reported sd off, not flagged, is wrong
+
+
+def sd_off(r: dict) -> list[str]:
+    """The parameters of a converged map fit more than SD_WRONG reported sd from the truth
+    and not flagged undetermined (position: the true (0, -DIST, 0)), as 'name (z sd)'."""
+    truth = {"theta_deg": TRUE["theta"], "phi_deg": TRUE["phi"], "falloff": TRUE["falloff"],
+             "attenuation": TRUE["attenuation"], "position": (0.0, -DIST, 0.0)}
+    fitted = {"theta_deg": r["theta"], "phi_deg": r["phi"], "falloff": r["falloff"],
+              "attenuation": r["attenuation"], "position": r["position"]}
+    flagged = {n.split(".")[-1] for n in r["undetermined"]}
+    out = []
+    for key, t in truth.items():
+        sd, v = (r.get("std") or {}).get(key), fitted[key]
+        if sd is None:
+            continue
+        for c, (tv, vv, sv) in enumerate(zip(np.atleast_1d(t), np.atleast_1d(v),
+                                             np.atleast_1d(sd))):
+            name = key if np.ndim(t) == 0 else f"{key}[{c}]"
+            if sv is None or name in flagged or key in flagged or not sv > 0:
+                continue
+            z = abs(float(vv) - float(tv)) / float(sv)
+            if z > SD_WRONG:
+                out.append(f"{name} ({z:.1f} sd)")
+    return out
+
+
 def summarise_maps(maps: dict) -> dict:
     rows = {}
     for solver, runs in maps["runs"].items():
@@ -176,6 +203,8 @@ def summarise_maps(maps: dict) -> dict:
                   if max(abs(r["theta"] - TRUE["theta"]), abs(r["phi"] - TRUE["phi"])) > TOL_SILENT
                   and not any(n.split(".")[-1] in ("theta_deg", "phi_deg")
                               for n in r["undetermined"])]
+        off_sd = [(r, sd_off(r)) for r in fits if r["status"] == "converged"]
+        off_sd = [(r, o) for r, o in off_sd if o]
         statuses: dict = {}
         for r in runs:
             key = r["status"] if r["outcome"] == "fit" else r["outcome"]
@@ -194,6 +223,10 @@ def summarise_maps(maps: dict) -> dict:
             if any(r["success"] for r in runs) else None,
             "statuses": statuses, "errors": errors,
             "converged_wrong": len(conv_wrong), "silent": len(silent),
+            "sd_wrong": len(off_sd),
+            "sd_wrong_examples": [{"start_theta": r["start_theta"], "start_phi": r["start_phi"],
+                                   "offset": r["offset"], "success": r["success"], "off": o}
+                                  for r, o in off_sd[:3]],
             "converged_wrong_stalled": sum(r["stalled"] for r in conv_wrong),
             "crash_starts": [(r["start_theta"], r["start_phi"], r["offset"]) for r in runs
                              if r["outcome"] == "crash"][:5],
@@ -449,12 +482,15 @@ def write_report(report: dict, out_dir: str, cmd: str, wall_s: float) -> str:
         "tolerances. Success: status `converged` and |theta err|, |phi err| < 0.1 deg. "
         "Medians of iterations and solve time are over all starts that returned a result "
         "(solve time after compilation). *Converged wrong* = status converged but not a "
-        "success; *silent* = of those, > 1 deg off with theta/phi not flagged undetermined.",
+        "success; *silent* = of those, > 1 deg off with theta/phi not flagged undetermined. "
+        f"*> {SD_WRONG:g} sd off* = converged (success or not) with a parameter (theta, phi, "
+        "falloff, an attenuation or position component) more than 4 reported sd from the "
+        "truth and not flagged undetermined: issue 15's other kind of wrong answer.",
         "", "![maps](stability-maps.png)", "",
         "| solver | success | success rate | median iterations | median iterations (successes)"
-        " | median solve (s) | converged wrong (of which stalled) | silent | outcomes "
-        "| success by offset |",
-        "|---|---|---|---|---|---|---|---|---|---|"]
+        " | median solve (s) | converged wrong (of which stalled) | silent "
+        f"| > {SD_WRONG:g} sd off | outcomes | success by offset |",
+        "|---|---|---|---|---|---|---|---|---|---|---|"]
     for solver, s in summary.items():
         outc = ", ".join(f"{k} {v}" for k, v in sorted(s["statuses"].items()))
         offs = ", ".join(f"{k}: {v}" for k, v in s["success_by_offset"].items())
@@ -463,7 +499,7 @@ def write_report(report: dict, out_dir: str, cmd: str, wall_s: float) -> str:
             f" | {_fmt(s['median_iterations'], '{:.0f}')} | "
             f"{_fmt(s['median_iterations_success'], '{:.0f}')} | "
             f"{_fmt(s['median_solve_s'], '{:.3f}')} | {s['converged_wrong']} "
-            f"({s['converged_wrong_stalled']} stalled) | {s['silent']} | "
+            f"({s['converged_wrong_stalled']} stalled) | {s['silent']} | {s['sd_wrong']} | "
             f"{outc} | {offs} |")
     errs = [(solver, e) for solver, s in summary.items() for e in s["errors"]]
     if errs:
@@ -473,6 +509,13 @@ def write_report(report: dict, out_dir: str, cmd: str, wall_s: float) -> str:
             if s["crash_starts"]:
                 lines.append(f"- {solver} crash starts (theta, phi, offset; up to 5): " + "; ".join(
                     f"({a:.1f}, {b:.1f}, {c:.1f})" for a, b, c in s["crash_starts"]))
+    off = [(solver, x) for solver, s in summary.items() for x in s["sd_wrong_examples"]]
+    if off:
+        lines += ["", f"Converged fits more than {SD_WRONG:g} sd off, unflagged (up to 3 per "
+                  "solver):"]
+        lines += [f"- {solver}: start theta {x['start_theta']:.1f}, phi {x['start_phi']:.1f}"
+                  f", offset {x['offset']:.1f} (success {x['success']}): "
+                  + ", ".join(x["off"]) for solver, x in off]
     sil = [(solver, x) for solver, s in summary.items() for x in s["silent_examples"]]
     if sil:
         lines += ["", "Silent failures in the maps (up to 3 per solver):"]
@@ -573,6 +616,9 @@ def findings(summary: dict, cases: list[dict], diag=()) -> list[str]:
     sil_m = {s: v["silent"] for s, v in summary.items() if v["silent"]}
     out.append("- Silent failures in the maps (converged, > 1 deg off, theta/phi not flagged): "
                + (", ".join(f"{s} {n}" for s, n in sil_m.items()) if sil_m else "none") + ".")
+    sd_m = {s: v["sd_wrong"] for s, v in summary.items() if v["sd_wrong"]}
+    out.append(f"- Converged map fits more than {SD_WRONG:g} sd off, unflagged: "
+               + (", ".join(f"{s} {n}" for s, n in sd_m.items()) if sd_m else "none") + ".")
     reruns = [d for d in diag if d["variant"] == "same start, ftol stop off"
               and d["what"].startswith("map ")]
     if reruns:
