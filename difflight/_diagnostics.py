@@ -235,25 +235,21 @@ def _residuals_at(problem: _Problem, full, nats, lights):
         *full.from_natural(v, lights))))(nats)
 
 
-def _held_trials(problem: _Problem, full, lights, gain, groups: dict) -> dict:
+def _held_trials(problem: _Problem, full, lights, gain, free_cols: list[int]) -> dict:
     """Per held theta (a spot's, under a wider phi), the residual rows with it moved to
     :func:`difflight._held.theta_trials` (everything else at the fit): {group: (k, n)}."""
     nat = np.asarray(full.values(lights, gain), np.float64)
-    where = {(j, key): c for c, (j, key, _) in enumerate(full.natural_names())}
+    keys = full.natural_names()
+    where = {(j, key): c for c, (j, key, _) in enumerate(keys)}
     rows, names = [], []
-    for name, cols in groups.items():
-        light, key = name.split(".")[0], name.split(".")[-1]
-        if key != "theta_deg" or not light.startswith("light"):
+    for c, (j, key, _) in enumerate(keys):
+        if key != "theta_deg" or c in free_cols or (j, "phi_deg") not in where:
             continue
-        j = int(light[5:])
-        phi = where.get((j, "phi_deg"))
-        if phi is None:
-            continue
-        for value in theta_trials(float(nat[cols[0]]), float(nat[phi])):
+        for value in theta_trials(float(nat[c]), float(nat[where[j, "phi_deg"]])):
             v = nat.copy()
-            v[cols[0]] = value
+            v[c] = value
             rows.append(v)
-            names.append(name)
+            names.append(f"light{j}.theta_deg")  # as difflight._held.held_columns names it
     if not rows:
         return {}
     res = np.asarray(_residuals_at(problem, full, device_array(
@@ -366,7 +362,7 @@ def _diagnose(setup: Setup, solution: Solution, i: int, targets, solver: str,
         inward = _inward(ident["gram"], ident["jtr"], np.asarray(nat), nat_names,
                          problem.refs, ident["noise_sigma"])
         trials = {k: v[:, keep][:, plain] for k, v in
-                  _held_trials(problem, full, lights, gain, groups).items()}
+                  _held_trials(problem, full, lights, gain, free_cols).items()}
         held, noise = held_check(J_full[plain], r[plain], plain_all, targets,
                                  float(settings.get("model_error", 0.0)), free_cols, groups,
                                  trials)

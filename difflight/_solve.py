@@ -172,6 +172,9 @@ def solve(problem: _Problem, options: FitOptions, monitor: Monitor, *, censored:
     spent 3-5 more iterations of under 0.3% each on the Cycles renders). ``hold_shape``
     False skips it (a solve from a point already near the answer).
 
+    A fit (not a batch) whose last plain stage ends on a run of rejected steps is solved
+    again from there, at most :data:`UNSTICK` times.
+
     The loss histories are joined; a stage that starts at its optimum ends after one
     evaluation (:class:`~difflight._solve_loop.StopRule`). ``shards`` (a batch only, a
     :class:`~difflight._sharding.Shards`) puts each stage's stacked problem on its devices
