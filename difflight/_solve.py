@@ -105,10 +105,9 @@ def _run(compiled: _Compiled, problem, z0, cfg: _Config, monitor: Monitor, batch
         n = int(np.max(np.asarray(steps)))
         if n > 0:
             compiled.step_s = (time.perf_counter() - t_loop) / n
-        # ended on the stop rule's "stuck" (Adam keeps no such state; BFGS's line search may
-        # sit on one point for several steps, which the rule does not count)
+        # ended on the stop rule's "stuck" (Adam keeps no such state)
         stuck = (lead(extra[2]) >= cfg.stop.reject_window
-                 if len(extra) == 3 and cfg.solver != "bfgs"
+                 if len(extra) == 3 and cfg.counts_steps
                  else np.zeros(np.shape(lead(steps)), bool))
         return (lead(z), lead(steps), lead(done) | stopped, lead(history), stuck), stopped
     except (RuntimeError, ValueError) as e:  # JaxRuntimeError, EquinoxRuntimeError

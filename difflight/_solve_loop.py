@@ -159,6 +159,12 @@ class _Config(eqx.Module):
     def max_steps(self) -> int:
         return self.stop.max_steps
 
+    @property
+    def counts_steps(self) -> bool:
+        """Whether the ftol and stuck tests run (BFGS's line search may sit on one point
+        for several steps, so not for BFGS)."""
+        return self.solver != "bfgs"
+
 
 def config(u0, options: FitOptions) -> _Config:
     """The compiled loop's settings for ``options`` (see :meth:`FitOptions.ftol_for`)."""
@@ -228,8 +234,7 @@ def _loop(problem: _Problem, z_like, cfg: _Config):
         r, jac = _normal.compressed(loss, g, h)
         return (r, scores), (jac @ dz, jnp.zeros_like(scores))
 
-    # BFGS's line search may sit on one point for several steps: no ftol test there.
-    use_ftol = cfg.solver != "bfgs"
+    use_ftol = cfg.counts_steps
     if cfg.solver == "bfgs":
         fn = lambda z, a: (loss_of(z), None)  # noqa: E731
     else:
