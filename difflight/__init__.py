@@ -26,6 +26,7 @@ from ._meshes import edge_partners as edge_partners
 from ._meshes import load_mesh as load_mesh
 from ._meshes import merge_meshes as merge_meshes
 from ._meshes import quad as quad
+from ._monitor import DeviceError as DeviceError
 from ._monitor import Monitor as Monitor
 from ._monitor import PrintMonitor as PrintMonitor
 from ._monitor import SignalMonitor as SignalMonitor

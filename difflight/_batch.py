@@ -14,7 +14,9 @@ temporary name and renamed: a kill leaves no half-written output.
 Entries whose scene files resolve to the same path are fitted together, a chunk at a time
 (``fit_group``, the CLI's: :func:`~difflight.fit_batch`, sharded over the local devices
 when there are several); only one chunk's targets are read at a time, and a bad target in
-a chunk gets its own error file.
+a chunk gets its own error file. The device failing (:class:`~difflight.DeviceError`) stops
+the run: the summary records it (``interrupted``, ``error``), the chunk's entries are left
+to a rerun, and the error is raised.
 
 Several processes may share one output folder (on one machine): each entry is fitted under
 a lock file ``OUT_DIR/NAME.lock`` holding the process id, so no entry is fitted twice; an
@@ -38,6 +40,7 @@ from collections.abc import Callable
 
 from ._cache import memory_maps, resident_mb
 from ._io import check_output_path, json_bytes, write_bytes_atomically
+from ._monitor import DeviceError, device_failure, device_message
 
 __all__ = ["read_batch_list", "run_batch"]
 
@@ -179,6 +182,16 @@ def run_batch(list_path: str, out_dir: str, fit_group: FitGroup, *, chunk: int =
         say(f"batch interrupted after {len(run.rows)} of {len(entries)} entries; run again "
             "to resume")
         run.summary["interrupted"] = True
+    except RuntimeError as ex:
+        if not device_failure(ex):
+            raise
+        # The device failed: the chunk's entries are not recorded (a rerun fits them), the
+        # summary says so, and the caller gets the error (the CLI: one line, exit 3).
+        msg = str(ex) if isinstance(ex, DeviceError) else device_message(ex)
+        run.summary["interrupted"] = True
+        run.summary["error"] = msg.splitlines()[0]
+        run.write(final=True)
+        raise DeviceError(msg) from None
     summary = run.write(final=True)
     if share is not None:
         from ._distributed import merge_shares
@@ -357,6 +370,8 @@ def _fit_isolated(fit_group: FitGroup, scene: str, targets: list[str]) -> list:
     except KeyboardInterrupt:
         raise
     except Exception as ex:  # keep going: record the failure and move on
+        if device_failure(ex):  # not the target's: stop, and leave the chunk to a rerun
+            raise
         if len(targets) == 1:
             return [ex]
         docs = [_fit_isolated(fit_group, scene, [t])[0] for t in targets]

@@ -2,8 +2,9 @@
 
 A thin shell over the library: parse kebab-case flags into a :class:`~difflight.FitOptions`
 (whose defaults are the CLI's), call the library, turn every expected error into one line on
-stderr and a non-zero exit code (2 for bad input, 128 + the signal's number when stopped by
-Ctrl-C, SIGTERM or SIGHUP: 130, 143, 129).
+stderr and a non-zero exit code (2 for bad input, 3 when the device failed (out of its memory,
+say: :class:`~difflight.DeviceError`), 128 + the signal's number when stopped by Ctrl-C,
+SIGTERM or SIGHUP: 130, 143, 129).
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ from ._version import __version__
 
 __all__ = ["main"]
 
-EXIT_OK, EXIT_NOT_CONVERGED, EXIT_BAD_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 130
+EXIT_OK, EXIT_NOT_CONVERGED, EXIT_BAD_INPUT, EXIT_DEVICE, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
 
 
 class _Formatter(argparse.HelpFormatter):
@@ -352,8 +353,19 @@ def _add_fit_arguments(f: argparse.ArgumentParser) -> None:
     f.set_defaults(run=_fit)
 
 
+def _share_the_gpu() -> None:
+    """Let several difflight processes share one GPU (``--batch`` processes on one output
+    folder, ``--distributed`` with several per host): JAX preallocates 75% of a GPU's
+    memory per process, and a second process then could not make its cuBLAS or cuSOLVER
+    handles (on an H100: a crash, or every fit failing; session 21). A fit at 256^2 needs
+    well under 1 GiB. Unless the environment says otherwise, allocate as needed; read when
+    the first device is used, so it must be set before."""
+    os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+
+
 def fit_light_params(argv: list[str] | None = None) -> int:
     """Console script ``fit-light-params`` (same as ``difflight fit``)."""
+    _share_the_gpu()
     ap = _Parser(prog="fit-light-params", description="Fit Direct3D 9 style light "
                  "parameters to target images.")
     _add_fit_arguments(ap)
@@ -392,9 +404,18 @@ def run_safely(fn, args, prog: str) -> int:
         msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         print(f"{prog}: error: {msg}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    except RuntimeError as e:
+        from ._monitor import DeviceError, device_failure, device_message
+
+        if not device_failure(e):
+            raise
+        msg = str(e) if isinstance(e, DeviceError) else device_message(e)
+        print(f"{prog}: error: {msg.splitlines()[0]}", file=sys.stderr)
+        return EXIT_DEVICE
 
 
 def main(argv: list[str] | None = None) -> int:
+    _share_the_gpu()
     args = build_parser().parse_args(argv)
     return run_safely(args.run, args, "difflight")
 

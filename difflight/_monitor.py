@@ -5,6 +5,10 @@ is given. The default :class:`Monitor` is silent and never stops; :class:`PrintM
 writes one line per iteration to a stream; :class:`SignalMonitor` (what the command line
 uses) also turns the first Ctrl-C, SIGTERM or SIGHUP into a request to stop at the current
 point, and a second one into ``KeyboardInterrupt``.
+
+:class:`DeviceError` is what a fit raises when the device itself fails (out of its memory, a
+cuBLAS or cuSOLVER handle that cannot be made): not an answer about the target, so it is
+never recorded as a fit's status.
 """
 
 from __future__ import annotations
@@ -14,12 +18,39 @@ import sys
 import threading
 from typing import TextIO
 
-__all__ = ["Monitor", "PrintMonitor", "SignalMonitor"]
+__all__ = ["DeviceError", "Monitor", "PrintMonitor", "SignalMonitor", "device_failure"]
 
 # The signals that stop a solve at its best point: Ctrl-C, a scheduler's or `kill`'s SIGTERM,
 # a closed terminal's SIGHUP (where the platform has them).
 STOP_SIGNALS = tuple(getattr(signal, n) for n in ("SIGINT", "SIGTERM", "SIGHUP")
                      if hasattr(signal, n))
+
+
+class DeviceError(RuntimeError):
+    """The device failed during a fit (XLA's runtime error, not a numerically extreme
+    step): the fit has no answer, and running it again once the device is free may give
+    one. On an H100 held by another process (JAX preallocates 75% of a GPU's memory), the
+    solve's cuSOLVER handle could not be made and every fit of a batch had ended
+    ``nonfinite`` and been recorded as done (session 21)."""
+
+
+def device_failure(e: BaseException) -> bool:
+    """Whether ``e`` is the device failing: a :class:`DeviceError`, or XLA's runtime error
+    (``JaxRuntimeError``: out of memory, an internal error of a GPU library) that is not
+    one of Equinox's checks inside a compiled program (a solver's non-finite step raises
+    those, and a fit ends ``nonfinite`` on them)."""
+    if isinstance(e, DeviceError):
+        return True
+    return (type(e).__name__ in ("JaxRuntimeError", "XlaRuntimeError")
+            and "EquinoxRuntimeError" not in str(e))
+
+
+def device_message(e: BaseException) -> str:
+    """One line for a device failure ``e``: what failed and what to try."""
+    first = str(e).strip().splitlines()[0][:300] if str(e).strip() else type(e).__name__
+    return (f"the device failed ({first}); this says nothing about the target: free the "
+            "device (another process may hold its memory: run one process per GPU, or set "
+            "XLA_PYTHON_CLIENT_PREALLOCATE=false in each) and run again")
 
 
 class Monitor:

@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._arrays import device_array
-from ._monitor import Monitor
+from ._monitor import DeviceError, Monitor, device_failure, device_message
 from ._options import FitOptions
 from ._problem import _Problem, holding, restarted, stack, unstack, with_censoring
 from ._solve_loop import _Compiled, _Config, compile_solve, config
@@ -71,9 +71,10 @@ def _run(compiled: _Compiled, problem, z0, cfg: _Config, monitor: Monitor, batch
     so chunks are sized to take about _CHUNK_SECONDS: from the previous solve's seconds per
     iteration, else _FIRST_CHUNK iterations, doubling while a chunk takes less.
 
-    A runtime error inside it (a numerically extreme step) ends the solve as non-finite
-    instead of crashing. Returns (z, steps, done, history) with a leading batch axis (of 1
-    when not ``batched``) and whether the monitor stopped it."""
+    A runtime error inside it from a numerically extreme step (Equinox's checks) ends the
+    solve as non-finite instead of crashing; the device failing raises
+    :class:`~difflight.DeviceError`. Returns (z, steps, done, history) with a leading
+    batch axis (of 1 when not ``batched``) and whether the monitor stopped it."""
     lead = (lambda x: np.array(x)) if batched else (lambda x: np.array(x)[None])
     stopped = False
     try:
@@ -111,6 +112,8 @@ def _run(compiled: _Compiled, problem, z0, cfg: _Config, monitor: Monitor, batch
                  else np.zeros(np.shape(lead(steps)), bool))
         return (lead(z), lead(steps), lead(done) | stopped, lead(history), stuck), stopped
     except (RuntimeError, ValueError) as e:  # JaxRuntimeError, EquinoxRuntimeError
+        if device_failure(e):  # the device, not the step: no answer, so no status either
+            raise DeviceError(device_message(e)) from None
         monitor.note(f"solve stopped: {str(e).strip().splitlines()[0][:200]}")
         b = np.shape(z0)[0] if batched else 1
         z = np.full((b, np.shape(z0)[-1]), np.nan)

@@ -193,6 +193,50 @@ def test_interrupted_batch_resumes_with_the_interrupted_entry(tmp_path):
     assert [json.loads(p.read_text())["status"] for p in results] == ["converged"] * 2
 
 
+def test_a_failing_device_stops_the_batch_and_leaves_its_entries_to_a_rerun(
+        folder, tmp_path, capsys, monkeypatch):
+    """The device failing mid-batch (session 21: an H100 whose memory another process held;
+    every fit had ended nonfinite and been recorded as done): one line, exit 3, the summary
+    says interrupted with the error, no entry is recorded, and a rerun fits them all."""
+    import jax
+
+    import difflight._solve as solve_mod
+    from difflight._solve_loop import _Compiled
+
+    real = solve_mod.compile_solve
+
+    def failing(*args, **kwargs):
+        compiled = real(*args, **kwargs)
+
+        def start(*a):
+            raise jax.errors.JaxRuntimeError("RESOURCE_EXHAUSTED: Out of memory while "
+                                             "trying to allocate 268435456 bytes.")
+
+        return _Compiled(start, compiled.steps, compiled.step_s)
+
+    t, s = os.path.join(folder, "t.png"), os.path.join(folder, "s.toml")
+    other = tmp_path / "s2.toml"
+    other.write_text(open(s).read())
+    lst = tmp_path / "list.txt"
+    lst.write_text(f"{t} {s}\n{t} {other}\n")
+    out = tmp_path / "out"
+    args = ["--batch", str(lst), "--out-dir", str(out), "--free", "theta,phi", "--quiet"]
+    monkeypatch.setattr(solve_mod, "compile_solve", failing)
+    capsys.readouterr()
+    assert fit_light_params(args) == 3
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("fit-light-params: error: the device failed "
+                                               "(RESOURCE_EXHAUSTED"), err
+    summary = json.loads((out / "batch.json").read_text())
+    assert summary["interrupted"] and "RESOURCE_EXHAUSTED" in summary["error"]
+    assert summary["entries"] == [] and sorted(p.name for p in out.iterdir()) == ["batch.json"]
+    monkeypatch.setattr(solve_mod, "compile_solve", real)
+    assert fit_light_params(args) == 0
+    summary = json.loads((out / "batch.json").read_text())
+    assert [e["status"] for e in summary["entries"]] == ["converged"] * 2
+    assert "error" not in summary
+
+
 def test_hundred_distinct_scene_files_in_one_process(folder, tmp_path):
     """100 batch entries whose scene files differ only in name share one set of compiled
     programs: the process's memory maps stay flat (before, each new file compiled its own

@@ -8,6 +8,7 @@ import os
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 from fit_scenes import GUESS, TRUE, _scene
 
 import difflight as dl
@@ -206,3 +207,43 @@ def test_a_stalled_end_is_solved_again_from_there(monkeypatch):
     assert len(calls) == 3
     (lt,) = res.lights
     assert abs(math.degrees(float(lt.phi)) - math.degrees(float(TRUE.phi))) < 0.01
+
+
+def _failing_start(monkeypatch, error):
+    """Every solve's compiled start raises ``error`` (as XLA's runtime would)."""
+    import difflight._solve as solve_mod
+    from difflight._solve_loop import _Compiled
+
+    real = solve_mod.compile_solve
+
+    def compile_solve(*args, **kwargs):
+        compiled = real(*args, **kwargs)
+
+        def start(*a):
+            raise error
+
+        return _Compiled(start, compiled.steps, compiled.step_s)
+
+    monkeypatch.setattr(solve_mod, "compile_solve", compile_solve)
+
+
+def test_a_failing_device_raises_device_error_and_a_failing_step_ends_nonfinite(monkeypatch):
+    """XLA's runtime error from the device (session 21, an H100 held by another process:
+    cuSOLVER's handle could not be made) is no answer about the target: DeviceError, not a
+    fit ending nonfinite (which a batch records as done). One of Equinox's checks inside the
+    program (a numerically extreme step) still ends the fit nonfinite."""
+    scene = _scene(TRUE)
+    target = np.asarray(dl.render(scene))
+    device = jax.errors.JaxRuntimeError(
+        "INTERNAL: jaxlib/gpu/solver_handle_pool.cc:37: operation gpusolverDnCreate(&handle) "
+        "failed: cuSolver internal error")
+    _failing_start(monkeypatch, device)
+    with pytest.raises(dl.DeviceError, match="the device failed .*cuSolver internal error"):
+        dl.fit(target, scene, lights=[GUESS], free="theta,phi")
+    numeric = jax.errors.JaxRuntimeError(
+        "INTERNAL: CpuCallback error: _EquinoxRuntimeError: A linear solver returned "
+        "non-finite output")
+    _failing_start(monkeypatch, numeric)
+    res = dl.fit(target, scene, dl.FitOptions(recheck=False), lights=[GUESS],
+                 free="theta,phi")
+    assert res.status is dl.FitStatus.NONFINITE
