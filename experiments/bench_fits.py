@@ -277,21 +277,24 @@ def _stream(b: Bench, md: list[str], folder: str, paths: list[str], guess: str,
               f"8-bit PNG photos (1% noise) of the demo scene, theta 20..30, phi 45..55; the "
               f"rough first guess theta {ROUGH['theta']:g}, phi {ROUGH['phi']:g}, falloff 1, "
               "attenuation (1, 0, 0) in one scene file; default options (init auto, free "
-              "theta,phi,falloff,attenuation, recheck on). A warm-up batch of 2 fills the "
-              "persistent cache first. fits/s = fitted entries / seconds inside the fit calls "
+              "theta,phi,falloff,attenuation, recheck on). A warm-up list of one full chunk "
+              "(the CLI's batch size: 8 per device) fills the persistent cache first. fits/s = fitted entries / seconds inside the fit calls "
               "(batch.json `fits_per_s`); process wall includes start-up and reading. "
               "Right: phi within 1 and theta within 2 degrees of the photo's cone; flagged: "
               "off, but not `converged` or the angle off undetermined; silent: the rest. "
               "Memory: the process's maps and RSS after its first chunk, the largest and "
               "the last of batch.json's `memory` samples (about 100 over the run).")
-    # This process already holds most of a GPU's memory (JAX preallocates 75% of it), so the
-    # child allocates as it goes. (Session 20: on an H100 the 2-entry warm-up and the
-    # 64-entry run had not finished after ~490 s, without this; the cause was not found.)
+    # This process already holds most of a GPU's memory (JAX preallocates 75% of it): the
+    # child allocates as it goes (the CLI's default since session 21; before, the child could
+    # not make its cuBLAS and cuSOLVER handles on an H100, and crashed or failed every fit).
     env = dict(os.environ, DIFFLIGHT_CACHE_DIR=os.path.join(folder, "cache"),
                XLA_PYTHON_CLIENT_PREALLOCATE="false")
     rows = []
     sizes = list(b.cfg["stream_sizes"])
-    for run, n in enumerate([2] + sizes):
+    # The warm-up is one full chunk: the vmapped solve is compiled per batch size, so a
+    # smaller warm-up left the first chunk of the timed run compiling (session 21, H100).
+    warm = min(8 * jax.local_device_count(), len(paths))
+    for run, n in enumerate([warm] + sizes):
         lst = os.path.join(folder, f"list{n}.txt")
         with open(lst, "w") as f:
             f.write("".join(f"{p} {guess}\n" for p in paths[:n]))
