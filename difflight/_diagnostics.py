@@ -166,19 +166,23 @@ def identifiability(J: np.ndarray, gauge: np.ndarray, residual: np.ndarray,
 
 
 _INWARD_CHI2 = 25.0  # a bound the loss leaves: moving inside lowers chi-square by more
+_NEAR_BOUND = 1e-2  # a term under this share of the attenuation at its reference distance
 
 
 def _inward(gram: np.ndarray, jtr: np.ndarray, nat: np.ndarray, names: list[str], refs,
             sigma: float) -> list[str]:
-    """Attenuation coefficients at their bound 0 (under 0.1% of the light's attenuation at
-    its reference distance) that the loss would leave: the Gauss-Newton step along that
-    coefficient, with every parameter off a bound re-fitted with it (the Schur complement),
-    moves it inside and lowers chi-square (``sigma`` the residuals' sd) by more than
-    :data:`_INWARD_CHI2`. Not a stationary point of the constrained problem: the shape's
-    sigmoid saturated there and its gradient vanished. Measured: traps on issue 11's
-    oblique wall predicted 723-1128 (the truth's loss was 10^3-10^8 times lower); the
-    Mitsuba and Cycles oblique renders' inverse-square bound 79-146 (a solve from inside
-    lowered the loss by 0.2-0.6%). :func:`difflight._fit.fit` solves again from inside.
+    """Attenuation coefficients at or near their bound 0 (under :data:`_NEAR_BOUND`, 1%, of
+    the light's attenuation at its reference distance; 0.1% until session 21, when two of
+    E3's fits had stopped, converged, with attenuation[1] at 0.002 and 2e-7 against the
+    truth's 0.2, every attenuation term 4.0-4.3 reported sd off) that the loss would leave:
+    the Gauss-Newton step along that coefficient, with every parameter off a bound re-fitted
+    with it (the Schur complement), moves it inside and lowers chi-square (``sigma`` the
+    residuals' sd) by more than :data:`_INWARD_CHI2`. Not a stationary point of the
+    constrained problem: the shape's sigmoid saturated there and its gradient vanished.
+    Measured: traps on issue 11's oblique wall predicted 723-1128 (the truth's loss was
+    10^3-10^8 times lower); the Mitsuba and Cycles oblique renders' inverse-square bound
+    79-146 (a solve from inside lowered the loss by 0.2-0.6%). :func:`difflight._fit.fit`
+    solves again from inside.
 
     From the Gram matrix ``gram`` = J^T J and ``jtr`` = J^T r (float64, of
     :func:`identifiability`): with I the other parameters, the coefficient's column with
@@ -195,7 +199,7 @@ def _inward(gram: np.ndarray, jtr: np.ndarray, nat: np.ndarray, names: list[str]
         if len(cols) == 3:
             d = float(np.asarray(refs)[i]) if refs is not None else 1.0
             terms = np.maximum(np.asarray(nat, np.float64)[cols], 0.0) * d ** np.arange(3)
-            at_bound += [j for k, j in enumerate(cols) if terms[k] <= 1e-3 * terms.sum()]
+            at_bound += [j for k, j in enumerate(cols) if terms[k] <= _NEAR_BOUND * terms.sum()]
     if not at_bound:
         return []
     inner = [j for j in range(gram.shape[0]) if j not in at_bound]

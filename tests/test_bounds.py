@@ -37,6 +37,14 @@ def test_inward_names_only_bounds_the_loss_would_leave():
     inside[1] = 0.3
     r = noise - J[:, 1]
     assert _inward(J.T @ J, J.T @ r, inside, NAMES, np.ones(1), float(np.std(r))) == []
+    # Near the bound counts too: under 1% of the terms' sum (E3's LM end had attenuation[1]
+    # at 0.002 against the truth's 0.2, 4 sd off, and was not looked at under 0.1%).
+    near = nat.copy()
+    near[1] = 0.005  # 0.55% of 0.905
+    assert _inward(J.T @ J, J.T @ r, near, NAMES, np.ones(1), float(np.std(r))) == [
+        "light0.attenuation[0]"]
+    near[1] = 0.02  # 2.2%: inside
+    assert _inward(J.T @ J, J.T @ r, near, NAMES, np.ones(1), float(np.std(r))) == []
 
     # Written out on the tall J: the column refitted on the others, against the residual
     # refitted; the Gram-matrix form decides the same on both sides of the threshold.
