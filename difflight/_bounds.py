@@ -94,19 +94,22 @@ def other_corners(first: FitResult, corner: dict[int, int], refs, fit_once: Call
 # Mitsuba and Cycles oblique renders (the answer 0.3-0.5% inside): from 20% inside the second
 # solve took 17-20 iterations (its start's loss 27 times the first solve's), from 1% 4-5.
 _INSIDE = 0.01
-_BOUND_ROUNDS = 3  # solves from inside at most (each from the best point so far)
+# Solves from inside at most, each from the best point so far, each further inside: on E3's
+# tilted wall, dogleg and BFGS solves from 1% inside fell back to the bound three times over
+# (attenuation[1] at 2e-7 against the truth's 0.2, every term 4 sd off; session 21).
+_BOUND_SHARES = (_INSIDE, 0.05, 0.2)
 
 
-def _inside(result: FitResult, refs) -> list:
-    """``result``'s lights with each ``Identifiability.inward`` term given :data:`_INSIDE` of
-    the attenuation at the reference distance (the value there kept)."""
+def _inside(result: FitResult, refs, share: float = _INSIDE) -> list:
+    """``result``'s lights with each ``Identifiability.inward`` term given ``share`` of the
+    attenuation at the reference distance (the value there kept)."""
     lights = list(result.lights)
     for name in result.identifiability.inward:
         i, k = int(name[5:].split(".")[0]), int(name.split("[")[1][0])
         lt = lights[i]
         powers = float(refs[i]) ** np.arange(3)
         terms = _terms(lt, refs[i])
-        terms = (1 - _INSIDE) * terms + _INSIDE * terms.sum() * (np.arange(3) == k)
+        terms = (1 - share) * terms + share * terms.sum() * (np.arange(3) == k)
         lights[i] = dataclasses.replace(lt, attenuation=jax.numpy.asarray(
             terms / powers, np.asarray(lt.attenuation).dtype))
     return lights
@@ -116,20 +119,22 @@ def leave_bounds(first: FitResult, refs, fit_once: Callable, targets, scene,
                  options: FitOptions, free, monitor) -> FitResult:
     """``first`` stopped with attenuation coefficients at their bound 0 where the loss falls
     moving inside (``Identifiability.inward``: the shape's sigmoid saturated on the way and
-    its gradient vanished). Solved again from its lights moved inside (:func:`_inside`),
-    up to :data:`_BOUND_ROUNDS` times while the loss falls and some bound is still left;
-    the lowest is kept, and its message says so. These solves free every coordinate from
-    their start (no stage with the shape held: the other parameters are at their optimum
-    already; holding it cost 3-4 more iterations on those renders)."""
+    its gradient vanished). Solved again from its lights moved inside (:func:`_inside`, by
+    each of :data:`_BOUND_SHARES` in turn) while the loss falls and some bound is still
+    left; the lowest is kept, and its message says so. These solves free every coordinate
+    from their start (no stage with the shape held: the other parameters are at their
+    optimum already; holding it cost 3-4 more iterations on those renders). A converged
+    fit kept with such a bound still left is no minimum: ``local_minimum``
+    (:func:`_still_inward`)."""
     best, iterations, time_s, left = first, first.iterations, dict(first.time_s), []
-    for _ in range(_BOUND_ROUNDS):
+    for share in _BOUND_SHARES:
         if not best.identifiability.inward:
             break
         left += [n for n in best.identifiability.inward if n not in left]
         monitor.stage("attenuation left its bound: " + ", ".join(
             best.identifiability.inward) + " solved again from inside")
         again = fit_once(targets, scene, options.replace(init="scene"), free,
-                         _inside(best, refs), monitor, leave_bounds=False)
+                         _inside(best, refs, share), monitor, leave_bounds=False)
         iterations, time_s = iterations + again.iterations, summed(time_s, again.time_s)
         if not (math.isfinite(again.rss) and again.rss < best.rss
                 and again.status is not FitStatus.INTERRUPTED):
@@ -142,5 +147,20 @@ def leave_bounds(first: FitResult, refs, fit_once: Callable, targets, scene,
         best = finish(first)
         time_s["diagnostics"] += time.perf_counter() - t0
         time_s["total"] += time.perf_counter() - t0
-    return dataclasses.replace(best, message=best.message + how, time_s=time_s,
-                               iterations=iterations)
+    return _still_inward(dataclasses.replace(best, message=best.message + how, time_s=time_s,
+                                             iterations=iterations))
+
+
+def _still_inward(result: FitResult) -> FitResult:
+    """A converged ``result`` whose attenuation the loss would still leave from a bound
+    (``Identifiability.inward``), after the solves from inside: ``local_minimum``, with a
+    message saying so (it had ended ``converged``, 4 sd off, in 21 of E3's dogleg and BFGS
+    starts; session 21)."""
+    if result.status is not FitStatus.CONVERGED or not result.identifiability.inward:
+        return result
+    what = ("the solver met its tolerance, but the loss still falls moving "
+            + ", ".join(result.identifiability.inward) + " inside its bound 0 after "
+            "solving again from inside: this is no minimum; try --solver lm, or a first "
+            "guess with that term well inside")
+    return dataclasses.replace(result, status=FitStatus.LOCAL_MINIMUM,
+                               message=what + result.message[len(FitStatus.CONVERGED.message):])

@@ -278,8 +278,9 @@ def _stream(b: Bench, md: list[str], folder: str, paths: list[str], guess: str,
               f"rough first guess theta {ROUGH['theta']:g}, phi {ROUGH['phi']:g}, falloff 1, "
               "attenuation (1, 0, 0) in one scene file; default options (init auto, free "
               "theta,phi,falloff,attenuation, recheck on). A warm-up list of one full chunk "
-              "(the CLI's batch size: 8 per device) fills the persistent cache first. fits/s = fitted entries / seconds inside the fit calls "
-              "(batch.json `fits_per_s`); process wall includes start-up and reading. "
+              "(the CLI's batch size: 8 per device) fills the persistent cache first. "
+              "fits/s = fitted entries / seconds inside the fit calls (batch.json "
+              "`fits_per_s`); process wall includes start-up and reading. "
               "Right: phi within 1 and theta within 2 degrees of the photo's cone; flagged: "
               "off, but not `converged` or the angle off undetermined; silent: the rest. "
               "Memory: the process's maps and RSS after its first chunk, the largest and "
@@ -295,10 +296,11 @@ def _stream(b: Bench, md: list[str], folder: str, paths: list[str], guess: str,
     # smaller warm-up left the first chunk of the timed run compiling (session 21, H100).
     warm = min(8 * jax.local_device_count(), len(paths))
     for run, n in enumerate([warm] + sizes):
-        lst = os.path.join(folder, f"list{n}.txt")
+        tag = "warm" if run == 0 else n  # its own folders: the timed run fits every entry
+        lst = os.path.join(folder, f"list{tag}.txt")
         with open(lst, "w") as f:
             f.write("".join(f"{p} {guess}\n" for p in paths[:n]))
-        out = os.path.join(folder, f"out{n}")
+        out = os.path.join(folder, f"out{tag}")
         r = run_child(cli("fit", "--batch", lst, "--out-dir", out, "--quiet"), env=env)
         if r["rc"] not in (0, 1):
             raise RuntimeError(f"difflight fit --batch failed: {r['stderr_tail']}")

@@ -83,7 +83,7 @@ def test_oblique_wall_attenuation_leaves_its_false_bound(tmp_path):
 def test_first_solve_kept_gets_its_metrics(tmp_path, monkeypatch):
     """Where the solve from inside is no lower (here: made to end non-finite), the first solve
     is kept, and its image metrics and goodness, left out while it might be replaced, are
-    there."""
+    there; it ends local_minimum, the loss still falling inside the bound."""
     import dataclasses
 
     from difflight import _fit
@@ -102,6 +102,10 @@ def test_first_solve_kept_gets_its_metrics(tmp_path, monkeypatch):
     res = dl.fit(target, scene, dl.FitOptions(shading="pixel"))
     assert "solved again from inside (no lower)" in res.message
     assert res.identifiability.inward != ()
+    # The bound is still one the loss would leave: no minimum, so not converged (session 21).
+    assert res.status is dl.FitStatus.LOCAL_MINIMUM, res.message
+    assert res.message.startswith("the solver met its tolerance, but the loss still falls "
+                                  "moving light0.attenuation["), res.message
     assert res.metrics is not None and res.goodness is not None
     assert res.metrics.rmse > 0 and res.time_s["diagnostics"] > 0
 
