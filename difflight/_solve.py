@@ -128,10 +128,21 @@ def _best(losses: np.ndarray) -> float:
     return float(ok.min()) if ok.size else math.nan
 
 
+def _diverge_rtol(dtype) -> float:
+    """How far above its first loss a stage's final loss may end before it counts as
+    diverged: 1e-6, or 1,000 rounding units of ``dtype`` where that is more (1.2e-4 in
+    float32). The loss is a sum over ~10^5 pixels, and a GPU's reductions need not add them
+    in one order: on an H100 the same fit's censored-stage loss, which cannot move, varied by
+    3.4e-6 of itself between runs, and 1 of 12 fresh-process fits of the demo ended
+    ``diverged`` under 1e-6 (session 21)."""
+    return max(1e-6, 1000 * float(np.finfo(dtype).eps))
+
+
 def _status_of(final: float, u, done: bool, first_loss: float) -> SolveStatus:
-    if not (math.isfinite(final) and bool(np.all(np.isfinite(np.asarray(u))))):
+    u = np.asarray(u)
+    if not (math.isfinite(final) and bool(np.all(np.isfinite(u)))):
         return SolveStatus.NONFINITE
-    if final > first_loss * (1 + 1e-6):
+    if final > first_loss * (1 + _diverge_rtol(u.dtype)):
         return SolveStatus.DIVERGED
     if not done:
         return SolveStatus.MAX_STEPS

@@ -247,3 +247,18 @@ def test_a_failing_device_raises_device_error_and_a_failing_step_ends_nonfinite(
     res = dl.fit(target, scene, dl.FitOptions(recheck=False), lights=[GUESS],
                  free="theta,phi")
     assert res.status is dl.FitStatus.NONFINITE
+
+
+def test_a_stage_ends_diverged_only_beyond_its_dtypes_rounding():
+    """A stage whose loss cannot move may end a little above its first value where the loss
+    is summed in another order (a GPU's reductions: 3.4e-6 of itself on an H100, and 1 of
+    12 demo fits ended diverged under a 1e-6 margin). In float32 the margin is 1,000 rounding
+    units; in float64 it stays 1e-6; a clear rise is still diverged."""
+    from difflight._solve import SolveStatus, _status_of
+
+    u32, u64 = np.zeros(3, np.float32), np.zeros(3, np.float64)
+    assert _status_of(0.13320865 * (1 + 3.4e-6), u32, True, 0.13320865) \
+        is SolveStatus.CONVERGED
+    assert _status_of(1.0 + 1e-3, u32, True, 1.0) is SolveStatus.DIVERGED
+    assert _status_of(1.0 + 3.4e-6, u64, True, 1.0) is SolveStatus.DIVERGED
+    assert _status_of(1.0 + 1e-7, u64, True, 1.0) is SolveStatus.CONVERGED
