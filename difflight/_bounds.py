@@ -19,7 +19,7 @@ from ._options import FitOptions
 from ._refine import summed
 from ._result import FitResult, FitStatus
 
-__all__ = ["cornered", "leave_bounds", "other_corners"]
+__all__ = ["cornered", "leave_bounds", "other_corners", "still_inward"]
 
 
 # A term under _CORNER of the attenuation's value at the reference distance: on a corner
@@ -123,9 +123,8 @@ def leave_bounds(first: FitResult, refs, fit_once: Callable, targets, scene,
     each of :data:`_BOUND_SHARES` in turn) while the loss falls and some bound is still
     left; the lowest is kept, and its message says so. These solves free every coordinate
     from their start (no stage with the shape held: the other parameters are at their
-    optimum already; holding it cost 3-4 more iterations on those renders). A converged
-    fit kept with such a bound still left is no minimum: ``local_minimum``
-    (:func:`_still_inward`)."""
+    optimum already; holding it cost 3-4 more iterations on those renders). A fit that
+    ends with such a bound still left is no minimum: :func:`still_inward`."""
     best, iterations, time_s, left = first, first.iterations, dict(first.time_s), []
     for share in _BOUND_SHARES:
         if not best.identifiability.inward:
@@ -147,15 +146,16 @@ def leave_bounds(first: FitResult, refs, fit_once: Callable, targets, scene,
         best = finish(first)
         time_s["diagnostics"] += time.perf_counter() - t0
         time_s["total"] += time.perf_counter() - t0
-    return _still_inward(dataclasses.replace(best, message=best.message + how, time_s=time_s,
-                                             iterations=iterations))
+    return dataclasses.replace(best, message=best.message + how, time_s=time_s,
+                               iterations=iterations)
 
 
-def _still_inward(result: FitResult) -> FitResult:
-    """A converged ``result`` whose attenuation the loss would still leave from a bound
-    (``Identifiability.inward``), after the solves from inside: ``local_minimum``, with a
-    message saying so (it had ended ``converged``, 4 sd off, in 21 of E3's dogleg and BFGS
-    starts; session 21)."""
+def still_inward(result: FitResult) -> FitResult:
+    """A fit's final ``result``, converged, whose attenuation the loss would still leave from
+    a bound (``Identifiability.inward``) after every solve again (from inside the bound, the
+    other corners, the image's guess, finer pixels): ``local_minimum``, with a message saying
+    so. (Session 21: E3's dogleg and BFGS ends 4 sd off with attenuation[1] at its bound
+    had ended ``converged``, some of them kept from the other corners or a second look.)"""
     if result.status is not FitStatus.CONVERGED or not result.identifiability.inward:
         return result
     what = ("the solver met its tolerance, but the loss still falls moving "

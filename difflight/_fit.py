@@ -86,7 +86,7 @@ def fit(targets, scene, options: FitOptions = FitOptions(), *, free: Free = DEFA
         result = finer_pixels(result, shift, _fit_once, targets, scene, options, free, monitor)
     if options.recheck:
         result = _checked(result, targets, scene, options, free, lights, monitor)
-    return result
+    return _bounds.still_inward(result)
 
 
 def _checked(result: FitResult, targets, scene, options, free, lights, monitor) -> FitResult:
@@ -323,7 +323,7 @@ def fit_batch(targets: Sequence, scene: Scene, options: FitOptions = FitOptions(
     if options.recheck:
         results = [_checked(r, [t], scene, options, free, lights, monitor)
                    if isinstance(r, FitResult) else r for r, t in zip(results, targets)]
-    return results
+    return [_bounds.still_inward(r) if isinstance(r, FitResult) else r for r in results]
 
 
 def _fit_each(targets, scene, options, free, lights, monitor, keep: bool) -> list:
