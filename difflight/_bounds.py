@@ -150,16 +150,28 @@ def leave_bounds(first: FitResult, refs, fit_once: Callable, targets, scene,
                                iterations=iterations)
 
 
+# The share of the residual sum of squares that moving a coefficient inside its bound would
+# remove (``Identifiability.inward_gain``), above which a fit's end at that bound is no
+# minimum. Measured (session 21): E3's dogleg and BFGS ends at attenuation[1] = 0, 4 sd off,
+# 0.999 and 0.089; the right Cycles fits of the coverage experiment whose end still had a
+# bound the loss would leave (4 of 60, theta and phi within 1 sd), 0.0003-0.0017.
+_TRAPPED = 0.01
+
+
 def still_inward(result: FitResult) -> FitResult:
     """A fit's final ``result``, converged, whose attenuation the loss would still leave from
-    a bound (``Identifiability.inward``) after every solve again (from inside the bound, the
-    other corners, the image's guess, finer pixels): ``local_minimum``, with a message saying
-    so. (Session 21: E3's dogleg and BFGS ends 4 sd off with attenuation[1] at its bound
-    had ended ``converged``, some of them kept from the other corners or a second look.)"""
-    if result.status is not FitStatus.CONVERGED or not result.identifiability.inward:
+    a bound after every solve again (from inside the bound, the other corners, the image's
+    guess, finer pixels), by more than :data:`_TRAPPED` of its sum of squares:
+    ``local_minimum``, with a message saying so. (Session 21: E3's dogleg and BFGS ends 4
+    sd off with attenuation[1] at its bound had ended ``converged``, some of them kept from
+    the other corners or a second look.)"""
+    gains = result.identifiability.inward_gain
+    trapped = sorted(k for k, v in gains.items() if v > _TRAPPED)
+    if result.status is not FitStatus.CONVERGED or not trapped:
         return result
     what = ("the solver met its tolerance, but the loss still falls moving "
-            + ", ".join(result.identifiability.inward) + " inside its bound 0 after "
+            + ", ".join(f"{k} (by {gains[k]:.0%} to first order)" for k in trapped)
+            + " inside its bound 0 after "
             "solving again from inside: this is no minimum; try --solver lm, or a first "
             "guess with that term well inside")
     return dataclasses.replace(result, status=FitStatus.LOCAL_MINIMUM,

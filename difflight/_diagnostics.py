@@ -202,16 +202,31 @@ def _inward(gram: np.ndarray, jtr: np.ndarray, nat: np.ndarray, names: list[str]
             at_bound += [j for k, j in enumerate(cols) if terms[k] <= _NEAR_BOUND * terms.sum()]
     if not at_bound:
         return []
-    inner = [j for j in range(gram.shape[0]) if j not in at_bound]
+    return sorted(names[j] for j, (g, h) in zip(at_bound, _bound_steps(gram, jtr, at_bound))
+                  if g < 0 and h > 0 and g * g / h / sigma**2 > _INWARD_CHI2)
+
+
+def _bound_steps(gram: np.ndarray, jtr: np.ndarray, cols: list[int]) -> list[tuple]:
+    """Per column ``j`` of ``cols``: ``(g, h)``, the column with every column not in ``cols``
+    refitted against the refitted residual, and its squared norm (see :func:`_inward`)."""
+    inner = [j for j in range(gram.shape[0]) if j not in cols]
     pinv = np.linalg.pinv(gram[np.ix_(inner, inner)])
     out = []
-    for j in at_bound:
+    for j in cols:
         cross = gram[j, inner] @ pinv  # G_jI G_II^+
-        g = float(jtr[j] - cross @ jtr[inner])
-        h = float(gram[j, j] - cross @ gram[inner, j])
-        if g < 0 and h > 0 and g * g / h / sigma**2 > _INWARD_CHI2:
-            out.append(names[j])
-    return sorted(out)
+        out.append((float(jtr[j] - cross @ jtr[inner]),
+                    float(gram[j, j] - cross @ gram[inner, j])))
+    return out
+
+
+def _inward_gains(gram, jtr, names: list[str], inward: list[str], rss: float) -> dict:
+    """Per ``inward`` coefficient, the share of the residual sum of squares that its
+    Gauss-Newton step inside would remove to first order (``g^2 / h / RSS``)."""
+    if not inward or not rss > 0:
+        return {}
+    cols = [names.index(n) for n in inward]
+    steps = _bound_steps(np.asarray(gram, np.float64), np.asarray(jtr, np.float64), cols)
+    return {n: (g * g / h / rss if h > 0 else 0.0) for n, (g, h) in zip(inward, steps)}
 
 
 @eqx.filter_jit
@@ -365,6 +380,8 @@ def _diagnose(setup: Setup, solution: Solution, i: int, targets, solver: str,
         ident["undetermined"] = sorted(undetermined)
         inward = _inward(ident["gram"], ident["jtr"], np.asarray(nat), nat_names,
                          problem.refs, ident["noise_sigma"])
+        inward_gain = _inward_gains(ident["gram"], ident["jtr"], nat_names, inward,
+                                    ident["rss"])
         trials = {k: v[:, keep][:, plain] for k, v in
                   _held_trials(problem, full, lights, gain, free_cols).items()}
         held, noise = held_check(J_full[plain], r[plain], plain_all, targets,
@@ -379,7 +396,7 @@ def _diagnose(setup: Setup, solution: Solution, i: int, targets, solver: str,
             gauges=tuple(layout.gauges), at_bound=tuple(at_bound),
             noise_sigma=ident["noise_sigma"], names=tuple(nat_names),
             correlation=np.asarray(ident["correlation"]), covariance=ident["covariance"],
-            inward=tuple(inward), held=held,
+            inward=tuple(inward), inward_gain=inward_gain, held=held,
             std_gauss_newton=tuple(None if j in ident["undetermined"] else float(x)
                                    for j, x in enumerate(ident["std_gauss_newton"])))
         rss, stds, undetermined = ident["rss"], ident["std"], set(ident["undetermined"])

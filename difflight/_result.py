@@ -82,10 +82,12 @@ class Identifiability:
     :mod:`difflight._covariance`); ``std_gauss_newton`` the Gauss-Newton sd of each name
     (``None`` where undetermined), for comparison; ``inward`` coefficients at their bound
     where the loss falls moving inside (not a stationary point; :func:`~difflight.fit`
-    solves again from inside); ``held`` per group of held parameters (``light0.position``,
-    ``light0.phi_deg``, ...) the first-order drop of ``Goodness.chi2_model`` if it were set
-    free (:mod:`difflight._held`: above 0.3 for a position or direction, 0.07 for the rest,
-    a converged fit is ``model_mismatch``).
+    solves again from inside), ``inward_gain`` per such coefficient the share of the
+    residual sum of squares its step inside would remove, to first order (above 1% at a
+    fit's end: ``local_minimum``, :func:`difflight._bounds.still_inward`); ``held`` per
+    group of held parameters (``light0.position``, ``light0.phi_deg``, ...) the first-order
+    drop of ``Goodness.chi2_model`` if it were set free (:mod:`difflight._held`: above 0.3
+    for a position or direction, 0.07 for the rest, a converged fit is ``model_mismatch``).
     """
 
     rank: int
@@ -103,6 +105,7 @@ class Identifiability:
     std_gauss_newton: tuple = ()
     inward: tuple[str, ...] = ()
     held: dict = dataclasses.field(default_factory=dict)
+    inward_gain: dict = dataclasses.field(default_factory=dict)
 
     @property
     def held_above(self) -> tuple[str, ...]:
@@ -120,7 +123,8 @@ class Identifiability:
                 "gauges": list(self.gauges), "at_bound": list(self.at_bound),
                 "covariance": dict(self.covariance),
                 "std_gauss_newton": dict(zip(self.names, self.std_gauss_newton)),
-                "inward": list(self.inward), "held": dict(self.held)}
+                "inward": list(self.inward), "inward_gain": dict(self.inward_gain),
+                "held": dict(self.held)}
 
     def covariance_line(self) -> str:
         """How the reported standard deviations were estimated, in a few words."""
