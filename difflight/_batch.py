@@ -187,9 +187,9 @@ def run_batch(list_path: str, out_dir: str, fit_group: FitGroup, *, chunk: int =
             raise
         # The device failed: the chunk's entries are not recorded (a rerun fits them), the
         # summary says so, and the caller gets the error (the CLI: one line, exit 3).
-        msg = str(ex) if isinstance(ex, DeviceError) else device_message(ex)
+        msg = device_message(ex)
         run.summary["interrupted"] = True
-        run.summary["error"] = msg.splitlines()[0]
+        run.summary["error"] = msg
         run.write(final=True)
         raise DeviceError(msg) from None
     summary = run.write(final=True)

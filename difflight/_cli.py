@@ -405,12 +405,11 @@ def run_safely(fn, args, prog: str) -> int:
         print(f"{prog}: error: {msg}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except RuntimeError as e:
-        from ._monitor import DeviceError, device_failure, device_message
+        from ._monitor import device_failure, device_message
 
         if not device_failure(e):
             raise
-        msg = str(e) if isinstance(e, DeviceError) else device_message(e)
-        print(f"{prog}: error: {msg.splitlines()[0]}", file=sys.stderr)
+        print(f"{prog}: error: {device_message(e)}", file=sys.stderr)
         return EXIT_DEVICE
 
 

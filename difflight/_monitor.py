@@ -46,8 +46,11 @@ def device_failure(e: BaseException) -> bool:
 
 
 def device_message(e: BaseException) -> str:
-    """One line for a device failure ``e``: what failed and what to try."""
+    """One line for a device failure ``e``: what failed and what to try (a
+    :class:`DeviceError`'s own message, which is that line already)."""
     first = str(e).strip().splitlines()[0][:300] if str(e).strip() else type(e).__name__
+    if isinstance(e, DeviceError):
+        return first
     return (f"the device failed ({first}); this says nothing about the target: free the "
             "device (another process may hold its memory: run one process per GPU, or set "
             "XLA_PYTHON_CLIENT_PREALLOCATE=false in each) and run again")

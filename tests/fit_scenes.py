@@ -21,3 +21,23 @@ GUESS = dl.SpotLight((0.0, -1.2, 0.0), (0.0, 1.0, 0.0), theta=math.radians(18),
                      phi=math.radians(58), falloff=1.0, attenuation=(0.2, 0.0, 1.0))
 
 
+
+
+def failing_solves(monkeypatch, error):
+    """Every solve's compiled start raises ``error`` (as XLA's runtime would); returns the
+    real ``compile_solve``, to put back."""
+    import difflight._solve as solve_mod
+    from difflight._solve_loop import _Compiled
+
+    real = solve_mod.compile_solve
+
+    def compile_solve(*args, **kwargs):
+        compiled = real(*args, **kwargs)
+
+        def start(*a):
+            raise error
+
+        return _Compiled(start, compiled.steps, compiled.step_s)
+
+    monkeypatch.setattr(solve_mod, "compile_solve", compile_solve)
+    return real

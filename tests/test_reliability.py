@@ -199,20 +199,9 @@ def test_a_failing_device_stops_the_batch_and_leaves_its_entries_to_a_rerun(
     every fit had ended nonfinite and been recorded as done): one line, exit 3, the summary
     says interrupted with the error, no entry is recorded, and a rerun fits them all."""
     import jax
+    from fit_scenes import failing_solves
 
     import difflight._solve as solve_mod
-    from difflight._solve_loop import _Compiled
-
-    real = solve_mod.compile_solve
-
-    def failing(*args, **kwargs):
-        compiled = real(*args, **kwargs)
-
-        def start(*a):
-            raise jax.errors.JaxRuntimeError("RESOURCE_EXHAUSTED: Out of memory while "
-                                             "trying to allocate 268435456 bytes.")
-
-        return _Compiled(start, compiled.steps, compiled.step_s)
 
     t, s = os.path.join(folder, "t.png"), os.path.join(folder, "s.toml")
     other = tmp_path / "s2.toml"
@@ -221,7 +210,8 @@ def test_a_failing_device_stops_the_batch_and_leaves_its_entries_to_a_rerun(
     lst.write_text(f"{t} {s}\n{t} {other}\n")
     out = tmp_path / "out"
     args = ["--batch", str(lst), "--out-dir", str(out), "--free", "theta,phi", "--quiet"]
-    monkeypatch.setattr(solve_mod, "compile_solve", failing)
+    real = failing_solves(monkeypatch, jax.errors.JaxRuntimeError(
+        "RESOURCE_EXHAUSTED: Out of memory while trying to allocate 268435456 bytes."))
     capsys.readouterr()
     assert fit_light_params(args) == 3
     err = capsys.readouterr().err.strip().splitlines()

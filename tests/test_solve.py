@@ -9,7 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from fit_scenes import GUESS, TRUE, _scene
+from fit_scenes import GUESS, TRUE, _scene, failing_solves
 
 import difflight as dl
 from difflight._solve_loop import StopRule
@@ -209,24 +209,6 @@ def test_a_stalled_end_is_solved_again_from_there(monkeypatch):
     assert abs(math.degrees(float(lt.phi)) - math.degrees(float(TRUE.phi))) < 0.01
 
 
-def _failing_start(monkeypatch, error):
-    """Every solve's compiled start raises ``error`` (as XLA's runtime would)."""
-    import difflight._solve as solve_mod
-    from difflight._solve_loop import _Compiled
-
-    real = solve_mod.compile_solve
-
-    def compile_solve(*args, **kwargs):
-        compiled = real(*args, **kwargs)
-
-        def start(*a):
-            raise error
-
-        return _Compiled(start, compiled.steps, compiled.step_s)
-
-    monkeypatch.setattr(solve_mod, "compile_solve", compile_solve)
-
-
 def test_a_failing_device_raises_device_error_and_a_failing_step_ends_nonfinite(monkeypatch):
     """XLA's runtime error from the device (session 21, an H100 held by another process:
     cuSOLVER's handle could not be made) is no answer about the target: DeviceError, not a
@@ -237,13 +219,13 @@ def test_a_failing_device_raises_device_error_and_a_failing_step_ends_nonfinite(
     device = jax.errors.JaxRuntimeError(
         "INTERNAL: jaxlib/gpu/solver_handle_pool.cc:37: operation gpusolverDnCreate(&handle) "
         "failed: cuSolver internal error")
-    _failing_start(monkeypatch, device)
+    failing_solves(monkeypatch, device)
     with pytest.raises(dl.DeviceError, match="the device failed .*cuSolver internal error"):
         dl.fit(target, scene, lights=[GUESS], free="theta,phi")
     numeric = jax.errors.JaxRuntimeError(
         "INTERNAL: CpuCallback error: _EquinoxRuntimeError: A linear solver returned "
         "non-finite output")
-    _failing_start(monkeypatch, numeric)
+    failing_solves(monkeypatch, numeric)
     res = dl.fit(target, scene, dl.FitOptions(recheck=False), lights=[GUESS],
                  free="theta,phi")
     assert res.status is dl.FitStatus.NONFINITE
